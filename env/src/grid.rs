@@ -1,0 +1,194 @@
+//! Occupancy grid of the static site and shortest paths on it (A* from the `pathfinding` crate).
+//!
+//! A cell is blocked when its centre is closer than the robot radius plus a small margin to a
+//! wall or a static obstacle (distances from parry's point queries), so a path through free cells is
+//! one the robot's disc can drive. Paths are smoothed by line of sight, which brings the 8-connected
+//! grid path close to the true any-angle shortest path; its length is the paper's dis_shortest.
+
+use parry2d::query::PointQuery;
+use parry2d::shape::{Ball, Cuboid};
+use pathfinding::prelude::astar;
+use rapier2d::math::{Pose, Vector};
+
+use crate::config::Scenario;
+
+/// Extra clearance beyond the robot radius kept by planned paths, metres.
+pub const PLAN_MARGIN: f32 = 0.05;
+
+/// A grid cell `(ix, iy)`.
+pub type Cell = (i32, i32);
+
+/// The static occupancy grid of a scenario.
+#[derive(Debug, Clone)]
+pub struct OccupancyGrid {
+    /// Cells along x.
+    pub nx: i32,
+    /// Cells along y.
+    pub ny: i32,
+    /// Cell size, metres.
+    pub res: f32,
+    blocked: Vec<bool>,
+}
+
+impl OccupancyGrid {
+    /// Rasterizes the walls and static obstacles of `scenario`, inflated by the robot radius.
+    pub fn new(scenario: &Scenario) -> Self {
+        let s = &scenario.site;
+        let res = s.grid_resolution;
+        let nx = (s.width / res).ceil() as i32;
+        let ny = (s.height / res).ceil() as i32;
+        let inflate = scenario.robot.radius + PLAN_MARGIN;
+        let shapes: Vec<(Pose, Box<dyn PointQuery>)> = s
+            .obstacles
+            .iter()
+            .map(|o| {
+                let pose = Pose::translation(o.center[0], o.center[1]);
+                let shape: Box<dyn PointQuery> = match (o.size, o.radius) {
+                    (Some(sz), _) => Box::new(Cuboid::new(Vector::new(0.5 * sz[0], 0.5 * sz[1]))),
+                    (None, Some(r)) => Box::new(Ball::new(r)),
+                    (None, None) => unreachable!("validated: every obstacle has a shape"),
+                };
+                (pose, shape)
+            })
+            .collect();
+        let mut blocked = vec![false; (nx * ny) as usize];
+        for iy in 0..ny {
+            for ix in 0..nx {
+                let p = Vector::new((ix as f32 + 0.5) * res, (iy as f32 + 0.5) * res);
+                let wall = p.x.min(p.y).min(s.width - p.x).min(s.height - p.y);
+                let near =
+                    wall < inflate || shapes.iter().any(|(pose, sh)| sh.distance_to_point(pose, p, true) < inflate);
+                blocked[(iy * nx + ix) as usize] = near;
+            }
+        }
+        Self { nx, ny, res, blocked }
+    }
+
+    /// The cell holding `p`, if inside the grid.
+    pub fn cell(&self, p: Vector) -> Option<Cell> {
+        let ix = (p.x / self.res).floor() as i32;
+        let iy = (p.y / self.res).floor() as i32;
+        (ix >= 0 && iy >= 0 && ix < self.nx && iy < self.ny).then_some((ix, iy))
+    }
+
+    /// Centre of a cell.
+    pub fn center(&self, c: Cell) -> Vector {
+        Vector::new((c.0 as f32 + 0.5) * self.res, (c.1 as f32 + 0.5) * self.res)
+    }
+
+    /// Whether a cell is inside and free.
+    pub fn cell_free(&self, c: Cell) -> bool {
+        c.0 >= 0 && c.1 >= 0 && c.0 < self.nx && c.1 < self.ny && !self.blocked[(c.1 * self.nx + c.0) as usize]
+    }
+
+    /// Whether the point's cell is free.
+    pub fn is_free(&self, p: Vector) -> bool {
+        self.cell(p).is_some_and(|c| self.cell_free(c))
+    }
+
+    /// Whether the straight segment a→b crosses only free cells (sampled at a third of a cell).
+    pub fn line_of_sight(&self, a: Vector, b: Vector, blocked_extra: &dyn Fn(Cell) -> bool) -> bool {
+        let d = b - a;
+        let n = ((d.length() / (self.res / 3.0)).ceil() as usize).max(1);
+        (0..=n).all(|k| {
+            let p = a + d * (k as f32 / n as f32);
+            self.cell(p).is_some_and(|c| self.cell_free(c) && !blocked_extra(c))
+        })
+    }
+
+    /// The nearest free cell to `p` (itself if free), searching rings up to 1 m out.
+    pub fn nearest_free(&self, p: Vector, blocked_extra: &dyn Fn(Cell) -> bool) -> Option<Cell> {
+        let ix = (p.x / self.res).floor() as i32;
+        let iy = (p.y / self.res).floor() as i32;
+        let max_ring = (1.0 / self.res).ceil() as i32;
+        for ring in 0..=max_ring {
+            let mut best: Option<(f32, Cell)> = None;
+            for dy in -ring..=ring {
+                for dx in -ring..=ring {
+                    if dx.abs().max(dy.abs()) != ring {
+                        continue;
+                    }
+                    let c = (ix + dx, iy + dy);
+                    if self.cell_free(c) && !blocked_extra(c) {
+                        let dist = (self.center(c) - p).length_squared();
+                        if best.is_none_or(|(bd, _)| dist < bd) {
+                            best = Some((dist, c));
+                        }
+                    }
+                }
+            }
+            if let Some((_, c)) = best {
+                return Some(c);
+            }
+        }
+        None
+    }
+
+    /// Shortest path from `from` to `to` around static obstacles: A* on 8-connected cells, then
+    /// smoothed by line of sight. Writes the waypoints (ending at `to`) into `path` and returns the
+    /// length in metres; `None` when no path exists.
+    pub fn shortest_path(&self, from: Vector, to: Vector, path: &mut Vec<Vector>) -> Option<f32> {
+        self.shortest_path_avoiding(from, to, &|_| false, path)
+    }
+
+    /// Like [`OccupancyGrid::shortest_path`], also avoiding the cells where `blocked_extra` is true
+    /// (for example cells near other robots).
+    pub fn shortest_path_avoiding(
+        &self,
+        from: Vector,
+        to: Vector,
+        blocked_extra: &dyn Fn(Cell) -> bool,
+        path: &mut Vec<Vector>,
+    ) -> Option<f32> {
+        path.clear();
+        let start = self.nearest_free(from, blocked_extra)?;
+        let goal = self.nearest_free(to, blocked_extra)?;
+        let straight = (self.res * 1000.0).round() as u32;
+        let diagonal = (self.res * 1000.0 * std::f32::consts::SQRT_2).round() as u32;
+        let octile = |c: &Cell| {
+            let dx = (c.0 - goal.0).unsigned_abs();
+            let dy = (c.1 - goal.1).unsigned_abs();
+            let (lo, hi) = (dx.min(dy), dx.max(dy));
+            lo * diagonal + (hi - lo) * straight
+        };
+        let (cells, _) = astar(
+            &start,
+            |&(x, y)| {
+                let mut next: [(Cell, u32); 8] = [((0, 0), 0); 8];
+                let mut n = 0;
+                for (dx, dy) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+                    let c = (x + dx, y + dy);
+                    if !self.cell_free(c) || blocked_extra(c) {
+                        continue;
+                    }
+                    // No corner cutting: a diagonal step needs both side cells free.
+                    if dx != 0 && dy != 0 && !(self.cell_free((x + dx, y)) && self.cell_free((x, y + dy))) {
+                        continue;
+                    }
+                    next[n] = (c, if dx != 0 && dy != 0 { diagonal } else { straight });
+                    n += 1;
+                }
+                next.into_iter().take(n)
+            },
+            octile,
+            |c| *c == goal,
+        )?;
+        // String pulling: from each kept point, jump to the farthest cell still in sight.
+        let mut pts: Vec<Vector> = Vec::with_capacity(cells.len() + 2);
+        pts.push(from);
+        pts.extend(cells.iter().skip(1).take(cells.len().saturating_sub(2)).map(|&c| self.center(c)));
+        pts.push(to);
+        let mut i = 0;
+        let mut length = 0.0;
+        while i + 1 < pts.len() {
+            let mut j = pts.len() - 1;
+            while j > i + 1 && !self.line_of_sight(pts[i], pts[j], blocked_extra) {
+                j -= 1;
+            }
+            length += (pts[j] - pts[i]).length();
+            path.push(pts[j]);
+            i = j;
+        }
+        Some(length)
+    }
+}

@@ -1,0 +1,110 @@
+//! Sizes and offsets of the observation, global state and action mask, fixed by the scenario.
+//!
+//! Observation of robot i (for the decentralized actor), in this order:
+//! `scan[rays]` (distance / max_range) · `velocity[2]` (v/v_max, ω/ω_max) · `pose[4]`
+//! (x/width, y/height, cos θ, sin θ) · `goal[6]` (has goal, Δx, Δy in the robot frame over the site
+//! diagonal, distance over the diagonal, cos and sin of the heading error) · `phase[2]` (serving,
+//! carrying a brick) · `role[3]` one-hot · `agent_id[n_robots]` one-hot · `candidates[K × 8]`
+//! (exists, Δx, Δy in the robot frame, distance, role match, ready, blocked, taken) ·
+//! `time[2]` (idle fraction, elapsed / max duration).
+//!
+//! Global state of an environment (for the centralized critic): per robot `[14]` (x, y, cos θ,
+//! sin θ, v, ω, role one-hot, has task, goal x, goal y, serving, idle fraction), per task `[3]`
+//! (done, held, ready), then the elapsed fraction `[1]`.
+
+use crate::config::Scenario;
+
+/// Features per candidate task.
+pub const CANDIDATE_FEATURES: usize = 8;
+/// State features per robot.
+pub const STATE_ROBOT_FEATURES: usize = 14;
+/// State features per task.
+pub const STATE_TASK_FEATURES: usize = 3;
+
+/// Offsets into one robot's observation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ObsLayout {
+    /// Rays of the scan (0 when the scanner is off).
+    pub rays: usize,
+    /// Robots per environment.
+    pub n_robots: usize,
+    /// Candidate tasks shown, K.
+    pub candidates: usize,
+    /// Offset of the velocity block.
+    pub velocity: usize,
+    /// Offset of the pose block.
+    pub pose: usize,
+    /// Offset of the goal block.
+    pub goal: usize,
+    /// Offset of the phase block.
+    pub phase: usize,
+    /// Offset of the role one-hot.
+    pub role: usize,
+    /// Offset of the agent-id one-hot.
+    pub agent_id: usize,
+    /// Offset of the first candidate's features.
+    pub candidate: usize,
+    /// Offset of the time block.
+    pub time: usize,
+    /// Total length.
+    pub len: usize,
+}
+
+impl ObsLayout {
+    /// The layout of a scenario.
+    pub fn new(scenario: &Scenario) -> Self {
+        let rays = scenario.rays();
+        let n_robots = scenario.robots.len();
+        let candidates = scenario.candidates();
+        let velocity = rays;
+        let pose = velocity + 2;
+        let goal = pose + 4;
+        let phase = goal + 6;
+        let role = phase + 2;
+        let agent_id = role + 3;
+        let candidate = agent_id + n_robots;
+        let time = candidate + candidates * CANDIDATE_FEATURES;
+        let len = time + 2;
+        Self { rays, n_robots, candidates, velocity, pose, goal, phase, role, agent_id, candidate, time, len }
+    }
+}
+
+/// Sizes of everything a step reads and writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Dims {
+    /// Environments.
+    pub num_envs: usize,
+    /// Robots per environment.
+    pub n_robots: usize,
+    /// Tasks per environment.
+    pub n_tasks: usize,
+    /// Observation length per robot.
+    pub obs: usize,
+    /// Global state length per environment.
+    pub state: usize,
+    /// Task choices per robot: K candidates plus wait (the last index).
+    pub choices: usize,
+    /// Drive action length per robot (2: v and ω; the paper mode reads only v).
+    pub drive: usize,
+}
+
+impl Dims {
+    /// The dimensions of `num_envs` environments of a scenario.
+    pub fn new(scenario: &Scenario, n_tasks: usize, num_envs: usize) -> Self {
+        let n_robots = scenario.robots.len();
+        Self {
+            num_envs,
+            n_robots,
+            n_tasks,
+            obs: ObsLayout::new(scenario).len,
+            state: n_robots * STATE_ROBOT_FEATURES + n_tasks * STATE_TASK_FEATURES + 1,
+            choices: scenario.candidates() + 1,
+            drive: 2,
+        }
+    }
+
+    /// Robots over all environments.
+    pub fn agents(&self) -> usize {
+        self.num_envs * self.n_robots
+    }
+}

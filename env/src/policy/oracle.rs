@@ -1,0 +1,167 @@
+//! The oracle baseline: a planner with the whole site in view.
+//!
+//! - **Assignment**: every step, for each role, the idle robots and the ready tasks nobody holds
+//!   (the current wave of the precedence DAG) are matched by the Hungarian algorithm
+//!   (`pathfinding::kuhn_munkres_min`) on A* path lengths.
+//! - **Look-ahead**: an idle robot left without a ready task drives to the first goal of the next
+//!   blocked task of its role and waits there, so it starts the moment the task becomes ready.
+//! - **Paths**: A* on the occupancy grid, planned around the other robots and replanned often.
+//! - **Yield**: a robot stops when another robot with priority (serving, or a lower index while
+//!   both move) is close ahead, and waits for a robot serving at its own goal.
+
+use pathfinding::kuhn_munkres::kuhn_munkres_min;
+use pathfinding::matrix::Matrix;
+
+use super::Policy;
+use super::nav::Navigator;
+use crate::Vector;
+use crate::config::Role;
+use crate::schedule::TaskStatus;
+use crate::vec_env::{Buffers, NO_TASK, Phase, VecEnv};
+
+/// Cost of a pair that cannot be matched (the task is not in the robot's candidate slots).
+const UNREACHABLE: i64 = 1 << 40;
+
+/// Hungarian assignment over task waves, look-ahead positioning, A* paths and yielding.
+#[derive(Default)]
+pub struct OraclePolicy {
+    nav: Vec<Navigator>,
+    path: Vec<Vector>,
+}
+
+impl Policy for OraclePolicy {
+    fn name(&self) -> &'static str {
+        "oracle"
+    }
+
+    fn reset(&mut self, env: &VecEnv, e: usize) {
+        self.nav.resize_with(env.dims().num_envs, Navigator::default);
+        self.nav[e].clear(env.dims().n_robots);
+    }
+
+    fn act(&mut self, env: &VecEnv, _out: &Buffers, choice: &mut [u32], drive: &mut [f32]) {
+        let d = env.dims();
+        self.nav.resize_with(d.num_envs, Navigator::default);
+        let n = d.n_robots;
+        let mut targets: Vec<Option<Vector>> = vec![None; n];
+        for e in 0..d.num_envs {
+            let site = env.site();
+            let sched = env.schedule(e);
+            let wait = (d.choices - 1) as u32;
+            for i in 0..n {
+                choice[e * n + i] = wait;
+                targets[i] = env.goal(e, i);
+            }
+            let mut claimed: Vec<usize> = (0..n).filter_map(|i| env.robot(e, i).task).collect();
+            for role in Role::ALL {
+                let robots: Vec<usize> =
+                    (0..n).filter(|&i| env.robot(e, i).role == role && env.robot(e, i).phase == Phase::Idle).collect();
+                if robots.is_empty() {
+                    continue;
+                }
+                let tasks: Vec<usize> = (0..sched.tasks.len())
+                    .filter(|&t| {
+                        sched.tasks[t].kind.role() == role
+                            && sched.tasks[t].holders == 0
+                            && sched.is_ready(&site.topology, t)
+                    })
+                    .collect();
+                let mut matched = vec![false; robots.len()];
+                if !tasks.is_empty() {
+                    let slot_of =
+                        |i: usize, t: usize| env.candidates(e, i).iter().position(|&c| c != NO_TASK && c as usize == t);
+                    let mut cost = |i: usize, t: usize| -> i64 {
+                        if slot_of(i, t).is_none() {
+                            return UNREACHABLE;
+                        }
+                        let from = env.robot(e, i).pos;
+                        let to = sched.tasks[t].legs[0];
+                        let len =
+                            site.grid.shortest_path(from, to, &mut self.path).unwrap_or(1e3 * (to - from).length());
+                        (len * 1000.0) as i64
+                    };
+                    let pairs: Vec<(usize, usize)> = if robots.len() <= tasks.len() {
+                        let m = Matrix::from_fn(robots.len(), tasks.len(), |(a, b)| cost(robots[a], tasks[b]));
+                        let (_, cols) = kuhn_munkres_min(&m);
+                        cols.into_iter().enumerate().filter(|&(a, b)| m[(a, b)] < UNREACHABLE).collect()
+                    } else {
+                        let m = Matrix::from_fn(tasks.len(), robots.len(), |(b, a)| cost(robots[a], tasks[b]));
+                        let (_, cols) = kuhn_munkres_min(&m);
+                        cols.into_iter()
+                            .enumerate()
+                            .filter(|&(b, a)| m[(b, a)] < UNREACHABLE)
+                            .map(|(b, a)| (a, b))
+                            .collect()
+                    };
+                    for (a, b) in pairs {
+                        let (i, t) = (robots[a], tasks[b]);
+                        if let Some(slot) = slot_of(i, t) {
+                            choice[e * n + i] = slot as u32;
+                            targets[i] = Some(sched.tasks[t].legs[0]);
+                            claimed.push(t);
+                            matched[a] = true;
+                        }
+                    }
+                }
+                // Look-ahead: unmatched idle robots wait at the next blocked task of their role.
+                for (a, &i) in robots.iter().enumerate() {
+                    if matched[a] {
+                        continue;
+                    }
+                    let next = (0..sched.tasks.len()).find(|&t| {
+                        let task = &sched.tasks[t];
+                        task.kind.role() == role
+                            && task.status == TaskStatus::Open
+                            && task.holders == 0
+                            && !claimed.contains(&t)
+                    });
+                    targets[i] = match next {
+                        Some(t) => {
+                            claimed.push(t);
+                            Some(sched.tasks[t].legs[0])
+                        }
+                        None => {
+                            let s = site.scenario.robots[i].start;
+                            Some(Vector::new(s[0], s[1]))
+                        }
+                    };
+                }
+            }
+            for (i, &target) in targets.iter().enumerate() {
+                let a = e * n + i;
+                let mut cmd = self.nav[e].command(env, e, i, target, true);
+                if cmd[0] > 0.0 && must_yield(env, e, i, target) {
+                    cmd[0] = 0.0;
+                }
+                drive[2 * a] = cmd[0];
+                drive[2 * a + 1] = cmd[1];
+            }
+        }
+    }
+}
+
+/// Whether robot `i` should hold still this step to let another robot pass or finish.
+fn must_yield(env: &VecEnv, e: usize, i: usize, target: Option<Vector>) -> bool {
+    let site = env.site();
+    let radius = site.scenario.robot.radius;
+    let me = env.robot(e, i);
+    let ahead = Vector::new(me.heading.cos(), me.heading.sin());
+    (0..site.scenario.robots.len()).filter(|&j| j != i).any(|j| {
+        let other = env.robot(e, j);
+        let rel = other.pos - me.pos;
+        let dist = rel.length();
+        let in_front = dist > 1e-6 && rel.dot(ahead) / dist > 0.4;
+        let serving = matches!(other.phase, Phase::Serving(_));
+        // Someone serving at (or next to) my goal: wait for them to finish.
+        if serving
+            && target.is_some_and(|t| (other.pos - t).length() < 2.0 * radius + 0.05)
+            && dist < 2.0 * radius + 0.5
+        {
+            return true;
+        }
+        let moving = other.v.abs() > 1e-3;
+        let priority = serving || (moving && j < i);
+        let close = if priority { 2.0 * radius + 0.2 } else { 2.0 * radius + 0.06 };
+        in_front && dist < close
+    })
+}

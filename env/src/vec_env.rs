@@ -1,0 +1,1033 @@
+//! [`VecEnv`]: many environments of one scenario stepped together, with auto-reset, writing into
+//! flat caller-provided buffers.
+//!
+//! One step of the whole batch:
+//! 1. every idle robot's task choice is judged against the schedule network (r_logic −b/−c) and
+//!    its drive command becomes a body velocity;
+//! 2. one rapier step moves every environment (they share one world, see [`crate::physics`]);
+//! 3. per environment: travelled distance, collisions, progress (r^h, r^o), goal arrivals (+f/−g,
+//!    r_dis), service at goals, finished tasks (r_logic +a), the scan and observation (r^ob), idle
+//!    time (r_idle), termination and truncation; an environment that ended is reset at once and its
+//!    new episode's first observation is written in place of the last one.
+//!
+//! The step path allocates nothing: every scratch buffer lives in the environment state, and
+//! outputs go into the slices of [`StepOut`].
+
+use std::sync::Arc;
+
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use rapier2d::math::Vector;
+
+use crate::config::{ActionMode, OnCollision, Role, Scenario};
+use crate::error::EnvError;
+use crate::grid::OccupancyGrid;
+use crate::layout::{CANDIDATE_FEATURES, Dims, ObsLayout, STATE_ROBOT_FEATURES, STATE_TASK_FEATURES};
+use crate::metrics::{EndReason, EpisodeMetrics};
+use crate::physics::{BodyKind, Physics};
+use crate::reward::{self, Arrival, LogicEvent, N_TERMS, RewardTerms};
+use crate::scan::{ScanShape, Scanner};
+use crate::schedule::{Schedule, TaskStatus, Topology};
+
+/// Marks an empty candidate slot.
+pub const NO_TASK: u16 = u16::MAX;
+
+/// Everything about a scenario that does not change between episodes, shared by all environments.
+#[derive(Debug)]
+pub struct Site {
+    /// The scenario.
+    pub scenario: Scenario,
+    /// Its schedule network.
+    pub topology: Topology,
+    /// Its occupancy grid (static obstacles, inflated by the robot radius).
+    pub grid: OccupancyGrid,
+    /// Its scanner model and static scan shapes.
+    pub scanner: Scanner,
+    /// Observation offsets.
+    pub obs: ObsLayout,
+    /// Diagonal of the site, the scale of relative positions in observations.
+    pub diag: f32,
+    /// Closed waypoint loops of the moving obstacles, with the cumulative length at each point.
+    pub loops: Vec<(Vec<Vector>, Vec<f32>)>,
+}
+
+impl Site {
+    /// Compiles a validated scenario.
+    pub fn new(scenario: Scenario) -> Result<Self, EnvError> {
+        scenario.validate()?;
+        let topology = Topology::new(&scenario);
+        let grid = OccupancyGrid::new(&scenario);
+        let scanner = Scanner::new(&scenario);
+        let obs = ObsLayout::new(&scenario);
+        let diag = scenario.site.width.hypot(scenario.site.height);
+        let loops = scenario
+            .site
+            .moving_obstacles
+            .iter()
+            .map(|m| {
+                let pts: Vec<Vector> = m.waypoints.iter().map(|w| Vector::new(w[0], w[1])).collect();
+                let mut cum = Vec::with_capacity(pts.len() + 1);
+                let mut acc = 0.0;
+                cum.push(0.0);
+                for k in 0..pts.len() {
+                    acc += (pts[(k + 1) % pts.len()] - pts[k]).length();
+                    cum.push(acc);
+                }
+                (pts, cum)
+            })
+            .collect();
+        Ok(Self { scenario, topology, grid, scanner, obs, diag, loops })
+    }
+
+    /// Pose of moving obstacle `m` at arc length `s` along its loop: position and heading.
+    pub fn mover_pose(&self, m: usize, s: f32) -> (Vector, f32) {
+        let (pts, cum) = &self.loops[m];
+        let total = *cum.last().unwrap_or(&0.0);
+        if total <= 0.0 {
+            return (pts[0], 0.0);
+        }
+        let s = s.rem_euclid(total);
+        let k = cum.partition_point(|&c| c <= s).saturating_sub(1).min(pts.len() - 1);
+        let a = pts[k];
+        let b = pts[(k + 1) % pts.len()];
+        let seg = cum[k + 1] - cum[k];
+        let f = if seg > 0.0 { (s - cum[k]) / seg } else { 0.0 };
+        let d = b - a;
+        (a + d * f, d.y.atan2(d.x))
+    }
+}
+
+/// What a robot is doing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Phase {
+    /// No task: its next task choice is read.
+    Idle,
+    /// Driving to the goal of its task's current leg.
+    Driving,
+    /// At the goal, serving for the remaining seconds.
+    Serving(f32),
+}
+
+/// One robot's state in an episode (read-only for callers).
+#[derive(Debug, Clone)]
+pub struct Robot {
+    /// Role this episode.
+    pub role: Role,
+    /// Position in site coordinates.
+    pub pos: Vector,
+    /// Heading, radians.
+    pub heading: f32,
+    /// Commanded forward speed, m/s.
+    pub v: f32,
+    /// Commanded turn rate, rad/s.
+    pub w: f32,
+    /// Held task, if any.
+    pub task: Option<usize>,
+    /// Current leg of the held task.
+    pub leg: usize,
+    /// What it is doing.
+    pub phase: Phase,
+    /// Euclidean distance to the current goal after the last step.
+    pub goal_dist: f32,
+    /// Metres driven on the current leg.
+    pub leg_travel: f32,
+    /// Shortest path length of the current leg, from where it was assigned (dis_shortest).
+    pub leg_shortest: f32,
+    /// Seconds spent without a task.
+    pub idle_s: f32,
+    /// Metres driven this episode.
+    pub travel: f32,
+    /// Contacts that started this step.
+    contacts: u32,
+    /// Smallest scan distance minus the radius after the last step, metres.
+    pub clearance: f32,
+}
+
+/// State of one environment.
+struct EnvState {
+    rng: Pcg64Mcg,
+    t: f32,
+    robots: Vec<Robot>,
+    schedule: Schedule,
+    /// Arc length of each moving obstacle along its loop.
+    movers: Vec<f32>,
+    /// Candidate task of each robot's K slots, as shown in the last observation.
+    candidates: Vec<u16>,
+    /// This step's reward terms per robot.
+    terms: Vec<RewardTerms>,
+    metrics: EpisodeMetrics,
+    last: EpisodeMetrics,
+    /// Scan shapes of robots (first) and moving obstacles (after), this step.
+    dyn_shapes: Vec<ScanShape>,
+    /// Scratch for shortest paths.
+    path: Vec<Vector>,
+}
+
+/// The action of every robot of every environment, robot-major within each environment.
+#[derive(Debug, Clone, Copy)]
+pub struct Actions<'a> {
+    /// Task choice per robot: `0..K` picks a candidate slot, `K` waits.
+    pub choice: &'a [u32],
+    /// Drive command per robot: `[v, ω]` in [-1, 1] (the paper mode reads only `v`).
+    pub drive: &'a [f32],
+}
+
+/// Where a step writes; lengths follow [`Dims`].
+#[derive(Debug)]
+pub struct StepOut<'a> {
+    /// Observation per robot: `agents × obs`.
+    pub obs: &'a mut [f32],
+    /// Global state per environment: `num_envs × state`.
+    pub state: &'a mut [f32],
+    /// Allowed task choices per robot (1 allowed): `agents × choices`.
+    pub mask: &'a mut [u8],
+    /// Total reward per robot: `agents`.
+    pub reward: &'a mut [f32],
+    /// Reward terms per robot: `agents × N_TERMS`, in the order of `reward::TERM_NAMES`.
+    pub terms: &'a mut [f32],
+    /// 1 where the episode terminated this step (all done, or a collision): `num_envs`.
+    pub terminated: &'a mut [u8],
+    /// 1 where the episode was truncated this step (time ran out): `num_envs`.
+    pub truncated: &'a mut [u8],
+}
+
+/// Owned output buffers sized for a [`VecEnv`].
+#[derive(Debug, Clone)]
+pub struct Buffers {
+    /// See [`StepOut::obs`].
+    pub obs: Vec<f32>,
+    /// See [`StepOut::state`].
+    pub state: Vec<f32>,
+    /// See [`StepOut::mask`].
+    pub mask: Vec<u8>,
+    /// See [`StepOut::reward`].
+    pub reward: Vec<f32>,
+    /// See [`StepOut::terms`].
+    pub terms: Vec<f32>,
+    /// See [`StepOut::terminated`].
+    pub terminated: Vec<u8>,
+    /// See [`StepOut::truncated`].
+    pub truncated: Vec<u8>,
+}
+
+impl Buffers {
+    /// Zeroed buffers for `dims`.
+    pub fn new(dims: &Dims) -> Self {
+        let a = dims.agents();
+        Self {
+            obs: vec![0.0; a * dims.obs],
+            state: vec![0.0; dims.num_envs * dims.state],
+            mask: vec![0; a * dims.choices],
+            reward: vec![0.0; a],
+            terms: vec![0.0; a * N_TERMS],
+            terminated: vec![0; dims.num_envs],
+            truncated: vec![0; dims.num_envs],
+        }
+    }
+
+    /// Borrows every buffer as a [`StepOut`].
+    pub fn out(&mut self) -> StepOut<'_> {
+        StepOut {
+            obs: &mut self.obs,
+            state: &mut self.state,
+            mask: &mut self.mask,
+            reward: &mut self.reward,
+            terms: &mut self.terms,
+            terminated: &mut self.terminated,
+            truncated: &mut self.truncated,
+        }
+    }
+}
+
+/// A recorded episode of environment 0, for pictures.
+#[derive(Debug, Clone, Default)]
+pub struct Trace {
+    /// Robot poses `(x, y, heading)` after reset and after every step.
+    pub poses: Vec<Vec<(f32, f32, f32)>>,
+    /// Moving obstacle poses, likewise.
+    pub movers: Vec<Vec<(f32, f32, f32)>>,
+    /// Task events in time order.
+    pub events: Vec<TraceEvent>,
+    /// Roles of the robots in this episode.
+    pub roles: Vec<Role>,
+    /// The schedule as drawn at reset.
+    pub schedule: Option<Schedule>,
+    /// Whether the episode has ended (recording stops).
+    pub complete: bool,
+}
+
+/// Something that happened to a robot.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceEvent {
+    /// Simulated time, seconds.
+    pub t: f32,
+    /// Which robot.
+    pub robot: usize,
+    /// Where it was.
+    pub pos: (f32, f32),
+    /// What happened.
+    pub kind: TraceKind,
+}
+
+/// Kinds of [`TraceEvent`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TraceKind {
+    /// Took a task.
+    Assigned(usize),
+    /// Reached the goal of a leg of a task.
+    Arrived(usize, usize),
+    /// Finished a task.
+    Done(usize),
+    /// Hit something.
+    Collision(BodyKind),
+    /// A task choice that broke the schedule's logic.
+    Violation,
+}
+
+/// Many environments of one scenario.
+pub struct VecEnv {
+    site: Arc<Site>,
+    dims: Dims,
+    physics: Physics,
+    envs: Vec<EnvState>,
+    contacts: Vec<(u32, u32, BodyKind, u32)>,
+    finished: Vec<usize>,
+    trace: Option<Trace>,
+}
+
+impl VecEnv {
+    /// `num_envs` environments of `scenario`; environment `e` draws its episodes from a random
+    /// stream seeded by `(seed, e)`, so the same seed gives the same trajectories.
+    pub fn new(scenario: Scenario, num_envs: usize, seed: u64) -> Result<Self, EnvError> {
+        let site = Arc::new(Site::new(scenario)?);
+        Ok(Self::from_site(site, num_envs, seed))
+    }
+
+    /// Like [`VecEnv::new`], sharing an already compiled site.
+    pub fn from_site(site: Arc<Site>, num_envs: usize, seed: u64) -> Self {
+        let sc = &site.scenario;
+        let dims = Dims::new(sc, site.topology.len(), num_envs);
+        let physics = Physics::new(sc, num_envs);
+        let n = sc.robots.len();
+        let envs = (0..num_envs)
+            .map(|e| EnvState {
+                rng: Pcg64Mcg::seed_from_u64(
+                    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (e as u64).wrapping_add(0x5851_F42D_4C95_7F2D),
+                ),
+                t: 0.0,
+                robots: sc
+                    .robots
+                    .iter()
+                    .map(|r| Robot {
+                        role: r.role,
+                        pos: Vector::new(r.start[0], r.start[1]),
+                        heading: 0.0,
+                        v: 0.0,
+                        w: 0.0,
+                        task: None,
+                        leg: 0,
+                        phase: Phase::Idle,
+                        goal_dist: 0.0,
+                        leg_travel: 0.0,
+                        leg_shortest: 0.0,
+                        idle_s: 0.0,
+                        travel: 0.0,
+                        contacts: 0,
+                        clearance: f32::INFINITY,
+                    })
+                    .collect(),
+                schedule: Schedule::empty(&site.topology),
+                movers: vec![0.0; sc.site.moving_obstacles.len()],
+                candidates: vec![NO_TASK; n * sc.candidates()],
+                terms: vec![RewardTerms::default(); n],
+                metrics: EpisodeMetrics::new(n, site.topology.len()),
+                last: EpisodeMetrics::new(n, site.topology.len()),
+                dyn_shapes: Vec::with_capacity(n + sc.site.moving_obstacles.len()),
+                path: Vec::with_capacity(256),
+            })
+            .collect();
+        Self {
+            site,
+            dims,
+            physics,
+            envs,
+            contacts: Vec::with_capacity(64),
+            finished: Vec::with_capacity(num_envs),
+            trace: None,
+        }
+    }
+
+    /// Buffer sizes.
+    pub fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    /// The compiled scenario.
+    pub fn site(&self) -> &Site {
+        &self.site
+    }
+
+    /// A shared handle to the compiled scenario.
+    pub fn site_arc(&self) -> Arc<Site> {
+        self.site.clone()
+    }
+
+    /// Records environment 0 from the next reset until its episode ends.
+    pub fn enable_trace(&mut self) {
+        self.trace = Some(Trace::default());
+    }
+
+    /// The recorded episode, if tracing was enabled.
+    pub fn trace(&self) -> Option<&Trace> {
+        self.trace.as_ref()
+    }
+
+    /// Robot `i` of environment `e`.
+    pub fn robot(&self, e: usize, i: usize) -> &Robot {
+        &self.envs[e].robots[i]
+    }
+
+    /// The schedule of environment `e`'s current episode.
+    pub fn schedule(&self, e: usize) -> &Schedule {
+        &self.envs[e].schedule
+    }
+
+    /// Candidate tasks in robot `i`'s K slots, as shown in its last observation ([`NO_TASK`] for
+    /// an empty slot).
+    pub fn candidates(&self, e: usize, i: usize) -> &[u16] {
+        let k = self.site.obs.candidates;
+        &self.envs[e].candidates[i * k..(i + 1) * k]
+    }
+
+    /// Seconds since environment `e`'s episode began.
+    pub fn elapsed(&self, e: usize) -> f32 {
+        self.envs[e].t
+    }
+
+    /// Goal of robot `i`'s current leg, if it holds a task.
+    pub fn goal(&self, e: usize, i: usize) -> Option<Vector> {
+        let r = &self.envs[e].robots[i];
+        r.task.map(|t| self.envs[e].schedule.tasks[t].legs[r.leg])
+    }
+
+    /// Pose of moving obstacle `m` of environment `e`.
+    pub fn mover(&self, e: usize, m: usize) -> (Vector, f32) {
+        self.site.mover_pose(m, self.envs[e].movers[m])
+    }
+
+    /// Environments whose episode ended in the last step (they have been reset already).
+    pub fn finished(&self) -> &[usize] {
+        &self.finished
+    }
+
+    /// Metrics of environment `e`'s last finished episode.
+    pub fn last_episode(&self, e: usize) -> &EpisodeMetrics {
+        &self.envs[e].last
+    }
+
+    fn check_out(&self, out: &StepOut<'_>) -> Result<(), EnvError> {
+        let d = self.dims;
+        let a = d.agents();
+        for (name, got, expected) in [
+            ("obs", out.obs.len(), a * d.obs),
+            ("state", out.state.len(), d.num_envs * d.state),
+            ("mask", out.mask.len(), a * d.choices),
+            ("reward", out.reward.len(), a),
+            ("terms", out.terms.len(), a * N_TERMS),
+            ("terminated", out.terminated.len(), d.num_envs),
+            ("truncated", out.truncated.len(), d.num_envs),
+        ] {
+            if got != expected {
+                return Err(EnvError::BufferSize { name, got, expected });
+            }
+        }
+        Ok(())
+    }
+
+    /// Starts a new episode in every environment and writes the first observations.
+    pub fn reset(&mut self, out: &mut StepOut<'_>) -> Result<(), EnvError> {
+        self.check_out(out)?;
+        let site = self.site.clone();
+        for e in 0..self.envs.len() {
+            reset_env(&site, &mut self.envs[e], &mut self.physics, e, self.trace.as_mut().filter(|_| e == 0));
+            write_obs(&site, &mut self.envs[e], e, out);
+            write_state(&site, &self.envs[e], e, out);
+        }
+        out.reward.fill(0.0);
+        out.terms.fill(0.0);
+        out.terminated.fill(0);
+        out.truncated.fill(0);
+        Ok(())
+    }
+
+    /// Advances every environment by one control step (see the module docs for the order).
+    pub fn step(&mut self, act: Actions<'_>, out: &mut StepOut<'_>) -> Result<(), EnvError> {
+        self.check_out(out)?;
+        let d = self.dims;
+        if act.choice.len() != d.agents() {
+            return Err(EnvError::BufferSize { name: "choice", got: act.choice.len(), expected: d.agents() });
+        }
+        if act.drive.len() != d.agents() * d.drive {
+            return Err(EnvError::BufferSize { name: "drive", got: act.drive.len(), expected: d.agents() * d.drive });
+        }
+        let site = self.site.clone();
+        self.finished.clear();
+        for (e, env) in self.envs.iter_mut().enumerate() {
+            let trace = self.trace.as_mut().filter(|t| e == 0 && !t.complete);
+            pre_step(&site, env, &mut self.physics, e, act, trace);
+        }
+        self.contacts.clear();
+        self.physics.step(&mut self.contacts);
+        for &(e, i, kind, other) in &self.contacts {
+            let env = &mut self.envs[e as usize];
+            env.robots[i as usize].contacts += 1;
+            // A robot–robot contact is reported for both robots; count it once.
+            if kind != BodyKind::Robot || i < other {
+                env.metrics.collisions[kind as usize] += 1;
+            }
+            if let Some(tr) = self.trace.as_mut().filter(|t| e == 0 && !t.complete) {
+                let p = env.robots[i as usize].pos;
+                tr.events.push(TraceEvent {
+                    t: env.t + site.scenario.dt,
+                    robot: i as usize,
+                    pos: (p.x, p.y),
+                    kind: TraceKind::Collision(kind),
+                });
+            }
+        }
+        for e in 0..self.envs.len() {
+            let trace = self.trace.as_mut().filter(|t| e == 0 && !t.complete);
+            let ended = post_step(&site, &mut self.envs[e], &mut self.physics, e, out, trace);
+            if ended {
+                self.finished.push(e);
+                let trace = self.trace.as_mut().filter(|t| e == 0 && !t.complete);
+                if let Some(tr) = trace {
+                    tr.complete = true;
+                }
+                reset_env(&site, &mut self.envs[e], &mut self.physics, e, None);
+                write_obs(&site, &mut self.envs[e], e, out);
+            }
+            write_state(&site, &self.envs[e], e, out);
+        }
+        Ok(())
+    }
+}
+
+fn reset_env(site: &Site, env: &mut EnvState, physics: &mut Physics, e: usize, trace: Option<&mut Trace>) {
+    let sc = &site.scenario;
+    let n = env.robots.len();
+    env.t = 0.0;
+    // Roles: the configured ones, permuted when role switching is on.
+    for (r, cfg) in env.robots.iter_mut().zip(&sc.robots) {
+        r.role = cfg.role;
+    }
+    if sc.roles.switching {
+        for i in (1..n).rev() {
+            let j = env.rng.random_range(0..=i);
+            let (a, b) = (env.robots[i].role, env.robots[j].role);
+            env.robots[i].role = b;
+            env.robots[j].role = a;
+        }
+    }
+    env.schedule.draw(&site.topology, sc, &site.grid, &mut env.rng);
+    let jitter = sc.robot.start_jitter;
+    for (i, cfg) in sc.robots.iter().enumerate() {
+        let (jx, jy) = if jitter > 0.0 {
+            (env.rng.random_range(-jitter..=jitter), env.rng.random_range(-jitter..=jitter))
+        } else {
+            (0.0, 0.0)
+        };
+        let heading = match cfg.heading_deg {
+            Some(h) => h.to_radians(),
+            None => env.rng.random_range(-std::f32::consts::PI..std::f32::consts::PI),
+        };
+        let pos = Vector::new(cfg.start[0] + jx, cfg.start[1] + jy);
+        let r = &mut env.robots[i];
+        *r = Robot {
+            role: r.role,
+            pos,
+            heading,
+            v: 0.0,
+            w: 0.0,
+            task: None,
+            leg: 0,
+            phase: Phase::Idle,
+            goal_dist: 0.0,
+            leg_travel: 0.0,
+            leg_shortest: 0.0,
+            idle_s: 0.0,
+            travel: 0.0,
+            contacts: 0,
+            clearance: f32::INFINITY,
+        };
+        physics.place_robot(e, i, pos, heading);
+    }
+    for m in 0..env.movers.len() {
+        let total = *site.loops[m].1.last().unwrap_or(&0.0);
+        env.movers[m] = if total > 0.0 { env.rng.random_range(0.0..total) } else { 0.0 };
+        let (p, h) = site.mover_pose(m, env.movers[m]);
+        physics.move_mover(e, m, p, h, true);
+    }
+    env.metrics.clear();
+    refresh_candidates(site, env);
+    if let Some(tr) = trace {
+        *tr = Trace {
+            poses: vec![env.robots.iter().map(|r| (r.pos.x, r.pos.y, r.heading)).collect()],
+            movers: vec![(0..env.movers.len()).map(|m| mover_tuple(site, env, m)).collect()],
+            events: Vec::new(),
+            roles: env.robots.iter().map(|r| r.role).collect(),
+            schedule: Some(env.schedule.clone()),
+            complete: false,
+        };
+    }
+}
+
+fn mover_tuple(site: &Site, env: &EnvState, m: usize) -> (f32, f32, f32) {
+    let (p, h) = site.mover_pose(m, env.movers[m]);
+    (p.x, p.y, h)
+}
+
+/// Judges task choices and turns drive commands into body velocities.
+fn pre_step(
+    site: &Site,
+    env: &mut EnvState,
+    physics: &mut Physics,
+    e: usize,
+    act: Actions<'_>,
+    mut trace: Option<&mut Trace>,
+) {
+    let sc = &site.scenario;
+    let n = env.robots.len();
+    let k = site.obs.candidates;
+    let w = &sc.rewards;
+    for i in 0..n {
+        env.terms[i] = RewardTerms::default();
+        let a = e * n + i;
+        if env.robots[i].phase == Phase::Idle {
+            let choice = act.choice[a] as usize;
+            if choice < k {
+                let slot = env.candidates[i * k + choice];
+                let role = env.robots[i].role;
+                let event = if slot == NO_TASK || env.schedule.tasks[slot as usize].kind.role() != role {
+                    Some(LogicEvent::NoTask)
+                } else if !env.schedule.is_ready(&site.topology, slot as usize) {
+                    Some(LogicEvent::WrongOrder)
+                } else {
+                    assign(site, env, i, slot as usize);
+                    if let Some(tr) = trace.as_deref_mut() {
+                        let p = env.robots[i].pos;
+                        tr.events.push(TraceEvent {
+                            t: env.t,
+                            robot: i,
+                            pos: (p.x, p.y),
+                            kind: TraceKind::Assigned(slot as usize),
+                        });
+                    }
+                    None
+                };
+                if let Some(ev) = event {
+                    env.terms[i].logic += reward::logic(ev, w);
+                    match ev {
+                        LogicEvent::WrongOrder => env.metrics.wrong_order += 1,
+                        _ => env.metrics.no_task += 1,
+                    }
+                    if let Some(tr) = trace.as_deref_mut() {
+                        let p = env.robots[i].pos;
+                        tr.events.push(TraceEvent { t: env.t, robot: i, pos: (p.x, p.y), kind: TraceKind::Violation });
+                    }
+                }
+            }
+        }
+        let r = &mut env.robots[i];
+        let clip = |x: f32| if x.is_finite() { x.clamp(-1.0, 1.0) } else { 0.0 };
+        let (a0, a1) = (clip(act.drive[2 * a]), clip(act.drive[2 * a + 1]));
+        let serving = matches!(r.phase, Phase::Serving(_));
+        match sc.action.mode {
+            ActionMode::Drive => {
+                let (v, om) = if serving { (0.0, 0.0) } else { (a0 * sc.robot.max_speed, a1 * sc.robot.max_turn_rate) };
+                r.v = v;
+                r.w = om;
+                physics.drive(e, i, r.heading, v, om, false);
+            }
+            ActionMode::Paper => {
+                let goal = r.task.map(|t| env.schedule.tasks[t].legs[r.leg]);
+                match goal {
+                    Some(g) if !serving => {
+                        let d = g - r.pos;
+                        let heading = if d.length() > 1e-6 { d.y.atan2(d.x) } else { r.heading };
+                        // Never overshoot the goal in one step.
+                        let v = (0.5 * (a0 + 1.0) * sc.robot.max_speed).min(d.length() / sc.dt);
+                        r.v = v;
+                        r.w = 0.0;
+                        r.heading = heading;
+                        physics.drive(e, i, heading, v, 0.0, true);
+                    }
+                    _ => {
+                        r.v = 0.0;
+                        r.w = 0.0;
+                        physics.drive(e, i, r.heading, 0.0, 0.0, false);
+                    }
+                }
+            }
+        }
+    }
+    for (m, s) in env.movers.iter_mut().enumerate() {
+        *s += sc.site.moving_obstacles[m].speed * sc.dt;
+        let (p, h) = site.mover_pose(m, *s);
+        physics.move_mover(e, m, p, h, false);
+    }
+}
+
+/// Gives robot `i` task `t`: starts its first leg.
+fn assign(site: &Site, env: &mut EnvState, i: usize, t: usize) {
+    env.schedule.tasks[t].holders += 1;
+    let r = &mut env.robots[i];
+    r.task = Some(t);
+    r.phase = Phase::Driving;
+    start_leg(site, &env.schedule, r, &mut env.path, 0);
+}
+
+fn start_leg(site: &Site, schedule: &Schedule, r: &mut Robot, path: &mut Vec<Vector>, leg: usize) {
+    let goal = schedule.tasks[r.task.expect("a robot starting a leg holds a task")].legs[leg];
+    r.leg = leg;
+    r.goal_dist = (goal - r.pos).length();
+    r.leg_travel = 0.0;
+    // dis_shortest: the A* path length, less the goal tolerance a robot need not drive.
+    let shortest = site.grid.shortest_path(r.pos, goal, path).unwrap_or(r.goal_dist);
+    r.leg_shortest = (shortest - site.scenario.schedule.goal_tolerance).max(0.0);
+}
+
+/// Everything after the physics step; returns whether the episode ended.
+fn post_step(
+    site: &Site,
+    env: &mut EnvState,
+    physics: &mut Physics,
+    e: usize,
+    out: &mut StepOut<'_>,
+    mut trace: Option<&mut Trace>,
+) -> bool {
+    let sc = &site.scenario;
+    let w = &sc.rewards;
+    let n = env.robots.len();
+    let dt = sc.dt;
+    env.t += dt;
+    env.metrics.steps += 1;
+    let mut collided = false;
+    for i in 0..n {
+        let (pos, heading) = physics.robot_pose(e, i);
+        let r = &mut env.robots[i];
+        let moved = (pos - r.pos).length();
+        r.travel += moved;
+        env.metrics.distance_m += moved;
+        if r.phase == Phase::Driving {
+            r.leg_travel += moved;
+        }
+        r.pos = pos;
+        r.heading = heading;
+        if r.phase == Phase::Idle {
+            r.idle_s += dt;
+        }
+        if r.contacts > 0 {
+            env.terms[i].collision += reward::collision(r.contacts, w);
+            collided = true;
+            r.contacts = 0;
+        }
+    }
+    // Progress, shared goals and arrivals of driving robots; service of serving ones.
+    let near = 2.0 * sc.robot.radius;
+    for i in 0..n {
+        let (task, leg, phase) = (env.robots[i].task, env.robots[i].leg, env.robots[i].phase);
+        let Some(t) = task else { continue };
+        match phase {
+            Phase::Driving => {
+                let goal = env.schedule.tasks[t].legs[leg];
+                let d = (goal - env.robots[i].pos).length();
+                let before = env.robots[i].goal_dist;
+                env.terms[i].heading += reward::heading(before, d, w);
+                let shared = (0..n).any(|j| j != i && goal_of(env, j).is_some_and(|g| (g - goal).length() < near));
+                env.terms[i].same_goal += reward::same_goal(shared, d < before - 1e-5, w);
+                env.robots[i].goal_dist = d;
+                if d <= sc.schedule.goal_tolerance {
+                    let occupied = (0..n).any(|j| {
+                        j != i
+                            && matches!(env.robots[j].phase, Phase::Serving(_))
+                            && goal_of(env, j).is_some_and(|g| (g - goal).length() < near)
+                    });
+                    if let Some(tr) = trace.as_deref_mut() {
+                        let p = env.robots[i].pos;
+                        tr.events.push(TraceEvent {
+                            t: env.t,
+                            robot: i,
+                            pos: (p.x, p.y),
+                            kind: TraceKind::Arrived(t, leg),
+                        });
+                    }
+                    if occupied {
+                        env.terms[i].goal += reward::goal(Arrival::Occupied, w);
+                        env.schedule.tasks[t].holders -= 1;
+                        let r = &mut env.robots[i];
+                        r.task = None;
+                        r.phase = Phase::Idle;
+                    } else {
+                        env.terms[i].goal += reward::goal(Arrival::Unique, w);
+                        let r = &mut env.robots[i];
+                        env.terms[i].distance += reward::distance(r.leg_travel, r.leg_shortest, w);
+                        env.metrics.leg_distance_m += r.leg_travel;
+                        env.metrics.leg_shortest_m += r.leg_shortest;
+                        let service = env.schedule.tasks[t].service_s[leg];
+                        r.phase = Phase::Serving(service);
+                        env.schedule.tasks[t].in_service = true;
+                        if service <= 0.0 {
+                            finish_leg(site, env, i, &mut trace);
+                        }
+                    }
+                }
+            }
+            Phase::Serving(left) => {
+                let left = left - dt;
+                env.robots[i].phase = Phase::Serving(left);
+                if left <= 1e-4 {
+                    finish_leg(site, env, i, &mut trace);
+                }
+            }
+            Phase::Idle => {}
+        }
+    }
+    refresh_candidates(site, env);
+    write_obs(site, env, e, out);
+    let k_terms = N_TERMS;
+    for i in 0..n {
+        let r = &env.robots[i];
+        env.terms[i].obstacle += reward::obstacle(r.clearance, w);
+        env.terms[i].idle += reward::idle(r.idle_s, env.t, w);
+        let a = e * n + i;
+        let terms = env.terms[i];
+        out.reward[a] = terms.total();
+        out.terms[a * k_terms..(a + 1) * k_terms].copy_from_slice(&terms.as_array());
+        env.metrics.add(i, &terms);
+    }
+    let end = if collided && sc.collision.on_collision == OnCollision::Terminate {
+        EndReason::Collision
+    } else if env.schedule.remaining == 0 {
+        EndReason::Done
+    } else if env.t >= sc.max_duration_s - 1e-4 {
+        EndReason::Timeout
+    } else {
+        EndReason::Running
+    };
+    out.terminated[e] = matches!(end, EndReason::Done | EndReason::Collision) as u8;
+    out.truncated[e] = (end == EndReason::Timeout) as u8;
+    if let Some(tr) = trace {
+        tr.poses.push(env.robots.iter().map(|r| (r.pos.x, r.pos.y, r.heading)).collect());
+        tr.movers.push((0..env.movers.len()).map(|m| mover_tuple(site, env, m)).collect());
+    }
+    if end == EndReason::Running {
+        return false;
+    }
+    let m = &mut env.metrics;
+    m.end = end;
+    m.duration_s = env.t;
+    if end != EndReason::Done {
+        m.makespan_s = env.t;
+    }
+    m.idle_fraction = env.robots.iter().map(|r| r.idle_s / env.t).sum::<f32>() / n as f32;
+    std::mem::swap(&mut env.metrics, &mut env.last);
+    true
+}
+
+/// Robot `i` finished serving the current leg: start the next leg or finish the task.
+fn finish_leg(site: &Site, env: &mut EnvState, i: usize, trace: &mut Option<&mut Trace>) {
+    let t = env.robots[i].task.expect("a serving robot holds a task");
+    let leg = env.robots[i].leg;
+    env.schedule.tasks[t].in_service = false;
+    if leg + 1 < env.schedule.tasks[t].n_legs as usize {
+        env.robots[i].phase = Phase::Driving;
+        start_leg(site, &env.schedule, &mut env.robots[i], &mut env.path, leg + 1);
+        return;
+    }
+    let task = &mut env.schedule.tasks[t];
+    task.status = TaskStatus::Done;
+    task.holders = 0;
+    env.schedule.remaining -= 1;
+    env.metrics.tasks_done += 1;
+    env.metrics.makespan_s = env.t;
+    env.terms[i].logic += reward::logic(LogicEvent::Followed, &site.scenario.rewards);
+    // Whoever else held the same task lets go of it.
+    for r in env.robots.iter_mut() {
+        if r.task == Some(t) {
+            r.task = None;
+            r.phase = Phase::Idle;
+        }
+    }
+    if let Some(tr) = trace.as_deref_mut() {
+        let p = env.robots[i].pos;
+        tr.events.push(TraceEvent { t: env.t, robot: i, pos: (p.x, p.y), kind: TraceKind::Done(t) });
+    }
+}
+
+fn goal_of(env: &EnvState, j: usize) -> Option<Vector> {
+    let r = &env.robots[j];
+    r.task.map(|t| env.schedule.tasks[t].legs[r.leg])
+}
+
+/// Fills each robot's K candidate slots: open tasks of its role in schedule order, then open tasks
+/// of other roles, then empty slots.
+fn refresh_candidates(site: &Site, env: &mut EnvState) {
+    let k = site.obs.candidates;
+    for i in 0..env.robots.len() {
+        let role = env.robots[i].role;
+        let slots = &mut env.candidates[i * k..(i + 1) * k];
+        let mut n = 0;
+        for own in [true, false] {
+            for (t, task) in env.schedule.tasks.iter().enumerate() {
+                if n == k {
+                    break;
+                }
+                if task.status == TaskStatus::Open && (task.kind.role() == role) == own {
+                    slots[n] = t as u16;
+                    n += 1;
+                }
+            }
+        }
+        slots[n..].fill(NO_TASK);
+    }
+}
+
+/// Writes every robot's observation and action mask; updates each robot's scan clearance.
+fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
+    let sc = &site.scenario;
+    let lay = &site.obs;
+    let n = env.robots.len();
+    let k = lay.candidates;
+    let choices = k + 1;
+    let diag = site.diag;
+    let radius = sc.robot.radius;
+    env.dyn_shapes.clear();
+    for r in &env.robots {
+        env.dyn_shapes.push(ScanShape::ball(r.pos, radius));
+    }
+    for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
+        let (p, h) = site.mover_pose(m, env.movers[m]);
+        let pose = rapier2d::math::Pose::new(p, h);
+        env.dyn_shapes.push(match (mo.size, mo.radius) {
+            (Some(sz), _) => ScanShape::cuboid(pose, Vector::new(0.5 * sz[0], 0.5 * sz[1])),
+            (_, r) => ScanShape::ball(p, r.unwrap_or(radius)),
+        });
+    }
+    let tf = env.t / sc.max_duration_s;
+    for i in 0..n {
+        let a = e * n + i;
+        let o = &mut out.obs[a * lay.len..(a + 1) * lay.len];
+        let r = &env.robots[i];
+        let clearance = if lay.rays > 0 {
+            let min = site.scanner.cast(r.pos, r.heading, &env.dyn_shapes, i, &mut o[..lay.rays]);
+            let inv = 1.0 / site.scanner.max_range;
+            o[..lay.rays].iter_mut().for_each(|x| *x *= inv);
+            min - radius
+        } else {
+            f32::INFINITY
+        };
+        let (s, c) = r.heading.sin_cos();
+        let to_local = |d: Vector| Vector::new(c * d.x + s * d.y, -s * d.x + c * d.y);
+        o[lay.velocity] = r.v / sc.robot.max_speed;
+        o[lay.velocity + 1] = r.w / sc.robot.max_turn_rate;
+        o[lay.pose] = r.pos.x / sc.site.width;
+        o[lay.pose + 1] = r.pos.y / sc.site.height;
+        o[lay.pose + 2] = c;
+        o[lay.pose + 3] = s;
+        let g = &mut o[lay.goal..lay.goal + 6];
+        match r.task.map(|t| env.schedule.tasks[t].legs[r.leg]) {
+            Some(goal) => {
+                let rel = to_local(goal - r.pos);
+                let dist = rel.length();
+                g[0] = 1.0;
+                g[1] = rel.x / diag;
+                g[2] = rel.y / diag;
+                g[3] = dist / diag;
+                if dist > 1e-6 {
+                    g[4] = rel.x / dist;
+                    g[5] = rel.y / dist;
+                } else {
+                    g[4] = 1.0;
+                    g[5] = 0.0;
+                }
+            }
+            None => g.fill(0.0),
+        }
+        let serving = matches!(r.phase, Phase::Serving(_));
+        o[lay.phase] = serving as u8 as f32;
+        o[lay.phase + 1] = (r.task.is_some_and(|t| env.schedule.tasks[t].kind == crate::schedule::TaskKind::Deliver)
+            && r.leg == 1) as u8 as f32;
+        o[lay.role..lay.role + 3].fill(0.0);
+        o[lay.role + r.role.index()] = 1.0;
+        o[lay.agent_id..lay.agent_id + n].fill(0.0);
+        o[lay.agent_id + i] = 1.0;
+        let mask = &mut out.mask[a * choices..(a + 1) * choices];
+        let idle = r.phase == Phase::Idle;
+        for slot in 0..k {
+            let f = &mut o[lay.candidate + slot * CANDIDATE_FEATURES..lay.candidate + (slot + 1) * CANDIDATE_FEATURES];
+            let t = env.candidates[i * k + slot];
+            if t == NO_TASK {
+                f.fill(0.0);
+                mask[slot] = !sc.schedule.masking as u8;
+                continue;
+            }
+            let task = &env.schedule.tasks[t as usize];
+            let rel = to_local(task.legs[0] - r.pos);
+            let ready = env.schedule.is_ready(&site.topology, t as usize);
+            let role_match = task.kind.role() == r.role;
+            let taken = task.holders > 0;
+            f[0] = 1.0;
+            f[1] = rel.x / diag;
+            f[2] = rel.y / diag;
+            f[3] = rel.length() / diag;
+            f[4] = role_match as u8 as f32;
+            f[5] = ready as u8 as f32;
+            f[6] = (!ready) as u8 as f32;
+            f[7] = taken as u8 as f32;
+            mask[slot] = if sc.schedule.masking { (idle && role_match && ready && !taken) as u8 } else { 1 };
+        }
+        mask[k] = 1;
+        o[lay.time] = if env.t > 0.0 { r.idle_s / env.t } else { 0.0 };
+        o[lay.time + 1] = tf;
+        env.robots[i].clearance = clearance;
+    }
+}
+
+/// Writes environment `e`'s global state.
+fn write_state(site: &Site, env: &EnvState, e: usize, out: &mut StepOut<'_>) {
+    let sc = &site.scenario;
+    let n = env.robots.len();
+    let n_tasks = env.schedule.tasks.len();
+    let len = n * STATE_ROBOT_FEATURES + n_tasks * STATE_TASK_FEATURES + 1;
+    let s = &mut out.state[e * len..(e + 1) * len];
+    for (i, r) in env.robots.iter().enumerate() {
+        let f = &mut s[i * STATE_ROBOT_FEATURES..(i + 1) * STATE_ROBOT_FEATURES];
+        f[0] = r.pos.x / sc.site.width;
+        f[1] = r.pos.y / sc.site.height;
+        f[2] = r.heading.cos();
+        f[3] = r.heading.sin();
+        f[4] = r.v / sc.robot.max_speed;
+        f[5] = r.w / sc.robot.max_turn_rate;
+        f[6..9].fill(0.0);
+        f[6 + r.role.index()] = 1.0;
+        match goal_of(env, i) {
+            Some(g) => {
+                f[9] = 1.0;
+                f[10] = g.x / sc.site.width;
+                f[11] = g.y / sc.site.height;
+            }
+            None => f[9..12].fill(0.0),
+        }
+        f[12] = matches!(r.phase, Phase::Serving(_)) as u8 as f32;
+        f[13] = if env.t > 0.0 { r.idle_s / env.t } else { 0.0 };
+    }
+    let base = n * STATE_ROBOT_FEATURES;
+    for (t, task) in env.schedule.tasks.iter().enumerate() {
+        let f = &mut s[base + t * STATE_TASK_FEATURES..base + (t + 1) * STATE_TASK_FEATURES];
+        f[0] = (task.status == TaskStatus::Done) as u8 as f32;
+        f[1] = (task.holders > 0) as u8 as f32;
+        f[2] = env.schedule.is_ready(&site.topology, t) as u8 as f32;
+    }
+    s[len - 1] = env.t / sc.max_duration_s;
+}

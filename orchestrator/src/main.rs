@@ -1,0 +1,72 @@
+//! # sitecrew
+//!
+//! The command users run. Today it lists scenarios, evaluates the non-learning baselines, renders
+//! an episode as SVG and benchmarks the simulator; training (`sitecrew train`) arrives with the
+//! actor–learner processes.
+//!
+//! It receives command-line arguments and scenario files, and produces tables or JSON on stdout
+//! and pictures on disk.
+
+mod bench;
+mod eval;
+mod render;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use tracing_subscriber::EnvFilter;
+
+/// Train and evaluate teams of construction robots (bricklayer, deliveryman, inspector).
+#[derive(Parser)]
+#[command(name = "sitecrew", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the embedded scenarios.
+    Scenarios,
+    /// Evaluate a baseline policy on fixed seeds.
+    Eval(eval::EvalArgs),
+    /// Run one episode and draw it as an SVG picture.
+    Render(render::RenderArgs),
+    /// Measure throughput.
+    Bench {
+        #[command(subcommand)]
+        what: bench::BenchWhat,
+    },
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn")))
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(err) = run(Cli::parse()) {
+        eprintln!("error: {err:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Scenarios => {
+            for (name, _) in sitecrew_env::config::EMBEDDED {
+                let s = sitecrew_env::Scenario::embedded(name)?;
+                let obstacles = s.site.obstacles.len();
+                let moving = s.site.moving_obstacles.len();
+                println!(
+                    "{name:<18} {} robots, {} bricks, {obstacles} obstacles, {moving} moving — {}",
+                    s.robots.len(),
+                    s.schedule.bricks,
+                    s.description
+                );
+            }
+            Ok(())
+        }
+        Command::Eval(args) => eval::run(args),
+        Command::Render(args) => render::run(args),
+        Command::Bench { what } => bench::run(what),
+    }
+}
