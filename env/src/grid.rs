@@ -13,7 +13,7 @@ use rapier2d::math::{Pose, Vector};
 use crate::config::Scenario;
 
 /// Extra clearance beyond the robot radius kept by planned paths, metres.
-pub const PLAN_MARGIN: f32 = 0.05;
+pub const PLAN_MARGIN: f32 = 0.08;
 
 /// A grid cell `(ix, iy)`.
 pub type Cell = (i32, i32);

@@ -415,6 +415,11 @@ impl VecEnv {
         self.site.mover_pose(m, self.envs[e].movers[m])
     }
 
+    /// Pose moving obstacle `m` of environment `e` will have after driving `ahead` metres more.
+    pub fn mover_ahead(&self, e: usize, m: usize, ahead: f32) -> (Vector, f32) {
+        self.site.mover_pose(m, self.envs[e].movers[m] + ahead)
+    }
+
     /// Environments whose episode ended in the last step (they have been reset already).
     pub fn finished(&self) -> &[usize] {
         &self.finished

@@ -14,6 +14,7 @@ use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
+use sitecrew_env::config::Rect;
 use sitecrew_env::physics::WALL_THICKNESS;
 use sitecrew_env::policy::{self, BASELINES};
 use sitecrew_env::schedule::{Schedule, TaskKind};
@@ -90,7 +91,7 @@ const LEFT: i32 = 44;
 /// Bottom margin (room for the x tick labels), pixels.
 const BOTTOM: i32 = 40;
 /// Width of the legend column, pixels.
-const LEGEND_W: i32 = 210;
+const LEGEND_W: i32 = 245;
 /// Height of one legend row, pixels.
 const ROW_H: i32 = 19;
 
@@ -174,6 +175,7 @@ fn draw_all(root: &Area<'_>, lay: &Layout, site: &Site, trace: &Trace, metrics: 
     }
     draw_robots(root, lay, site, trace)?;
     draw_events(root, lay, trace)?;
+    draw_labels(root, lay, site, trace)?;
     draw_legend(root, lay)?;
     draw_title(root, site, trace, metrics, title)
 }
@@ -218,18 +220,22 @@ fn draw_grid(area: &Area<'_>, lay: &Layout, sc: &Scenario) -> Drawn {
     text(area, "m", (px, py + 6), font(13.0, MUTED, HPos::Right, VPos::Top))
 }
 
-/// The material, execution and monitor areas as translucent rectangles with their names.
-fn draw_areas(area: &Area<'_>, lay: &Layout, sc: &Scenario) -> Drawn {
+/// The material, execution and monitor areas with their colours and names.
+fn site_areas(sc: &Scenario) -> [(Rect, RGBColor, &'static str); 3] {
     let s = &sc.site;
-    for (rect, color, name) in [
+    [
         (s.material_area, MATERIAL, "material area"),
         (s.execution_area, EXECUTION, "execution area"),
         (s.monitor_area, MONITOR, "monitor area"),
-    ] {
-        let (a, b) = (lay.px(rect[0], rect[3]), lay.px(rect[2], rect[1]));
-        area.draw(&Rectangle::new([a, b], color.mix(0.16).filled()))?;
-        area.draw(&Rectangle::new([a, b], color.mix(0.7).stroke_width(1)))?;
-        text(area, name, (a.0 + 5, a.1 + 4), bold(14.0, color, HPos::Left, VPos::Top))?;
+    ]
+}
+
+/// The three areas as translucent rectangles.
+fn draw_areas(area: &Area<'_>, lay: &Layout, sc: &Scenario) -> Drawn {
+    for (rect, color, _) in site_areas(sc) {
+        let corners = [lay.px(rect[0], rect[3]), lay.px(rect[2], rect[1])];
+        area.draw(&Rectangle::new(corners, color.mix(0.16).filled()))?;
+        area.draw(&Rectangle::new(corners, color.mix(0.7).stroke_width(1)))?;
     }
     Ok(())
 }
@@ -243,27 +249,21 @@ fn draw_walls(area: &Area<'_>, lay: &Layout, sc: &Scenario) -> Drawn {
     Ok(())
 }
 
-/// Static boxes and discs in grey, each with its label just above it.
+/// Static boxes and discs in grey.
 fn draw_obstacles(area: &Area<'_>, lay: &Layout, sc: &Scenario) -> Drawn {
     for o in &sc.site.obstacles {
         let [cx, cy] = o.center;
-        let top = match (o.size, o.radius) {
+        match (o.size, o.radius) {
             (Some([sw, sh]), _) => {
                 let rect = [lay.px(cx - 0.5 * sw, cy + 0.5 * sh), lay.px(cx + 0.5 * sw, cy - 0.5 * sh)];
                 area.draw(&Rectangle::new(rect, OBSTACLE.filled()))?;
                 area.draw(&Rectangle::new(rect, WALL.stroke_width(1)))?;
-                cy + 0.5 * sh
             }
             (None, Some(r)) => {
                 area.draw(&Circle::new(lay.px(cx, cy), lay.len(r), OBSTACLE.filled()))?;
                 area.draw(&Circle::new(lay.px(cx, cy), lay.len(r), WALL.stroke_width(1)))?;
-                cy + r
             }
-            (None, None) => continue,
-        };
-        if !o.label.is_empty() {
-            let (px, py) = lay.px(cx, top);
-            text(area, &o.label, (px, py - 3), font(13.0, INK, HPos::Center, VPos::Bottom))?;
+            (None, None) => {}
         }
     }
     Ok(())
@@ -278,7 +278,7 @@ fn draw_movers(area: &Area<'_>, lay: &Layout, site: &Site, trace: &Trace) -> Dra
         let path = lay.polyline(trace.movers.iter().filter_map(|p| p.get(m)).map(|&(x, y, _)| (x, y)));
         area.draw(&PathElement::new(path, MOVER.mix(0.45).stroke_width(4)))?;
         let Some(&(x, y, heading)) = trace.movers.last().and_then(|p| p.get(m)) else { continue };
-        let top = match (mo.size, mo.radius) {
+        match (mo.size, mo.radius) {
             (Some([sw, sh]), _) => {
                 let (c, s) = (heading.cos(), heading.sin());
                 let corners: Vec<Px> = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
@@ -290,18 +290,12 @@ fn draw_movers(area: &Area<'_>, lay: &Layout, site: &Site, trace: &Trace) -> Dra
                     .collect();
                 area.draw(&Polygon::new(corners.clone(), MOVER.mix(0.6).filled()))?;
                 area.draw(&closed(corners, WALL.stroke_width(1)))?;
-                y + 0.5 * sw.hypot(sh)
             }
             (_, r) => {
                 let r = lay.len(r.unwrap_or(site.scenario.robot.radius));
                 area.draw(&Circle::new(lay.px(x, y), r, MOVER.mix(0.6).filled()))?;
                 area.draw(&Circle::new(lay.px(x, y), r, WALL.stroke_width(1)))?;
-                y + r as f32 / SCALE
             }
-        };
-        if !mo.label.is_empty() {
-            let (px, py) = lay.px(x, top);
-            text(area, &mo.label, (px, py - 3), font(13.0, INK, HPos::Center, VPos::Bottom))?;
         }
     }
     Ok(())
@@ -344,7 +338,7 @@ fn draw_goals(area: &Area<'_>, lay: &Layout, schedule: &Schedule) -> Drawn {
 }
 
 /// Every robot's path in its role's colour, its start (hollow, robot-sized) and its end pose
-/// (filled, with a heading tick), and its index.
+/// (filled, with a heading tick).
 fn draw_robots(area: &Area<'_>, lay: &Layout, site: &Site, trace: &Trace) -> Drawn {
     let r = lay.len(site.scenario.robot.radius);
     for i in 0..site.scenario.robots.len() {
@@ -355,11 +349,10 @@ fn draw_robots(area: &Area<'_>, lay: &Layout, site: &Site, trace: &Trace) -> Dra
         if let Some(&(x, y, _)) = trace.poses.first().and_then(|p| p.get(i)) {
             let at = lay.px(x, y);
             area.draw(&Circle::new(at, r, color.stroke_width(2)))?;
-            text(area, &format!("R{i}"), (at.0, at.1 - r - 2), bold(13.0, color, HPos::Center, VPos::Bottom))?;
         }
         if let Some(&(x, y, heading)) = trace.poses.last().and_then(|p| p.get(i)) {
             let at = lay.px(x, y);
-            area.draw(&Circle::new(at, r, color.mix(0.9).filled()))?;
+            area.draw(&Circle::new(at, r, color.mix(0.6).filled()))?;
             area.draw(&Circle::new(at, r, INK.stroke_width(1)))?;
             let tip = lay.px(
                 x + 1.5 * site.scenario.robot.radius * heading.cos(),
@@ -380,6 +373,65 @@ fn draw_events(area: &Area<'_>, lay: &Layout, trace: &Trace) -> Drawn {
         Event::of(e.kind).mark().draw(area, lay.px(e.pos.0, e.pos.1))?;
     }
     Ok(())
+}
+
+/// Names on top of everything else in the site, each on a pale backing so paths do not hide
+/// it: the areas (top-left inside), obstacles and moving obstacles (above them), and the robots'
+/// indices (above their start and end poses).
+fn draw_labels(area: &Area<'_>, lay: &Layout, site: &Site, trace: &Trace) -> Drawn {
+    let sc = &site.scenario;
+    for (rect, color, name) in site_areas(sc) {
+        let (x, y) = lay.px(rect[0], rect[3]);
+        backed(area, name, (x + 5, y + 4), bold(14.0, color, HPos::Left, VPos::Top))?;
+    }
+    let above = |x: f32, top: f32| {
+        let (px, py) = lay.px(x, top);
+        (px, py - 3)
+    };
+    for o in sc.site.obstacles.iter().filter(|o| !o.label.is_empty()) {
+        let top = o.center[1] + o.size.map_or(o.radius.unwrap_or(0.0), |s| 0.5 * s[1]);
+        backed(area, &o.label, above(o.center[0], top), font(13.0, INK, HPos::Center, VPos::Bottom))?;
+    }
+    for (m, mo) in sc.site.moving_obstacles.iter().enumerate().filter(|(_, mo)| !mo.label.is_empty()) {
+        let Some(&(x, y, _)) = trace.movers.last().and_then(|p| p.get(m)) else { continue };
+        let reach = mo.size.map_or(mo.radius.unwrap_or(sc.robot.radius), |s| 0.5 * s[0].hypot(s[1]));
+        backed(area, &mo.label, above(x, y + reach), font(13.0, INK, HPos::Center, VPos::Bottom))?;
+    }
+    for i in 0..sc.robots.len() {
+        let role = trace.roles.get(i).copied().unwrap_or(sc.robots[i].role);
+        let name = format!("R{i}");
+        let start = trace.poses.first().and_then(|p| p.get(i));
+        let end = trace.poses.last().and_then(|p| p.get(i));
+        // One label where the robot ended close to where it started.
+        let end = end.filter(|e| start.is_none_or(|s| (e.0 - s.0).hypot(e.1 - s.1) > 2.5 * sc.robot.radius));
+        for &(x, y, _) in start.into_iter().chain(end) {
+            backed(
+                area,
+                &name,
+                above(x, y + sc.robot.radius),
+                bold(13.0, role_color(role), HPos::Center, VPos::Bottom),
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// Text on a translucent white box of its (estimated) size.
+fn backed(area: &Area<'_>, s: &str, at: Px, style: TextStyle<'static>) -> Drawn {
+    let (w, h) = area.estimate_text_size(s, &style)?;
+    let (w, h) = (w as i32, h as i32);
+    let x0 = match style.pos.h_pos {
+        HPos::Left => at.0,
+        HPos::Center => at.0 - w / 2,
+        HPos::Right => at.0 - w,
+    };
+    let y0 = match style.pos.v_pos {
+        VPos::Top => at.1,
+        VPos::Center => at.1 - h / 2,
+        VPos::Bottom => at.1 - h,
+    };
+    area.draw(&Rectangle::new([(x0 - 2, y0 - 1), (x0 + w + 2, y0 + h + 1)], WHITE.mix(0.7).filled()))?;
+    text(area, s, at, style)
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -10,6 +10,16 @@ use crate::vec_env::{Phase, VecEnv};
 const ROBOT_MARGIN: f32 = 0.12;
 /// Replan a path that avoids other robots this often, steps.
 const REPLAN_EVERY: u32 = 5;
+/// Moving obstacles are avoided where they are and at this many points 0.5 m apart ahead.
+const MOVER_LOOKAHEAD_STEPS: usize = 3;
+
+/// Radius of a moving obstacle's bounding circle.
+pub fn mover_bound(m: &crate::config::MovingObstacleConfig) -> f32 {
+    match (m.size, m.radius) {
+        (Some(sz), _) => 0.5 * sz[0].hypot(sz[1]),
+        (_, r) => r.unwrap_or(0.0),
+    }
+}
 
 /// Per-robot paths of one environment.
 #[derive(Debug, Default, Clone)]
@@ -71,15 +81,25 @@ impl Navigator {
             self.targets[i] = Some(target);
             let keep = 2.0 * sc.robot.radius + ROBOT_MARGIN;
             let grid = &site.grid;
-            let others: Vec<Vector> = (0..n)
+            // Discs to keep out of: other robots, and moving obstacles where they are now and
+            // along the next metres of their loop.
+            let mut others: Vec<(Vector, f32)> = (0..n)
                 .filter(|&j| j != i && avoid_robots)
-                .map(|j| env.robot(e, j).pos)
+                .map(|j| (env.robot(e, j).pos, keep))
                 // A robot at the target is waited for, not planned around.
-                .filter(|p| (*p - target).length() > keep)
+                .filter(|(p, _)| (*p - target).length() > keep)
                 .collect();
+            if avoid_robots {
+                for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
+                    let bound = mover_bound(mo) + sc.robot.radius + ROBOT_MARGIN;
+                    for k in 0..=MOVER_LOOKAHEAD_STEPS {
+                        others.push((env.mover_ahead(e, m, 0.5 * k as f32).0, bound));
+                    }
+                }
+            }
             let blocked = |c: Cell| {
                 let p = grid.center(c);
-                others.iter().any(|o| (*o - p).length() < keep)
+                others.iter().any(|(o, keep)| (*o - p).length() < *keep)
             };
             let path = &mut self.paths[i];
             if grid.shortest_path_avoiding(r.pos, target, &blocked, path).is_none()

@@ -146,7 +146,12 @@ fn must_yield(env: &VecEnv, e: usize, i: usize, target: Option<Vector>) -> bool 
     let radius = site.scenario.robot.radius;
     let me = env.robot(e, i);
     let ahead = Vector::new(me.heading.cos(), me.heading.sin());
-    (0..site.scenario.robots.len()).filter(|&j| j != i).any(|j| {
+    let mover_ahead = site.scenario.site.moving_obstacles.iter().enumerate().any(|(m, mo)| {
+        let rel = env.mover(e, m).0 - me.pos;
+        let dist = rel.length();
+        dist > 1e-6 && rel.dot(ahead) / dist > 0.3 && dist < super::nav::mover_bound(mo) + radius + 0.3
+    });
+    mover_ahead || (0..site.scenario.robots.len()).filter(|&j| j != i).any(|j| {
         let other = env.robot(e, j);
         let rel = other.pos - me.pos;
         let dist = rel.length();

@@ -89,3 +89,148 @@ impl Sim {
         &self.buf.obs[a * o..(a + 1) * o]
     }
 }
+
+/// The reward weights every env-level test starts from, as `(key, value)`: all terms that are
+/// not under test are switched off, so a term read from `buf.terms` has exactly one cause.
+pub const BASE_WEIGHTS: [(&str, f32); 14] = [
+    ("logic_followed", 1.0),    // a
+    ("logic_wrong_order", 0.5), // b
+    ("logic_no_task", 0.2),     // c
+    ("idle_weight", 0.0),       // d
+    ("idle_threshold", 0.5),    // e
+    ("progress", 1.0),          // r^h weight
+    ("same_goal", 0.05),        // r^o
+    ("obstacle", 0.0),          // r^ob
+    ("obstacle_distance", 0.2), // r^ob range
+    ("unique_goal", 0.75),      // f
+    ("occupied_goal", 0.5),     // g
+    ("collision", 5.0),         // h
+    ("distance_weight", 0.0),   // i
+    ("distance_threshold", 1.25), // j
+];
+
+/// A `[rewards]` table: [`BASE_WEIGHTS`] with `overrides` replacing values by key.
+pub fn rewards(overrides: &[(&str, f32)]) -> String {
+    let mut s = String::from("[rewards]\n");
+    for (k, v) in BASE_WEIGHTS {
+        let v = overrides.iter().find(|(o, _)| *o == k).map_or(v, |(_, o)| *o);
+        s.push_str(&format!("{k} = {v:?}\n"));
+    }
+    for (k, _) in overrides {
+        assert!(BASE_WEIGHTS.iter().any(|(b, _)| b == k), "unknown reward key {k}");
+    }
+    s
+}
+
+/// The "far" site used by the reward tests (8 × 6 m, no obstacles, no start jitter).
+///
+/// Every goal is fixed because each area is too small to draw from (`uniform(lo, hi)` returns
+/// `lo` when `hi ≤ lo`; the margin is robot.radius = 0.2):
+/// - pick point P = material_area (x0, y0) + 0.2 = (0.7, 0.7);
+/// - wall origin = (ex.x0 + 0.2, ex.y0 + standoff 0.45 + 0.2) = (4.2, 1.65); the one brick's centre
+///   is half a brick (0.25) along: (4.45, 1.65); lay goal L = (4.45, 1.65 − 0.45) = (4.45, 1.2);
+///   staging point S = (4.45, 1.65 + 0.45) = (4.45, 2.1);
+/// - inspection viewpoint V = monitor_area (x0, y0) + 0.2 = (6.2, 4.7).
+///
+/// Robots: 0 bricklayer at (4.45, 0.5) facing +y (0.7 m below L), 1 deliveryman at (0.7, 1.7)
+/// facing −y (1.0 m above P), 2 inspector at (6.2, 3.7) facing +y (1.0 m below V).
+/// Tasks: 0 deliver, 1 lay, 2 inspect.
+pub fn far(max_duration_s: f32, schedule: &str, rewards: &str, extra: &str) -> String {
+    format!(
+        r#"
+name = "far"
+dt = 0.2
+max_duration_s = {max_duration_s:?}
+
+[site]
+width = 8.0
+height = 6.0
+material_area = [0.5, 0.5, 0.8, 0.8]
+execution_area = [4.0, 1.0, 4.5, 2.0]
+monitor_area = [6.0, 4.5, 6.3, 4.8]
+
+[robot]
+start_jitter = 0.0
+
+[[robots]]
+role = "bricklayer"
+start = [4.45, 0.5]
+heading_deg = 90.0
+
+[[robots]]
+role = "deliveryman"
+start = [0.7, 1.7]
+heading_deg = -90.0
+
+[[robots]]
+role = "inspector"
+start = [6.2, 3.7]
+heading_deg = 90.0
+
+[schedule]
+bricks = 1
+candidates = 4
+{schedule}
+
+{rewards}
+
+{extra}
+"#
+    )
+}
+
+/// The "near" site: every robot starts 0.05 m from each goal it will need, so with zero service
+/// times the whole schedule is done in four steps without driving.
+///
+/// Lay goal L = (4.45, 1.2) and staging point S = (4.45, 2.1) as in [`far`]; the material area
+/// [4.25, 2.0, 4.35, 2.1] puts the pick point P at (4.25 + 0.2, 2.0 + 0.2) = (4.45, 2.2);
+/// V = (6.2, 4.7). Robots: 0 bricklayer at (4.45, 1.25), 1 deliveryman at (4.45, 2.15) (0.05 m
+/// from both P and S), 2 inspector at (6.2, 4.65). The goal tolerance is 0.12 m.
+pub fn near(max_duration_s: f32, schedule: &str, rewards: &str, extra: &str) -> String {
+    format!(
+        r#"
+name = "near"
+dt = 0.2
+max_duration_s = {max_duration_s:?}
+
+[site]
+width = 8.0
+height = 6.0
+material_area = [4.25, 2.0, 4.35, 2.1]
+execution_area = [4.0, 1.0, 4.5, 2.0]
+monitor_area = [6.0, 4.5, 6.3, 4.8]
+
+[robot]
+start_jitter = 0.0
+
+[[robots]]
+role = "bricklayer"
+start = [4.45, 1.25]
+heading_deg = 0.0
+
+[[robots]]
+role = "deliveryman"
+start = [4.45, 2.15]
+heading_deg = 0.0
+
+[[robots]]
+role = "inspector"
+start = [6.2, 4.65]
+heading_deg = 0.0
+
+[schedule]
+bricks = 1
+candidates = 4
+{schedule}
+
+{rewards}
+
+{extra}
+"#
+    )
+}
+
+/// Allowed choice for robot `a`: slot 0 when the mask allows it, else wait.
+pub fn first_allowed(sim: &Sim, a: usize) -> u32 {
+    if sim.mask(a)[0] != 0 { 0 } else { sim.wait() }
+}
