@@ -21,6 +21,8 @@ use crate::vec_env::{Buffers, NO_TASK, Phase, VecEnv};
 
 /// Cost of a pair that cannot be matched (the task is not in the robot's candidate slots).
 const UNREACHABLE: i64 = 1 << 40;
+/// Work spots closer than two radii plus this are taken as one, metres.
+const SPOT_MARGIN: f32 = 0.08;
 
 /// Hungarian assignment over task waves, look-ahead positioning, A* paths and yielding.
 #[derive(Default)]
@@ -53,6 +55,19 @@ impl Policy for OraclePolicy {
                 targets[i] = env.goal(e, i);
             }
             let mut claimed: Vec<usize> = (0..n).filter_map(|i| env.robot(e, i).task).collect();
+            // Two robots cannot work at points closer than a robot's diameter (lay points of
+            // neighbouring courses are half a brick apart): busy robots keep the spots where
+            // they are and where they are going.
+            let keep = 2.0 * site.scenario.robot.radius + SPOT_MARGIN;
+            let busy: Vec<(usize, Vector)> = (0..n)
+                .filter(|&j| env.robot(e, j).phase != Phase::Idle)
+                .flat_map(|j| [Some(env.robot(e, j).pos), env.goal(e, j)].into_iter().flatten().map(move |p| (j, p)))
+                .collect();
+            let held_by_other = |i: usize, p: Vector| busy.iter().any(|&(j, q)| j != i && (q - p).length() < keep);
+            let ready_spots: Vec<Vector> = (0..sched.tasks.len())
+                .filter(|&t| sched.tasks[t].holders == 0 && sched.is_ready(&site.topology, t))
+                .map(|t| sched.tasks[t].legs[0])
+                .collect();
             for role in Role::ALL {
                 let robots: Vec<usize> =
                     (0..n).filter(|&i| env.robot(e, i).role == role && env.robot(e, i).phase == Phase::Idle).collect();
@@ -71,11 +86,11 @@ impl Policy for OraclePolicy {
                     let slot_of =
                         |i: usize, t: usize| env.candidates(e, i).iter().position(|&c| c != NO_TASK && c as usize == t);
                     let mut cost = |i: usize, t: usize| -> i64 {
-                        if slot_of(i, t).is_none() {
+                        let to = sched.tasks[t].legs[0];
+                        if slot_of(i, t).is_none() || held_by_other(i, to) {
                             return UNREACHABLE;
                         }
                         let from = env.robot(e, i).pos;
-                        let to = sched.tasks[t].legs[0];
                         let len =
                             site.grid.shortest_path(from, to, &mut self.path).unwrap_or(1e3 * (to - from).length());
                         (len * 1000.0) as i64
@@ -103,17 +118,22 @@ impl Policy for OraclePolicy {
                         }
                     }
                 }
-                // Look-ahead: unmatched idle robots wait at the next blocked task of their role.
+                // Look-ahead: unmatched idle robots wait at the next blocked task of their role,
+                // at a spot that is free and in nobody's way; otherwise they go home.
                 for (a, &i) in robots.iter().enumerate() {
                     if matched[a] {
                         continue;
                     }
                     let next = (0..sched.tasks.len()).find(|&t| {
                         let task = &sched.tasks[t];
+                        let spot = task.legs[0];
                         task.kind.role() == role
                             && task.status == TaskStatus::Open
                             && task.holders == 0
                             && !claimed.contains(&t)
+                            && !held_by_other(i, spot)
+                            && !ready_spots.iter().any(|&q| (q - spot).length() < keep && (q - spot).length() > 1e-4)
+                            && !targets.iter().enumerate().any(|(j, q)| j != i && q.is_some_and(|q| (q - spot).length() < keep))
                     });
                     targets[i] = match next {
                         Some(t) => {
