@@ -23,7 +23,18 @@ fn temp_dir(name: &str) -> PathBuf {
 }
 
 fn eval_json(policy: &str, scenario: &str, episodes: u32) -> Value {
-    let out = ok(&["eval", "--policy", policy, "--scenario", scenario, "--episodes", &episodes.to_string(), "--seed", "0", "--json"]);
+    let out = ok(&[
+        "eval",
+        "--policy",
+        policy,
+        "--scenario",
+        scenario,
+        "--episodes",
+        &episodes.to_string(),
+        "--seed",
+        "0",
+        "--json",
+    ]);
     let line = out.lines().next().expect("one JSON line");
     serde_json::from_str(line).expect("valid JSON")
 }
@@ -91,7 +102,19 @@ fn render_writes_an_svg_picture() {
 
 #[test]
 fn bench_env_reports_agent_steps_per_second() {
-    let out = ok(&["bench", "env", "--scenario", "vmas-equal", "--envs", "16", "--repeats", "1", "--window-s", "0.2", "--json"]);
+    let out = ok(&[
+        "bench",
+        "env",
+        "--scenario",
+        "vmas-equal",
+        "--envs",
+        "16",
+        "--repeats",
+        "1",
+        "--window-s",
+        "0.2",
+        "--json",
+    ]);
     let v: Value = serde_json::from_str(out.trim()).expect("valid JSON");
     assert!(v["agent_steps_per_s"].as_f64().unwrap() > 1000.0, "{v}");
 }
@@ -117,7 +140,10 @@ fn bad_scenarios_are_refused_with_the_key_named() {
     }
     let out = sitecrew(&["eval", "--scenario", "no-such-scenario"]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("paper-simplified"), "the error lists the embedded scenarios");
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("paper-simplified"),
+        "the error lists the embedded scenarios"
+    );
     std::fs::remove_dir_all(dir).ok();
 }
 

@@ -549,6 +549,7 @@ impl Scenario {
         let s = &self.site;
         positive("site.width", s.width)?;
         positive("site.height", s.height)?;
+        positive("robot.radius", self.robot.radius)?;
         positive("site.grid_resolution", s.grid_resolution)?;
         if s.grid_resolution > self.robot.radius {
             return bad("site.grid_resolution", format!("must not exceed robot.radius ({})", self.robot.radius));
@@ -643,7 +644,10 @@ impl Scenario {
         if let Some(p) = sc.bricks_per_course
             && (p == 0 || p > sc.bricks)
         {
-            return bad("schedule.bricks_per_course", format!("must be in 1..={} (schedule.bricks), got {p}", sc.bricks));
+            return bad(
+                "schedule.bricks_per_course",
+                format!("must be in 1..={} (schedule.bricks), got {p}", sc.bricks),
+            );
         }
         positive("schedule.brick_length", sc.brick_length)?;
         positive("schedule.standoff", sc.standoff)?;

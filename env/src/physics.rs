@@ -63,32 +63,47 @@ impl Tag {
     }
 }
 
-/// Collects the pairs whose contact started during a step.
+/// Collects the pairs involving a robot whose contact (within rapier's prediction distance)
+/// started or stopped during a step.
 #[derive(Default)]
 struct Collector {
-    started: Mutex<Vec<(Tag, Tag)>>,
+    events: Mutex<Vec<(bool, ColliderHandle, ColliderHandle)>>,
 }
 
 impl EventHandler for Collector {
     fn handle_collision_event(
         &self,
         _: &RigidBodySet,
-        colliders: &ColliderSet,
+        _: &ColliderSet,
         event: CollisionEvent,
         _: Option<&ContactPair>,
     ) {
-        if let CollisionEvent::Started(a, b, _) = event
-            && let (Some(ca), Some(cb)) = (colliders.get(a), colliders.get(b))
-        {
-            let pair = (Tag::unpack(ca.user_data), Tag::unpack(cb.user_data));
-            self.started.lock().unwrap_or_else(|p| p.into_inner()).push(pair);
-        }
+        let e = match event {
+            CollisionEvent::Started(a, b, _) => (true, a, b),
+            CollisionEvent::Stopped(a, b, _) => (false, a, b),
+        };
+        self.events.lock().unwrap_or_else(|p| p.into_inner()).push(e);
     }
 
     fn handle_contact_force_event(&self, _: Real, _: &RigidBodySet, _: &ColliderSet, _: &ContactPair, _: Real) {}
 
     fn handle_soft_body_tear_event(&self, _: &SoftBodySet, _: &SoftBodyTearEvent) {}
 }
+
+/// A pair rapier reports in contact: within its prediction distance, touching or not.
+struct NearPair {
+    a: ColliderHandle,
+    b: ColliderHandle,
+    tags: (Tag, Tag),
+    touching: bool,
+}
+
+/// Two shapes this close (metres) touch: a collision. The solver's speculative contacts stop
+/// bodies within about a millimetre of each other, so this allows for it.
+const TOUCH: f32 = 5e-3;
+/// A touching pair must separate by this much before a new touch counts again (hysteresis, so a
+/// robot pressing on a wall is one collision, not one per step).
+const RELEASE: f32 = 0.02;
 
 /// The shared world.
 pub struct Physics {
@@ -99,6 +114,7 @@ pub struct Physics {
     n_robots: usize,
     n_movers: usize,
     collector: Collector,
+    near: Vec<NearPair>,
 }
 
 impl Physics {
@@ -145,6 +161,7 @@ impl Physics {
             for (i, m) in s.moving_obstacles.iter().enumerate() {
                 let body = RigidBodyBuilder::kinematic_position_based()
                     .translation(origin + Vector::new(m.waypoints[0][0], m.waypoints[0][1]))
+                    .soft_ccd_prediction(2.0 * m.speed * scenario.dt)
                     .build();
                 let h = world.bodies.insert(body);
                 let b = match (m.size, m.radius) {
@@ -160,9 +177,12 @@ impl Physics {
                 movers.push(h);
             }
             for (i, rc) in scenario.robots.iter().enumerate() {
+                // Soft CCD predicts contacts a full step ahead, so the solver stops robots at
+                // the touch instead of letting them sink into each other for a step.
                 let body = RigidBodyBuilder::dynamic()
                     .translation(origin + Vector::new(rc.start[0], rc.start[1]))
                     .can_sleep(false)
+                    .soft_ccd_prediction(2.0 * scenario.robot.max_speed * scenario.dt)
                     .build();
                 let h = world.bodies.insert(body);
                 let col = ColliderBuilder::ball(scenario.robot.radius)
@@ -176,7 +196,8 @@ impl Physics {
                 robots.push(h);
             }
         }
-        Self { world, robots, movers, origins, n_robots, n_movers, collector: Collector::default() }
+        let near = Vec::with_capacity(8 * num_envs * (n_robots + n_movers));
+        Self { world, robots, movers, origins, n_robots, n_movers, collector: Collector::default(), near }
     }
 
     /// Commands robot `i` of env `e`: forward speed `v` along `heading`, turn rate `w`.
@@ -216,19 +237,47 @@ impl Physics {
         (body.translation() - self.origins[e], body.rotation().angle())
     }
 
-    /// Advances the whole world by one step and appends each contact that started, as
-    /// `(env, robot, other kind, other index)`, to `contacts`; a robot–robot contact is listed
+    /// Advances the whole world by one step and appends each collision that started, as
+    /// `(env, robot, other kind, other index)`, to `contacts`; a robot–robot collision is listed
     /// once for each robot.
+    ///
+    /// Rapier's collision events bracket the time two colliders are within its prediction
+    /// distance; among those pairs, a collision starts when their distance after the step (a
+    /// parry distance query) falls to [`TOUCH`].
     pub fn step(&mut self, contacts: &mut Vec<(u32, u32, BodyKind, u32)>) {
         self.world.step_with_events(&(), &self.collector);
-        let mut started = self.collector.started.lock().unwrap_or_else(|p| p.into_inner());
-        for (a, b) in started.drain(..) {
-            if a.kind == BodyKind::Robot {
-                contacts.push((a.env, a.index, b.kind, b.index));
+        let mut events = self.collector.events.lock().unwrap_or_else(|p| p.into_inner());
+        for (started, a, b) in events.drain(..) {
+            if started {
+                let (Some(ca), Some(cb)) = (self.world.colliders.get(a), self.world.colliders.get(b)) else { continue };
+                let tags = (Tag::unpack(ca.user_data), Tag::unpack(cb.user_data));
+                if tags.0.kind == BodyKind::Robot || tags.1.kind == BodyKind::Robot {
+                    self.near.push(NearPair { a, b, tags, touching: false });
+                }
+            } else if let Some(k) = self.near.iter().position(|p| (p.a, p.b) == (a, b) || (p.a, p.b) == (b, a)) {
+                self.near.swap_remove(k);
             }
-            if b.kind == BodyKind::Robot {
-                contacts.push((b.env, b.index, a.kind, a.index));
+        }
+        drop(events);
+        for pair in &mut self.near {
+            // The narrow phase ran before this step's motion; measure the gap where the bodies
+            // are now.
+            let (Some(ca), Some(cb)) = (self.world.colliders.get(pair.a), self.world.colliders.get(pair.b)) else {
+                continue;
+            };
+            let dist = parry2d::query::distance(ca.position(), ca.shape(), cb.position(), cb.shape())
+                .map_or(f32::INFINITY, |d| d.distance);
+            let touching = dist <= if pair.touching { RELEASE } else { TOUCH };
+            if touching && !pair.touching {
+                let (ta, tb) = pair.tags;
+                if ta.kind == BodyKind::Robot {
+                    contacts.push((ta.env, ta.index, tb.kind, tb.index));
+                }
+                if tb.kind == BodyKind::Robot {
+                    contacts.push((tb.env, tb.index, ta.kind, ta.index));
+                }
             }
+            pair.touching = touching;
         }
     }
 }

@@ -108,10 +108,23 @@ impl Scanner {
     /// Casts every ray from `origin` at `heading` against the static shapes and the `dynamic` ones
     /// except `dynamic[skip]` (the scanning robot itself); writes each ray's distance in metres
     /// (capped at `max_range`) into `out` and returns the smallest.
-    pub fn cast(&self, origin: Vector, heading: f32, dynamic: &[ScanShape], skip: usize, out: &mut [f32]) -> f32 {
+    /// `dirs` is scratch of `rays()` elements for the rays' directions in site coordinates.
+    pub fn cast(
+        &self,
+        origin: Vector,
+        heading: f32,
+        dynamic: &[ScanShape],
+        skip: usize,
+        dirs: &mut [Vector],
+        out: &mut [f32],
+    ) -> f32 {
         let (s, c) = heading.sin_cos();
         let range = self.max_range;
         out.fill(range);
+        for (d, local) in dirs.iter_mut().zip(&self.dirs) {
+            *d = Vector::new(c * local.x - s * local.y, s * local.x + c * local.y);
+        }
+        let dirs = &dirs[..self.dirs.len()];
         let others = dynamic.iter().enumerate().filter(|(k, _)| *k != skip).map(|(_, d)| d);
         for shape in self.statics.iter().chain(others) {
             let rel = shape.pose.translation - origin;
@@ -121,8 +134,7 @@ impl Scanner {
                 if inside > range {
                     continue;
                 }
-                for (j, d) in self.dirs.iter().enumerate() {
-                    let dir = Vector::new(c * d.x - s * d.y, s * d.x + c * d.y);
+                for (j, &dir) in dirs.iter().enumerate() {
                     if dir.dot(h.normal) >= 0.0 {
                         continue;
                     }
@@ -142,8 +154,7 @@ impl Scanner {
             } else {
                 (Vector::ZERO, -2.0)
             };
-            for (j, d) in self.dirs.iter().enumerate() {
-                let dir = Vector::new(c * d.x - s * d.y, s * d.x + c * d.y);
+            for (j, &dir) in dirs.iter().enumerate() {
                 if dir.dot(unit) < cos_cone {
                     continue;
                 }

@@ -161,6 +161,8 @@ struct EnvState {
     dyn_shapes: Vec<ScanShape>,
     /// Scratch for shortest paths.
     path: Vec<Vector>,
+    /// Scratch for the scan's ray directions.
+    rays: Vec<Vector>,
 }
 
 /// The action of every robot of every environment, robot-major within each environment.
@@ -344,6 +346,7 @@ impl VecEnv {
                 last: EpisodeMetrics::new(n, site.topology.len()),
                 dyn_shapes: Vec::with_capacity(n + sc.site.moving_obstacles.len()),
                 path: Vec::with_capacity(256),
+                rays: vec![Vector::ZERO; site.scanner.rays()],
             })
             .collect();
         Self {
@@ -715,8 +718,9 @@ fn post_step(
     let w = &sc.rewards;
     let n = env.robots.len();
     let dt = sc.dt;
-    env.t += dt;
+    // Time from the step count: adding dt in f32 drifts (600 × 0.2 falls short of 120).
     env.metrics.steps += 1;
+    env.t = env.metrics.steps as f32 * dt;
     let mut collided = false;
     for i in 0..n {
         let (pos, heading) = physics.robot_pose(e, i);
@@ -925,7 +929,7 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
         let o = &mut out.obs[a * lay.len..(a + 1) * lay.len];
         let r = &env.robots[i];
         let clearance = if lay.rays > 0 {
-            let min = site.scanner.cast(r.pos, r.heading, &env.dyn_shapes, i, &mut o[..lay.rays]);
+            let min = site.scanner.cast(r.pos, r.heading, &env.dyn_shapes, i, &mut env.rays, &mut o[..lay.rays]);
             let inv = 1.0 / site.scanner.max_range;
             o[..lay.rays].iter_mut().for_each(|x| *x *= inv);
             min - radius

@@ -160,7 +160,16 @@ fn defaults_are_the_documented_letters() {
 
 #[test]
 fn terms_array_order_and_total() {
-    let t = RewardTerms { logic: 1.0, idle: -0.01, heading: 0.052, same_goal: -0.05, obstacle: -0.025, goal: 0.75, collision: -5.0, distance: -0.6 };
+    let t = RewardTerms {
+        logic: 1.0,
+        idle: -0.01,
+        heading: 0.052,
+        same_goal: -0.05,
+        obstacle: -0.025,
+        goal: 0.75,
+        collision: -5.0,
+        distance: -0.6,
+    };
     assert_eq!(N_TERMS, 8);
     assert_eq!(TERM_NAMES, ["logic", "idle", "heading", "same_goal", "obstacle", "goal", "collision", "distance"]);
     assert_eq!(t.as_array(), [1.0, -0.01, 0.052, -0.05, -0.025, 0.75, -5.0, -0.6]);

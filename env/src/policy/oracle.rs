@@ -133,7 +133,10 @@ impl Policy for OraclePolicy {
                             && !claimed.contains(&t)
                             && !held_by_other(i, spot)
                             && !ready_spots.iter().any(|&q| (q - spot).length() < keep && (q - spot).length() > 1e-4)
-                            && !targets.iter().enumerate().any(|(j, q)| j != i && q.is_some_and(|q| (q - spot).length() < keep))
+                            && !targets
+                                .iter()
+                                .enumerate()
+                                .any(|(j, q)| j != i && q.is_some_and(|q| (q - spot).length() < keep))
                     });
                     targets[i] = match next {
                         Some(t) => {
@@ -171,22 +174,23 @@ fn must_yield(env: &VecEnv, e: usize, i: usize, target: Option<Vector>) -> bool 
         let dist = rel.length();
         dist > 1e-6 && rel.dot(ahead) / dist > 0.3 && dist < super::nav::mover_bound(mo) + radius + 0.3
     });
-    mover_ahead || (0..site.scenario.robots.len()).filter(|&j| j != i).any(|j| {
-        let other = env.robot(e, j);
-        let rel = other.pos - me.pos;
-        let dist = rel.length();
-        let in_front = dist > 1e-6 && rel.dot(ahead) / dist > 0.4;
-        let serving = matches!(other.phase, Phase::Serving(_));
-        // Someone serving at (or next to) my goal: wait for them to finish.
-        if serving
-            && target.is_some_and(|t| (other.pos - t).length() < 2.0 * radius + 0.05)
-            && dist < 2.0 * radius + 0.5
-        {
-            return true;
-        }
-        let moving = other.v.abs() > 1e-3;
-        let priority = serving || (moving && j < i);
-        let close = if priority { 2.0 * radius + 0.2 } else { 2.0 * radius + 0.06 };
-        in_front && dist < close
-    })
+    mover_ahead
+        || (0..site.scenario.robots.len()).filter(|&j| j != i).any(|j| {
+            let other = env.robot(e, j);
+            let rel = other.pos - me.pos;
+            let dist = rel.length();
+            let in_front = dist > 1e-6 && rel.dot(ahead) / dist > 0.4;
+            let serving = matches!(other.phase, Phase::Serving(_));
+            // Someone serving at (or next to) my goal: wait for them to finish.
+            if serving
+                && target.is_some_and(|t| (other.pos - t).length() < 2.0 * radius + 0.05)
+                && dist < 2.0 * radius + 0.5
+            {
+                return true;
+            }
+            let moving = other.v.abs() > 1e-3;
+            let priority = serving || (moving && j < i);
+            let close = if priority { 2.0 * radius + 0.2 } else { 2.0 * radius + 0.06 };
+            in_front && dist < close
+        })
 }

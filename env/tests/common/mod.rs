@@ -63,7 +63,9 @@ impl Sim {
             self.drive[2 * a] = d[0];
             self.drive[2 * a + 1] = d[1];
         }
-        self.env.step(Actions { choice: &self.choice, drive: &self.drive }, &mut self.buf.out()).expect("buffers sized from dims");
+        self.env
+            .step(Actions { choice: &self.choice, drive: &self.drive }, &mut self.buf.out())
+            .expect("buffers sized from dims");
         self.steps += 1;
     }
 
@@ -93,19 +95,19 @@ impl Sim {
 /// The reward weights every env-level test starts from, as `(key, value)`: all terms that are
 /// not under test are switched off, so a term read from `buf.terms` has exactly one cause.
 pub const BASE_WEIGHTS: [(&str, f32); 14] = [
-    ("logic_followed", 1.0),    // a
-    ("logic_wrong_order", 0.5), // b
-    ("logic_no_task", 0.2),     // c
-    ("idle_weight", 0.0),       // d
-    ("idle_threshold", 0.5),    // e
-    ("progress", 1.0),          // r^h weight
-    ("same_goal", 0.05),        // r^o
-    ("obstacle", 0.0),          // r^ob
-    ("obstacle_distance", 0.2), // r^ob range
-    ("unique_goal", 0.75),      // f
-    ("occupied_goal", 0.5),     // g
-    ("collision", 5.0),         // h
-    ("distance_weight", 0.0),   // i
+    ("logic_followed", 1.0),      // a
+    ("logic_wrong_order", 0.5),   // b
+    ("logic_no_task", 0.2),       // c
+    ("idle_weight", 0.0),         // d
+    ("idle_threshold", 0.5),      // e
+    ("progress", 1.0),            // r^h weight
+    ("same_goal", 0.05),          // r^o
+    ("obstacle", 0.0),            // r^ob
+    ("obstacle_distance", 0.2),   // r^ob range
+    ("unique_goal", 0.75),        // f
+    ("occupied_goal", 0.5),       // g
+    ("collision", 5.0),           // h
+    ("distance_weight", 0.0),     // i
     ("distance_threshold", 1.25), // j
 ];
 

@@ -1,0 +1,408 @@
+//! Episode ends (done, timeout, collision) and collisions detected through rapier.
+
+mod common;
+
+use common::*;
+use sitecrew_env::metrics::COLLISION_KINDS;
+use sitecrew_env::{EndReason, Scenario};
+
+const TOL: f32 = 1e-5;
+const STOP: [f32; 2] = [0.0, 0.0];
+const FULL: [f32; 2] = [1.0, 0.0];
+
+fn kind(name: &str) -> usize {
+    COLLISION_KINDS.iter().position(|k| *k == name).expect("a collision kind")
+}
+
+#[test]
+fn all_tasks_done_terminates_with_done() {
+    // The "near" site with zero service times finishes deliver (steps 1–2), lay (3), inspect (4).
+    let text = near(60.0, "service = { pick = 0.0, drop = 0.0, lay = 0.0, inspect = 0.0 }", &rewards(&[]), "");
+    let mut sim = Sim::new(parse(&text), 11);
+    for step in 1..=4 {
+        let acts: Vec<(u32, [f32; 2])> = (0..3).map(|a| (first_allowed(&sim, a), STOP)).collect();
+        sim.step(&acts);
+        if step < 4 {
+            assert_eq!((sim.buf.terminated[0], sim.buf.truncated[0]), (0, 0), "step {step}");
+            assert!(sim.env.finished().is_empty());
+        }
+    }
+    assert_eq!((sim.buf.terminated[0], sim.buf.truncated[0]), (1, 0));
+    assert_eq!(sim.env.finished(), &[0]);
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Done);
+    assert!(m.success());
+    assert_eq!(m.steps, 4);
+    assert_eq!((m.tasks_done, m.tasks_total), (3, 3));
+    // 4 steps of 0.2 s; the last task finished in the last step.
+    close(m.duration_s, 0.8, TOL, "duration");
+    close(m.makespan_s, 0.8, TOL, "makespan");
+    assert_eq!(m.collision_count(), 0);
+    // Idle time counts the steps a robot holds no task after that step's task choices: B in
+    // steps 1, 2 and 4 (it takes and finishes the lay in step 3): 0.6 s; D in 3–4: 0.4 s; I in
+    // 1–3: 0.6 s; of 0.8 s each: (0.75 + 0.5 + 0.75) / 3 = 0.666667.
+    close(m.idle_fraction, (0.75 + 0.5 + 0.75) / 3.0, 1e-5, "idle fraction");
+    // The environment was reset at once: a fresh episode.
+    assert_eq!(sim.env.elapsed(0), 0.0);
+    assert_eq!(sim.env.schedule(0).remaining, 3);
+}
+
+#[test]
+fn timeout_truncates_after_max_duration_over_dt() {
+    // max_duration 1.0 s / dt 0.2 s = 5 steps.
+    let mut sim = Sim::new(parse(&far(1.0, "", &rewards(&[]), "")), 2);
+    let w = sim.wait();
+    for step in 1..=5 {
+        sim.step(&[(w, STOP), (w, STOP), (w, STOP)]);
+        let want = if step == 5 { (0, 1) } else { (0, 0) };
+        assert_eq!((sim.buf.terminated[0], sim.buf.truncated[0]), want, "step {step}");
+    }
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Timeout);
+    assert!(!m.success());
+    assert_eq!(m.steps, 5);
+    close(m.duration_s, 1.0, TOL, "duration");
+    // Not every task done: makespan is the episode duration.
+    close(m.makespan_s, 1.0, TOL, "makespan");
+    assert_eq!(m.tasks_done, 0);
+    close(m.idle_fraction, 1.0, TOL, "idle fraction");
+}
+
+/// The default scenario's episodes are truncated after 120 s / 0.2 s = 600 steps.
+#[test]
+fn default_scenario_truncates_after_600_steps() {
+    let scenario = Scenario::embedded("default").expect("default loads");
+    let expected = (scenario.max_duration_s / scenario.dt).round() as u32;
+    assert_eq!(expected, 600);
+    let mut sim = Sim::new(scenario, 4);
+    let w = sim.wait();
+    let acts = [(w, STOP); 3];
+    let mut ended_at = None;
+    for step in 1..=700u32 {
+        sim.step(&acts);
+        if sim.buf.truncated[0] == 1 || sim.buf.terminated[0] == 1 {
+            ended_at = Some(step);
+            break;
+        }
+    }
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Timeout);
+    assert_eq!(ended_at, Some(expected), "truncated at step {ended_at:?}, expected step {expected}");
+    assert_eq!(m.steps, expected);
+}
+
+/// Two robots 1.0 m apart (centres) on the line y = 3, facing each other, plus an inspector far
+/// away. The gap between the discs is 1.0 − 2 · 0.2 = 0.6 m; driving both at full speed closes
+/// it by 2 · 0.052 = 0.104 m per step.
+fn head_on(on_collision: &str, max_s: f32) -> Scenario {
+    let text = format!(
+        r#"
+name = "head-on"
+max_duration_s = {max_s:?}
+[site]
+width = 8.0
+height = 6.0
+material_area = [0.5, 0.5, 0.8, 0.8]
+execution_area = [4.0, 1.0, 4.5, 2.0]
+monitor_area = [6.0, 4.5, 6.3, 4.8]
+[robot]
+start_jitter = 0.0
+[[robots]]
+role = "bricklayer"
+start = [2.0, 3.0]
+heading_deg = 0.0
+[[robots]]
+role = "deliveryman"
+start = [3.0, 3.0]
+heading_deg = 180.0
+[[robots]]
+role = "inspector"
+start = [6.0, 3.5]
+heading_deg = 0.0
+[schedule]
+bricks = 1
+[collision]
+on_collision = "{on_collision}"
+{}
+"#,
+        rewards(&[])
+    );
+    parse(&text)
+}
+
+#[test]
+fn head_on_collision_terminates() {
+    let mut sim = Sim::new(head_on("terminate", 60.0), 1);
+    let w = sim.wait();
+    let mut steps = 0;
+    while sim.buf.terminated[0] == 0 && steps < 20 {
+        sim.step(&[(w, FULL), (w, FULL), (w, STOP)]);
+        steps += 1;
+    }
+    assert_eq!((sim.buf.terminated[0], sim.buf.truncated[0]), (1, 0));
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Collision);
+    assert!(!m.success());
+    // One robot–robot contact, counted once.
+    let mut want = [0u32; 4];
+    want[kind("robot")] = 1;
+    assert_eq!(m.collisions, want);
+    // Both robots are penalized −h = −5; the inspector is not.
+    close(sim.term(0, "collision"), -5.0, TOL, "bricklayer −h");
+    close(sim.term(1, "collision"), -5.0, TOL, "deliveryman −h");
+    assert_eq!(sim.term(2, "collision"), 0.0);
+    // The gap closes during step ⌈0.6 / 0.104⌉ = ⌈5.77⌉ = 6; the contact is seen then or, at the
+    // latest, the step after.
+    assert!((6..=7).contains(&steps), "ended after {steps} steps");
+}
+
+#[test]
+fn head_on_collision_is_reported_in_the_step_the_discs_touch() {
+    // Penalize mode, so the bodies can be watched after the contact.
+    let mut sim = Sim::new(head_on("penalize", 60.0), 1);
+    let w = sim.wait();
+    let mut first_contact = None;
+    let mut min_gap = f32::INFINITY;
+    for step in 1..=12 {
+        sim.step(&[(w, FULL), (w, FULL), (w, STOP)]);
+        let gap = (sim.env.robot(0, 0).pos - sim.env.robot(0, 1).pos).length() - 0.4;
+        min_gap = min_gap.min(gap);
+        if first_contact.is_none() && sim.term(0, "collision") != 0.0 {
+            first_contact = Some(step);
+        }
+    }
+    // The 0.6 m gap closes at 0.104 m per step: during step 6 (0.6 / 0.104 = 5.77). The solver is
+    // meant to keep the discs apart ("rapier's contact response keeps the bodies apart"), so the
+    // discs may touch but not overlap by more than a few millimetres.
+    assert!(
+        min_gap >= -0.005 && first_contact == Some(6),
+        "the discs overlapped by up to {} m (at most 0.005 allowed); contact reported in step {first_contact:?} (expected 6)",
+        -min_gap
+    );
+}
+
+#[test]
+fn penalize_keeps_running_and_reports_h() {
+    // 12 steps (2.4 s) of pushing into each other.
+    let mut sim = Sim::new(head_on("penalize", 2.4), 1);
+    let w = sim.wait();
+    let mut penalized = 0;
+    for step in 1..=12 {
+        sim.step(&[(w, FULL), (w, FULL), (w, STOP)]);
+        if sim.term(0, "collision") != 0.0 {
+            penalized += 1;
+            close(sim.term(0, "collision"), -5.0, TOL, "−h bricklayer");
+            close(sim.term(1, "collision"), -5.0, TOL, "−h deliveryman");
+        }
+        if step < 12 {
+            assert_eq!((sim.buf.terminated[0], sim.buf.truncated[0]), (0, 0), "step {step}");
+        }
+    }
+    // −h is paid when the contact starts, once: the robots stay in contact afterwards.
+    assert_eq!(penalized, 1);
+    assert_eq!(sim.buf.truncated[0], 1);
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Timeout);
+    let mut want = [0u32; 4];
+    want[kind("robot")] = 1;
+    assert_eq!(m.collisions, want);
+    close(m.robot_terms[0][term("collision")], -5.0, TOL, "bricklayer collision return");
+    // Rapier keeps them apart: they have not passed through each other.
+    assert!(sim.env.robot(0, 0).pos.x < sim.env.robot(0, 1).pos.x);
+}
+
+/// One robot that starts `gap` metres from the left wall (centre at 0.2 + gap), facing it.
+fn near_wall(gap: f32, on_collision: &str, max_s: f32) -> Scenario {
+    let text = format!(
+        r#"
+name = "wall"
+max_duration_s = {max_s:?}
+[site]
+width = 8.0
+height = 6.0
+material_area = [0.5, 0.5, 0.8, 0.8]
+execution_area = [4.0, 1.0, 4.5, 2.0]
+monitor_area = [6.0, 4.5, 6.3, 4.8]
+[robot]
+start_jitter = 0.0
+[[robots]]
+role = "bricklayer"
+start = [{x:?}, 3.0]
+heading_deg = 180.0
+[[robots]]
+role = "deliveryman"
+start = [3.0, 1.0]
+heading_deg = 0.0
+[[robots]]
+role = "inspector"
+start = [6.0, 3.5]
+heading_deg = 0.0
+[schedule]
+bricks = 1
+[collision]
+on_collision = "{on_collision}"
+{}
+"#,
+        rewards(&[]),
+        x = 0.2 + gap
+    );
+    parse(&text)
+}
+
+#[test]
+fn driving_into_a_wall_counts_a_wall_collision() {
+    // Gap 0.8 m at 0.052 m per step: contact during step ⌈15.4⌉ = 16 (or the step after).
+    let mut sim = Sim::new(near_wall(0.8, "terminate", 60.0), 1);
+    let w = sim.wait();
+    let mut steps = 0;
+    while sim.buf.terminated[0] == 0 && steps < 30 {
+        sim.step(&[(w, FULL), (w, STOP), (w, STOP)]);
+        steps += 1;
+    }
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Collision);
+    let mut want = [0u32; 4];
+    want[kind("wall")] = 1;
+    assert_eq!(m.collisions, want);
+    close(sim.term(0, "collision"), -5.0, TOL, "−h");
+    assert_eq!(sim.term(1, "collision"), 0.0);
+    assert!((16..=17).contains(&steps), "ended after {steps} steps");
+}
+
+#[test]
+fn standing_near_a_wall_without_touching_is_no_collision() {
+    // 1 cm from the wall, standing still for 5 steps: the disc never touches anything.
+    let mut sim = Sim::new(near_wall(0.01, "terminate", 1.0), 1);
+    let w = sim.wait();
+    for step in 1..=5 {
+        sim.step(&[(w, STOP), (w, STOP), (w, STOP)]);
+        assert_eq!(sim.term(0, "collision"), 0.0, "−h without contact at step {step}");
+        close(sim.env.robot(0, 0).pos.x, 0.21, 1e-4, "robot did not move");
+    }
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Timeout);
+    assert_eq!(m.collisions, [0; 4]);
+}
+
+#[test]
+fn driving_into_a_box_counts_an_obstacle_collision() {
+    // A 1 × 1 m box at (3, 3) (faces at x = 2.5); the bricklayer at (1.5, 3) faces it:
+    // gap 2.5 − 1.5 − 0.2 = 0.8 m.
+    let text = format!(
+        r#"
+name = "box"
+max_duration_s = 60.0
+[site]
+width = 8.0
+height = 6.0
+material_area = [0.5, 0.5, 0.8, 0.8]
+execution_area = [4.0, 1.0, 4.5, 2.0]
+monitor_area = [6.0, 4.5, 6.3, 4.8]
+[[site.obstacles]]
+center = [3.0, 3.0]
+size = [1.0, 1.0]
+[robot]
+start_jitter = 0.0
+[[robots]]
+role = "bricklayer"
+start = [1.5, 3.0]
+heading_deg = 0.0
+[[robots]]
+role = "deliveryman"
+start = [1.0, 1.0]
+heading_deg = 0.0
+[[robots]]
+role = "inspector"
+start = [6.0, 3.5]
+heading_deg = 0.0
+[schedule]
+bricks = 1
+{}
+"#,
+        rewards(&[])
+    );
+    let mut sim = Sim::new(parse(&text), 1);
+    let w = sim.wait();
+    let mut steps = 0;
+    while sim.buf.terminated[0] == 0 && steps < 30 {
+        sim.step(&[(w, FULL), (w, STOP), (w, STOP)]);
+        steps += 1;
+    }
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Collision);
+    let mut want = [0u32; 4];
+    want[kind("obstacle")] = 1;
+    assert_eq!(m.collisions, want);
+}
+
+#[test]
+fn a_moving_obstacle_running_into_a_robot_counts_as_moving() {
+    // A disc worker loops (2, 3) ↔ (6, 3) at 0.5 m/s (a 16 s loop = 80 steps) through the
+    // bricklayer standing at (4, 3): it meets it within one loop, wherever it starts.
+    let text = format!(
+        r#"
+name = "mover"
+max_duration_s = 60.0
+[site]
+width = 8.0
+height = 6.0
+material_area = [0.5, 0.5, 0.8, 0.8]
+execution_area = [4.0, 1.0, 4.5, 2.0]
+monitor_area = [6.0, 4.5, 6.3, 4.8]
+[[site.moving_obstacles]]
+radius = 0.2
+speed = 0.5
+waypoints = [[2.0, 3.0], [6.0, 3.0]]
+[robot]
+start_jitter = 0.0
+[[robots]]
+role = "bricklayer"
+start = [4.0, 3.0]
+heading_deg = 0.0
+[[robots]]
+role = "deliveryman"
+start = [1.0, 1.0]
+heading_deg = 0.0
+[[robots]]
+role = "inspector"
+start = [6.0, 5.0]
+heading_deg = 0.0
+[schedule]
+bricks = 1
+{}
+"#,
+        rewards(&[])
+    );
+    let mut sim = Sim::new(parse(&text), 9);
+    let w = sim.wait();
+    let mut steps = 0;
+    while sim.buf.terminated[0] == 0 && steps < 100 {
+        sim.step(&[(w, STOP), (w, STOP), (w, STOP)]);
+        steps += 1;
+    }
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Collision, "after {steps} steps");
+    let mut want = [0u32; 4];
+    want[kind("moving")] = 1;
+    assert_eq!(m.collisions, want);
+    close(sim.term(0, "collision"), -5.0, TOL, "−h");
+}
+
+#[test]
+fn robots_that_stay_apart_never_collide() {
+    // Head-on robots standing still, then driving apart (away from each other, toward no wall
+    // within reach) until the 2 s timeout: no contact of any kind.
+    let mut sim = Sim::new(head_on("terminate", 2.0), 1);
+    let w = sim.wait();
+    for _ in 0..10 {
+        sim.step(&[(w, [-1.0, 0.0]), (w, [-1.0, 0.0]), (w, STOP)]);
+        for a in 0..3 {
+            assert_eq!(sim.term(a, "collision"), 0.0);
+        }
+    }
+    let m = sim.env.last_episode(0);
+    assert_eq!(m.end, EndReason::Timeout);
+    assert_eq!(m.collisions, [0; 4]);
+    // Each drove 10 · 0.052 = 0.52 m backwards.
+    close(m.distance_m, 2.0 * 10.0 * STEP_M, 1e-4, "distance");
+}
