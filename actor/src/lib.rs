@@ -4,4 +4,14 @@
 //! on every robot in one batched forward pass, and writes (observation, action, reward, ...) rollouts
 //! straight into iceoryx2 shared memory, swapping in new weights while it runs.
 //!
-//! Status: the workspace skeleton; the process arrives with the actor–learner issue.
+//! **Receives** a run id (the iceoryx2 bus of a training run), a scenario and the latest weights
+//! of the policy and critic (a weights message, read in place). **Produces** rollout chunks of
+//! `T` steps — observations, critic inputs, masks, actions, log-probabilities, values, rewards and
+//! reward terms, done/truncated flags, policy versions — written straight into shared memory, and
+//! one episode record per finished episode. [`kernel`] is the batched inference;
+//! [`process`] the loop.
+
+pub mod kernel;
+pub mod process;
+
+pub use process::{ActorArgs, ActorError, ActorReport};

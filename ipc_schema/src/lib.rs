@@ -1,15 +1,65 @@
 //! # sitecrew-ipc-schema
 //!
-//! The message layouts every sitecrew process shares: today the shapes of the MAPPO networks and
-//! the order of their parameters in a weights message ([`ModelDims`]), and the schema version that
-//! peers compare before they talk. The iceoryx2 services (rollout chunks, weights, episode stats,
-//! control) and their per-run names arrive with the actor–learner processes.
+//! The contract between sitecrew's processes over iceoryx2 shared memory: message layouts, the
+//! services that carry them, per-run names and cleanup, and the schema version peers compare
+//! before they talk. Actors, the learner and the orchestrator all use this one crate, so every
+//! shared type exists once (iceoryx2 refuses two copies of a type as incompatible).
 //!
-//! It receives nothing and produces nothing at run time: it is the contract between processes.
+//! | module | service(s) under `sitecrew/<run>/` | direction | delivery |
+//! |---|---|---|---|
+//! | [`rollout`] | `rollouts` + event `rollouts-ready` | actors → learner | lossless (safe overflow off, backpressure) |
+//! | [`weights`] | `weights` + event `weights-ready` | learner → actors | latest wins, history 1 |
+//! | [`stats`] | `episodes` | actors → learner / orchestrator | lossless, 256 per actor buffered |
+//! | [`control`] | `control` + event `control-ready` | orchestrator → all | latest wins, history 1 |
+//!
+//! **What it receives:** a run id (`[a-z0-9-]{1,40}`) and the sizes of the messages
+//! ([`RolloutDims`], [`ModelDims`]). **What it produces:** an [`IpcContext`] per process (an
+//! iceoryx2 node whose config has the per-run prefix `sc_<run>_`, so two runs or two tests never
+//! meet), typed publishers and subscribers for each service that validate every header (schema
+//! version, dims, layout hash, length) and report a mismatch as an [`IpcError`] naming the field,
+//! and [`cleanup`] / [`leftover_files`] to leave no file of a finished run behind.
+//!
+//! The schema version: every service is created with the attribute `sitecrew.schema =
+//! SCHEMA_VERSION`, and every message header carries it. A process that opens a service created
+//! by a peer of another version, or receives a message from one, gets
+//! [`IpcError::Schema`] whose message names both versions ([`check_schema`]).
 
+pub mod control;
+mod error;
 pub mod model;
+pub mod rollout;
+pub mod run;
+pub mod stats;
+mod wake;
+pub mod weights;
 
+pub use control::{Command, Control, ControlPublisher, ControlSubscriber};
+pub use error::{IpcError, Result, SchemaError, check_schema};
 pub use model::{ModelDims, TENSOR_NAMES, TensorSpec};
+pub use rollout::{
+    ChunkHeader, Field, RolloutChunk, RolloutChunkMut, RolloutDims, RolloutLayout, RolloutOptions, RolloutPublisher,
+    RolloutSubscriber, SeqCheck, SeqTracker,
+};
+pub use run::{Channel, CleanupReport, IpcContext, cleanup, leftover_files, run_config, run_prefix, validate_run_id};
+pub use stats::{EpisodePublisher, EpisodeStat, EpisodeSubscriber, MAX_ROBOTS, MAX_TERMS};
+pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscriber};
+
+/// The iceoryx2 this crate is built on, for services it does not wrap.
+pub use iceoryx2;
 
 /// Version of the shared-memory message layouts. A process refuses a peer whose version differs.
 pub const SCHEMA_VERSION: u32 = 1;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn check_schema_names_both_versions() {
+        assert!(check_schema(3, 3).is_ok());
+        let e = check_schema(1, 2).unwrap_err();
+        assert_eq!((e.ours, e.theirs), (1, 2));
+        let msg = e.to_string();
+        assert!(msg.contains("schema version 1") && msg.contains("schema version 2"), "{msg}");
+    }
+}

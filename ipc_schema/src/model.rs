@@ -6,8 +6,10 @@
 //! state-independent log standard deviation; the critic (V_φ) maps the centralized state to a
 //! value. A weights message is every tensor of [`ModelDims::tensors`], in order, as one `[f32]`.
 
+use iceoryx2::prelude::ZeroCopySend;
+
 /// Shapes of the actor and critic.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, ZeroCopySend)]
 #[repr(C)]
 pub struct ModelDims {
     /// Observation length per robot (actor input).

@@ -1,7 +1,82 @@
 //! # sitecrew-learner
 //!
-//! The learner process: it gathers `samples_per_update` (the paper's T^th) rollout samples from
-//! shared memory, runs PPO epochs with Adam on burn, publishes the new weights over the same bus and
-//! writes checkpoints.
+//! The learning core of sitecrew's MAPPO learner, on burn 0.22 (flex CPU backend, autodiff).
 //!
-//! Status: the workspace skeleton; the process arrives with the actor–learner issue.
+//! It **receives** a [`ppo::Batch`]: `samples_per_update` (the paper's T^th) time-major rollout
+//! samples from the actors — per robot-step the observation, the centralized state before and after
+//! the step, the action mask, the sampled task choice and drive action, their log-probability under
+//! the behaviour policy, the reward, termination/truncation flags and the policy version that acted.
+//! It **produces** new weights (the flat `[f32]` of a weights message, in
+//! [`sitecrew_ipc_schema::ModelDims::tensors`] order, via [`model::Policy::to_flat`]), per-update
+//! statistics ([`ppo::UpdateStats`]) and resumable checkpoints ([`ppo::Ppo::state_bytes`]).
+//!
+//! * [`model`]: the shared actor (task logits + drive mean + `log_std`), the centralized critic,
+//!   their MAPPO initialisation and the flat weight layout.
+//! * [`ppo`]: GAE, value normalization, the clipped PPO update with a global-norm gradient clip,
+//!   bounded policy lag, checkpoints, and the update benchmark.
+//!
+//! The process around it (shared-memory rollouts in, weights out, checkpoints on disk) arrives with
+//! the actor–learner issue.
+
+pub mod model;
+pub mod ppo;
+pub mod process;
+
+/// Everything that can go wrong in the learner core.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// A file could not be read or written.
+    #[error("{path}: {message}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// The shared-memory bus failed.
+    #[error("shared memory: {0}")]
+    Ipc(String),
+    /// A weights message of the wrong length.
+    #[error("weights message has the wrong length: expected {expected} floats, got {got}")]
+    WeightsLength {
+        /// Floats the layout needs.
+        expected: usize,
+        /// Floats given.
+        got: usize,
+    },
+    /// An input array of the wrong length.
+    #[error("`{field}` has the wrong length: expected {expected}, got {got}")]
+    Shape {
+        /// The array.
+        field: &'static str,
+        /// Elements expected.
+        expected: usize,
+        /// Elements given.
+        got: usize,
+    },
+    /// A batch value out of range (row and reason named).
+    #[error("batch row {row}: {reason}")]
+    BatchValue {
+        /// Row (time-major sample index).
+        row: usize,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A bad configuration value (key named).
+    #[error("config `{key}`: {reason}")]
+    Config {
+        /// The key.
+        key: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The module does not match the weights layout.
+    #[error("layout mismatch: {0}")]
+    Layout(String),
+    /// A checkpoint that cannot be read.
+    #[error("learner state: {0}")]
+    State(String),
+    /// An error reported by burn (reading tensor data, records).
+    #[error("burn: {0}")]
+    Backend(String),
+}

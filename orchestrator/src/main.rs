@@ -1,8 +1,9 @@
 //! # sitecrew
 //!
-//! The command users run. Today it lists scenarios, evaluates the non-learning baselines, renders
-//! an episode as SVG and benchmarks the simulator; training (`sitecrew train`) arrives with the
-//! actor–learner processes.
+//! The command users run: it trains (`train` starts one learner and N actor processes that talk
+//! over iceoryx2 shared memory), lists scenarios, evaluates the non-learning baselines, renders an
+//! episode as SVG and benchmarks. The actor and learner processes are this same binary started
+//! with the hidden `actor` and `learner` subcommands.
 //!
 //! It receives command-line arguments and scenario files, and produces tables or JSON on stdout
 //! and pictures on disk.
@@ -10,6 +11,7 @@
 mod bench;
 mod eval;
 mod render;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -36,6 +38,14 @@ enum Command {
         #[command(subcommand)]
         what: bench::BenchWhat,
     },
+    /// Train a policy: one learner and N actor processes over iceoryx2 shared memory.
+    Train(train::TrainArgs),
+    /// An actor process (started by `train`).
+    #[command(hide = true)]
+    Actor(sitecrew_actor::ActorArgs),
+    /// The learner process (started by `train`).
+    #[command(hide = true)]
+    Learner(sitecrew_learner::process::LearnerArgs),
 }
 
 fn main() {
@@ -68,5 +78,12 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => eval::run(args),
         Command::Render(args) => render::run(args),
         Command::Bench { what } => bench::run(what),
+        Command::Train(args) => train::run(args),
+        Command::Actor(args) => {
+            let report = sitecrew_actor::process::run(&args)?;
+            println!("{}", report.json(&args));
+            Ok(())
+        }
+        Command::Learner(args) => Ok(sitecrew_learner::process::run(&args)?),
     }
 }

@@ -1,0 +1,385 @@
+//! The actor process: steps a `VecEnv`, acts with the latest weights, and writes every step
+//! straight into a loaned iceoryx2 rollout chunk.
+//!
+//! One chunk is `T` steps of every robot of every environment. For each step `t`:
+//! 1. if newer weights have arrived, switch to them (hot swap) — steps are tagged with the version
+//!    that acted;
+//! 2. one batched forward pass of the policy over every robot reads `obs[t]` in place from the
+//!    chunk, one of the critic reads `state[t]`; the kernel samples the task choice and drive
+//!    action and writes them, their log-probability and the value into the chunk;
+//! 3. the environments step and write the next observation into `obs[t + 1]` of the same chunk
+//!    (no intermediate copy; only the observation after the last step goes to a local buffer, it
+//!    becomes `obs[0]` of the next chunk), the rewards and reward terms into `reward[t]` and
+//!    `terms[t]`;
+//! 4. finished episodes are published as [`EpisodeStat`]s.
+//!
+//! After `T` steps the critic input after the last step goes into `next_state` and its value
+//! under the actor's critic copy into `next_value` (the GAE bootstrap), and the chunk is sent. The critic input of a robot is its environment's global
+//! state followed by the robot's one-hot index (agent-specific global state, as MAPPO does).
+
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+use sitecrew_env::{Actions, EndReason, EpisodeMetrics, N_TERMS, Scenario, StepOut, VecEnv};
+use sitecrew_ipc_schema::stats::{END_COLLISION, END_DONE, END_TIMEOUT};
+use sitecrew_ipc_schema::{
+    Command, ControlSubscriber, EpisodePublisher, EpisodeStat, IpcContext, IpcError, MAX_ROBOTS, MAX_TERMS, ModelDims,
+    RolloutDims, RolloutPublisher, WeightsSample, WeightsSubscriber,
+};
+
+use crate::kernel::{self, KernelError, Scratch};
+
+/// Command-line arguments of an actor process.
+#[derive(Args, Debug, Clone)]
+pub struct ActorArgs {
+    /// Run id: the iceoryx2 prefix and service names of the run.
+    #[arg(long)]
+    pub run: String,
+    /// This actor's id within the run.
+    #[arg(long)]
+    pub actor_id: u32,
+    /// How many times this actor id has been started (restarts count up).
+    #[arg(long, default_value_t = 0)]
+    pub incarnation: u32,
+    /// Embedded scenario name or path to a scenario TOML file.
+    #[arg(long, default_value = "default")]
+    pub scenario: String,
+    /// Environments stepped together.
+    #[arg(long, default_value_t = 32)]
+    pub envs: usize,
+    /// Steps per rollout chunk (T).
+    #[arg(long, default_value_t = 32)]
+    pub steps: usize,
+    /// Hidden units of the policy and critic (must match the learner's).
+    #[arg(long, default_value_t = 64)]
+    pub hidden: u32,
+    /// Seed of the environments and of action sampling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// How long to wait for the learner (its rollout subscription and first weights), seconds.
+    #[arg(long, default_value_t = 60.0)]
+    pub connect_timeout_s: f64,
+}
+
+/// What went wrong in an actor.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// The scenario or a buffer was refused.
+    #[error(transparent)]
+    Env(#[from] sitecrew_env::EnvError),
+    /// The scenario did not load.
+    #[error(transparent)]
+    Scenario(#[from] sitecrew_env::ScenarioError),
+    /// The shared-memory bus failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// The inference kernel refused a buffer.
+    #[error(transparent)]
+    Kernel(#[from] KernelError),
+    /// The learner did not show up in time.
+    #[error("no {what} from the learner within {seconds} s")]
+    Timeout {
+        /// What was awaited.
+        what: &'static str,
+        /// How long.
+        seconds: f64,
+    },
+    /// Arguments that cannot work.
+    #[error("{0}")]
+    Args(String),
+}
+
+/// What an actor did before it stopped.
+#[derive(Debug, Clone, Default)]
+pub struct ActorReport {
+    /// Chunks sent.
+    pub chunks: u64,
+    /// Environment steps taken (of the whole `VecEnv`).
+    pub steps: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Weight versions switched to after the first.
+    pub swaps: u64,
+}
+
+impl ActorReport {
+    /// One JSON line for the actor's log: what it sent, for the run's accounting.
+    pub fn json(&self, args: &ActorArgs) -> String {
+        format!(
+            "{{\"actor\":{},\"incarnation\":{},\"chunks_sent\":{},\"steps\":{},\"episodes\":{},\"swaps\":{}}}",
+            args.actor_id, args.incarnation, self.chunks, self.steps, self.episodes, self.swaps
+        )
+    }
+}
+
+/// The dims of the model and of the rollout chunks for a scenario.
+pub fn dims_for(
+    scenario: &Scenario,
+    envs: usize,
+    steps: usize,
+    hidden: u32,
+) -> Result<(ModelDims, RolloutDims), ActorError> {
+    let site = sitecrew_env::Site::new(scenario.clone())?;
+    let d = sitecrew_env::Dims::new(scenario, site.topology.len(), envs);
+    let state = d.state + d.n_robots;
+    let to_u32 =
+        |v: usize, what: &str| u32::try_from(v).map_err(|_| ActorError::Args(format!("{what} {v} is too large")));
+    let model = ModelDims {
+        obs: to_u32(d.obs, "obs")?,
+        state: to_u32(state, "state")?,
+        hidden,
+        choices: to_u32(d.choices, "choices")?,
+        drive: to_u32(d.drive, "drive")?,
+    };
+    let rollout = RolloutDims {
+        steps: to_u32(steps, "steps")?,
+        envs: to_u32(envs, "envs")?,
+        robots: to_u32(d.n_robots, "robots")?,
+        obs: model.obs,
+        state: model.state,
+        choices: model.choices,
+        drive: model.drive,
+        terms: N_TERMS as u32,
+    };
+    Ok((model, rollout))
+}
+
+/// Writes each robot's critic input: its environment's global state, then its one-hot index.
+pub fn critic_inputs(env_state: &[f32], envs: usize, robots: usize, out: &mut [f32]) {
+    let s = env_state.len() / envs.max(1);
+    let width = s + robots;
+    for e in 0..envs {
+        for i in 0..robots {
+            let row = &mut out[(e * robots + i) * width..(e * robots + i + 1) * width];
+            row[..s].copy_from_slice(&env_state[e * s..(e + 1) * s]);
+            row[s..].fill(0.0);
+            row[s + i] = 1.0;
+        }
+    }
+}
+
+/// Fills an [`EpisodeStat`] from an episode's metrics.
+pub fn episode_stat(
+    m: &EpisodeMetrics,
+    actor_id: u32,
+    incarnation: u32,
+    env: usize,
+    version: u64,
+    episode: u64,
+) -> EpisodeStat {
+    let mut s = EpisodeStat {
+        actor_id,
+        incarnation,
+        env: env as u32,
+        success: m.success() as u32,
+        end_reason: match m.end {
+            EndReason::Done => END_DONE,
+            EndReason::Collision => END_COLLISION,
+            _ => END_TIMEOUT,
+        },
+        n_robots: m.robot_terms.len().min(MAX_ROBOTS) as u32,
+        n_terms: N_TERMS.min(MAX_TERMS) as u32,
+        steps: m.steps,
+        tasks_done: m.tasks_done,
+        tasks_total: m.tasks_total,
+        wrong_order: m.wrong_order,
+        no_task: m.no_task,
+        collisions: m.collisions,
+        policy_version: version,
+        episode,
+        makespan_s: m.makespan_s,
+        duration_s: m.duration_s,
+        distance_m: m.distance_m,
+        distance_ratio: m.distance_ratio(),
+        idle_fraction: m.idle_fraction,
+        team_return: m.team_return(),
+        ..EpisodeStat::default()
+    };
+    for (i, terms) in m.robot_terms.iter().enumerate().take(MAX_ROBOTS) {
+        for (k, v) in terms.iter().enumerate().take(MAX_TERMS) {
+            s.set_robot_return(i, k, *v);
+        }
+    }
+    s
+}
+
+/// Runs an actor until the orchestrator says stop (or the learner goes away and never returns).
+pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
+    if args.envs == 0 || args.steps == 0 {
+        return Err(ActorError::Args("--envs and --steps must be at least 1".into()));
+    }
+    let scenario = Scenario::load(&args.scenario)?;
+    let (model, rdims) = dims_for(&scenario, args.envs, args.steps, args.hidden)?;
+    let seed = args.seed ^ ((args.actor_id as u64) << 32) ^ ((args.incarnation as u64) << 48);
+    let mut env = VecEnv::new(scenario, args.envs, seed)?;
+    let d = env.dims();
+    let (n, e_n, t_n) = (d.agents(), d.num_envs, args.steps);
+    let (o, si, c, dr) = (d.obs, model.state as usize, d.choices, d.drive);
+    let timeout = Duration::from_secs_f64(args.connect_timeout_s.max(0.1));
+
+    let ctx = IpcContext::new(&args.run)?;
+    let mut rollouts = RolloutPublisher::new(&ctx, rdims, args.actor_id, args.incarnation)?;
+    let weights_sub = WeightsSubscriber::new(&ctx, model)?;
+    let episodes = EpisodePublisher::new(&ctx)?;
+    let control = ControlSubscriber::new(&ctx)?;
+    rollouts.wait_for_subscribers(1, timeout)?;
+    let Some(mut weights) = first_weights(&weights_sub, &control, args.actor_id, timeout)? else {
+        return Ok(ActorReport::default());
+    };
+    tracing::info!(actor = args.actor_id, incarnation = args.incarnation, version = weights.version(), "acting");
+
+    let mut rng = Pcg64Mcg::seed_from_u64(seed ^ 0xA5A5_5A5A);
+    let mut scratch = Scratch::new();
+    let mut obs_last = vec![0.0f32; n * o];
+    let mut env_state = vec![0.0f32; e_n * d.state];
+    let mut crit_last = vec![0.0f32; n * si];
+    let mut mask = vec![0u8; n * c];
+    let mut reward0 = vec![0.0f32; n];
+    let mut terms0 = vec![0.0f32; n * N_TERMS];
+    let mut terminated = vec![0u8; e_n];
+    let mut truncated = vec![0u8; e_n];
+    let mut choice = vec![0u32; n];
+    let mut logits = vec![0.0f32; n * c];
+    let mut mean = vec![0.0f32; n * dr];
+    env.reset(&mut StepOut {
+        obs: &mut obs_last,
+        state: &mut env_state,
+        mask: &mut mask,
+        reward: &mut reward0,
+        terms: &mut terms0,
+        terminated: &mut terminated,
+        truncated: &mut truncated,
+    })?;
+    critic_inputs(&env_state, e_n, d.n_robots, &mut crit_last);
+    let log_std_range = model.tensors()[8].range();
+    let mut report = ActorReport::default();
+    let mut paused = false;
+    loop {
+        match control.latest_for(args.actor_id)? {
+            Some(Command::Stop) => break,
+            Some(Command::Pause) => paused = true,
+            Some(Command::Resume) => paused = false,
+            None => {}
+        }
+        if paused {
+            control.wait_timeout(Duration::from_millis(50))?;
+            continue;
+        }
+        let mut chunk = rollouts.loan()?;
+        let layout = *chunk.layout();
+        let a = layout.arrays_mut(chunk.payload_mut());
+        a.obs[..n * o].copy_from_slice(&obs_last);
+        a.state[..n * si].copy_from_slice(&crit_last);
+        for (dst, &m) in a.mask[..n * c].iter_mut().zip(&mask) {
+            *dst = m as f32;
+        }
+        for t in 0..t_n {
+            if weights_sub.has_new()?
+                && let Some(w) = weights_sub.latest()?
+            {
+                if w.version() != weights.version() {
+                    report.swaps += 1;
+                }
+                weights = w;
+            }
+            a.policy_version[t] = weights.version() as f32;
+            let w = weights.weights();
+            let rows = t * n..(t + 1) * n;
+            kernel::forward(&model, w, &a.obs[t * n * o..(t + 1) * n * o], n, &mut scratch, &mut logits, &mut mean)?;
+            kernel::value(
+                &model,
+                w,
+                &a.state[t * n * si..(t + 1) * n * si],
+                n,
+                &mut scratch,
+                &mut a.value[rows.clone()],
+            )?;
+            kernel::sample(
+                &model,
+                &logits,
+                &mean,
+                &w[log_std_range.clone()],
+                &mask,
+                &mut rng,
+                &mut choice,
+                &mut a.drive[t * n * dr..(t + 1) * n * dr],
+                &mut a.logp[rows.clone()],
+            )?;
+            for (dst, &ch) in a.choice[rows.clone()].iter_mut().zip(&choice) {
+                *dst = ch as f32;
+            }
+            a.active[rows.clone()].fill(1.0);
+            let next_obs: &mut [f32] =
+                if t + 1 < t_n { &mut a.obs[(t + 1) * n * o..(t + 2) * n * o] } else { &mut obs_last };
+            env.step(
+                Actions { choice: &choice, drive: &a.drive[t * n * dr..(t + 1) * n * dr] },
+                &mut StepOut {
+                    obs: next_obs,
+                    state: &mut env_state,
+                    mask: &mut mask,
+                    reward: &mut a.reward[rows.clone()],
+                    terms: &mut a.terms[t * n * N_TERMS..(t + 1) * n * N_TERMS],
+                    terminated: &mut terminated,
+                    truncated: &mut truncated,
+                },
+            )?;
+            for (dst, &f) in a.done[t * e_n..(t + 1) * e_n].iter_mut().zip(&terminated) {
+                *dst = f as f32;
+            }
+            for (dst, &f) in a.truncated[t * e_n..(t + 1) * e_n].iter_mut().zip(&truncated) {
+                *dst = f as f32;
+            }
+            if t + 1 < t_n {
+                critic_inputs(&env_state, e_n, d.n_robots, &mut a.state[(t + 1) * n * si..(t + 2) * n * si]);
+                for (dst, &m) in a.mask[(t + 1) * n * c..(t + 2) * n * c].iter_mut().zip(&mask) {
+                    *dst = m as f32;
+                }
+            } else {
+                critic_inputs(&env_state, e_n, d.n_robots, &mut crit_last);
+            }
+            for &e in env.finished() {
+                let stat = episode_stat(
+                    env.last_episode(e),
+                    args.actor_id,
+                    args.incarnation,
+                    e,
+                    weights.version(),
+                    report.episodes,
+                );
+                episodes.send(&stat)?;
+                report.episodes += 1;
+            }
+            report.steps += 1;
+        }
+        a.next_state.copy_from_slice(&crit_last);
+        kernel::value(&model, weights.weights(), &crit_last, n, &mut scratch, a.next_value)?;
+        chunk.send()?;
+        report.chunks += 1;
+    }
+    tracing::info!(actor = args.actor_id, chunks = report.chunks, "stopped");
+    Ok(report)
+}
+
+/// Waits for the first weights; `None` when told to stop first.
+fn first_weights(
+    weights: &WeightsSubscriber,
+    control: &ControlSubscriber,
+    actor_id: u32,
+    timeout: Duration,
+) -> Result<Option<WeightsSample>, ActorError> {
+    let start = Instant::now();
+    loop {
+        if let Some(w) = weights.latest()? {
+            return Ok(Some(w));
+        }
+        if control.latest_for(actor_id)? == Some(Command::Stop) {
+            return Ok(None);
+        }
+        if start.elapsed() > timeout {
+            return Err(ActorError::Timeout { what: "weights", seconds: timeout.as_secs_f64() });
+        }
+        weights.wait_timeout(Duration::from_millis(20))?;
+    }
+}

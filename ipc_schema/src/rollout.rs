@@ -1,0 +1,1145 @@
+//! Rollout chunks, actors → learner: `T` steps of `E` environments of `R` robots in ONE `[f32]`
+//! payload behind a [`ChunkHeader`].
+//!
+//! **Layout.** [`RolloutLayout::new`] computes, from [`RolloutDims`], the offset and length of
+//! every array ([`Field`]) in the payload, in this order, each row-major with the step outermost:
+//!
+//! | field | shape | meaning |
+//! |---|---|---|
+//! | `obs` | T×E×R×obs | actor input per robot |
+//! | `state` | T×E×R×state | critic input per robot (centralized state) |
+//! | `mask` | T×E×R×choices | allowed task choices, 0/1 |
+//! | `choice` | T×E×R | task choice index taken |
+//! | `drive` | T×E×R×drive | drive action taken (pre-squash sample) |
+//! | `logp` | T×E×R | log π(choice, drive) under the behaviour policy |
+//! | `value` | T×E×R | V(state) under the behaviour critic |
+//! | `reward` | T×E×R | total reward of the step |
+//! | `terms` | T×E×R×terms | reward per term |
+//! | `done` | T×E | terminated after the step, 0/1 |
+//! | `truncated` | T×E | truncated after the step, 0/1 |
+//! | `active` | T×E×R | robot takes part, 0/1 |
+//! | `policy_version` | T | weights version that acted at the step |
+//! | `next_value` | E×R | V of the observation after step T (GAE bootstrap) |
+//! | `next_state` | E×R×state | critic input after step T (for a learner that recomputes values) |
+//!
+//! **Everything is f32.** Choice indices, 0/1 flags and policy versions are small integers, which
+//! f32 holds exactly up to 2²⁴ = 16 777 216 (choices and flags never come near; policy versions
+//! beyond that lose exactness in the per-step array, while the header's `policy_version_min/max`
+//! stay exact u64). Readers convert with `as u32` / `!= 0.0`.
+//!
+//! **Zero copy.** [`RolloutPublisher::loan`] hands out the chunk in shared memory; the actor's
+//! environments write into its arrays in place ([`RolloutChunkMut::arrays_mut`]), and
+//! [`RolloutChunkMut::send`] only passes an offset. The learner reads the same memory through
+//! [`RolloutChunk`].
+//!
+//! **Lossless by default.** The service has safe overflow off and publishers use
+//! `BackpressureStrategy::RetryUntilDelivered`: when a subscriber's buffer is full, `send` waits
+//! until the learner has taken a chunk (it stops waiting if the subscriber goes away).
+//!
+//! **The handshake.** iceoryx2 0.10 only waits for a subscriber whose side of the connection is
+//! open: until the subscriber has run its own connection update, a publisher that finds the buffer
+//! full *drops* the chunk (`NoConnectedReceiverAndBufferIsFull`; `send` counts 0 for it), and a
+//! chunk sent while no subscriber exists reaches nobody. So an actor calls
+//! [`RolloutPublisher::wait_for_subscribers`] before its first chunk: it wakes the learner through
+//! `rollouts-ready` and waits for an acknowledgement on `rollouts-ack`, which
+//! [`RolloutSubscriber`] publishes for every publisher only after its connection update has
+//! opened the connection to it. After that, nothing is lost. [`SeqTracker`] finds gaps by
+//! sequence number.
+
+use std::cell::{Cell, RefCell};
+use std::collections::{HashMap, HashSet};
+use std::ops::Range;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use crate::error::{IpcError, Result, check_schema};
+use crate::run::{Channel, IpcContext};
+use crate::wake::{Wake, WakeListener};
+
+/// Sizes of a rollout chunk. All fields are u32 so the struct can sit in a message header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct RolloutDims {
+    /// Steps per chunk (T).
+    pub steps: u32,
+    /// Environments of the actor's `VecEnv` (E).
+    pub envs: u32,
+    /// Robots per environment (R).
+    pub robots: u32,
+    /// Observation length per robot.
+    pub obs: u32,
+    /// Critic input length per robot.
+    pub state: u32,
+    /// Task choices (K candidates + wait).
+    pub choices: u32,
+    /// Drive action dimensions.
+    pub drive: u32,
+    /// Reward terms.
+    pub terms: u32,
+}
+
+impl RolloutDims {
+    /// The fields with their names, in header order.
+    pub fn named(&self) -> [(&'static str, u32); 8] {
+        [
+            ("dims.steps", self.steps),
+            ("dims.envs", self.envs),
+            ("dims.robots", self.robots),
+            ("dims.obs", self.obs),
+            ("dims.state", self.state),
+            ("dims.choices", self.choices),
+            ("dims.drive", self.drive),
+            ("dims.terms", self.terms),
+        ]
+    }
+}
+
+/// One array of a rollout chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Field {
+    /// Observations, T×E×R×obs.
+    Obs,
+    /// Critic inputs, T×E×R×state.
+    State,
+    /// Action masks, T×E×R×choices.
+    Mask,
+    /// Task choice indices, T×E×R.
+    Choice,
+    /// Drive actions, T×E×R×drive.
+    Drive,
+    /// Log-probabilities of the actions taken, T×E×R.
+    LogProb,
+    /// Critic values, T×E×R.
+    Value,
+    /// Total rewards, T×E×R.
+    Reward,
+    /// Rewards per term, T×E×R×terms.
+    Terms,
+    /// Terminated flags, T×E.
+    Done,
+    /// Truncated flags, T×E.
+    Truncated,
+    /// Active-robot mask, T×E×R.
+    Active,
+    /// Policy version per step, T.
+    PolicyVersion,
+    /// Bootstrap values after the last step, E×R.
+    NextValue,
+    /// Critic inputs after the last step, E×R×state.
+    NextState,
+}
+
+impl Field {
+    /// Every field, in payload order.
+    pub const ALL: [Field; 15] = [
+        Field::Obs,
+        Field::State,
+        Field::Mask,
+        Field::Choice,
+        Field::Drive,
+        Field::LogProb,
+        Field::Value,
+        Field::Reward,
+        Field::Terms,
+        Field::Done,
+        Field::Truncated,
+        Field::Active,
+        Field::PolicyVersion,
+        Field::NextValue,
+        Field::NextState,
+    ];
+
+    /// Its name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Field::Obs => "obs",
+            Field::State => "state",
+            Field::Mask => "mask",
+            Field::Choice => "choice",
+            Field::Drive => "drive",
+            Field::LogProb => "logp",
+            Field::Value => "value",
+            Field::Reward => "reward",
+            Field::Terms => "terms",
+            Field::Done => "done",
+            Field::Truncated => "truncated",
+            Field::Active => "active",
+            Field::PolicyVersion => "policy_version",
+            Field::NextValue => "next_value",
+            Field::NextState => "next_state",
+        }
+    }
+
+    fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// Floats a chunk may hold (4 GiB); larger dims are refused.
+pub const MAX_CHUNK_FLOATS: usize = 1 << 30;
+
+/// Offsets and lengths of every array in a chunk's payload; both ends compute it from the dims.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RolloutLayout {
+    dims: RolloutDims,
+    /// Rows (steps) of each field: T, or 1 for `next_value`.
+    rows: [usize; 15],
+    /// Elements per row of each field.
+    per_row: [usize; 15],
+    /// Start of each field, and the total at the end.
+    offsets: [usize; 16],
+}
+
+impl RolloutLayout {
+    /// The layout of `dims`. Steps, envs, robots, obs, state and choices must be at least 1
+    /// (drive and terms may be 0), and the chunk at most [`MAX_CHUNK_FLOATS`].
+    pub fn new(dims: RolloutDims) -> Result<Self> {
+        for (name, v) in &dims.named()[..6] {
+            if *v == 0 {
+                return Err(IpcError::InvalidDims { reason: format!("{name} is 0") });
+            }
+        }
+        let d = |v: u32| v as u64;
+        let (t, e, r) = (d(dims.steps), d(dims.envs), d(dims.robots));
+        let er = e * r;
+        let rows_per = |f: Field| -> (u64, u64) {
+            match f {
+                Field::Obs => (t, er * d(dims.obs)),
+                Field::State => (t, er * d(dims.state)),
+                Field::Mask => (t, er * d(dims.choices)),
+                Field::Choice | Field::LogProb | Field::Value | Field::Reward | Field::Active => (t, er),
+                Field::Drive => (t, er * d(dims.drive)),
+                Field::Terms => (t, er * d(dims.terms)),
+                Field::Done | Field::Truncated => (t, e),
+                Field::PolicyVersion => (t, 1),
+                Field::NextValue => (1, er),
+                Field::NextState => (1, er * d(dims.state)),
+            }
+        };
+        let mut total: u64 = 0;
+        let mut rows = [0; 15];
+        let mut per_row = [0; 15];
+        let mut offsets = [0; 16];
+        for f in Field::ALL {
+            let (nr, np) = rows_per(f);
+            offsets[f.index()] = total as usize;
+            total += nr * np;
+            if total > MAX_CHUNK_FLOATS as u64 {
+                return Err(IpcError::InvalidDims {
+                    reason: format!("a chunk of {dims:?} holds more than {MAX_CHUNK_FLOATS} floats"),
+                });
+            }
+            rows[f.index()] = nr as usize;
+            per_row[f.index()] = np as usize;
+        }
+        offsets[15] = total as usize;
+        Ok(Self { dims, rows, per_row, offsets })
+    }
+
+    /// The dims it was computed from.
+    pub fn dims(&self) -> RolloutDims {
+        self.dims
+    }
+
+    /// Floats in the payload.
+    pub fn len(&self) -> usize {
+        self.offsets[15]
+    }
+
+    /// Whether the payload is empty (never, for valid dims).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Bytes of the payload.
+    pub fn bytes(&self) -> usize {
+        self.len() * size_of::<f32>()
+    }
+
+    /// Where `field` lies in the payload.
+    pub fn range(&self, field: Field) -> Range<usize> {
+        let i = field.index();
+        self.offsets[i]..self.offsets[i + 1]
+    }
+
+    /// Rows of `field`: T, or 1 for [`Field::NextValue`] and [`Field::NextState`].
+    pub fn rows(&self, field: Field) -> usize {
+        self.rows[field.index()]
+    }
+
+    /// Elements per step (row) of `field`, e.g. E×R×obs for [`Field::Obs`].
+    pub fn per_step(&self, field: Field) -> usize {
+        self.per_row[field.index()]
+    }
+
+    /// Where step `t` of `field` lies in the payload (`t` < [`Self::rows`]).
+    pub fn step_range(&self, field: Field, t: usize) -> Range<usize> {
+        let n = self.per_step(field);
+        let start = self.offsets[field.index()] + t * n;
+        start..start + n
+    }
+
+    /// A hash of the layout (FNV-1a over the dims and the field names in order), carried in every
+    /// chunk header so a receiver can refuse chunks of another shape.
+    pub fn hash(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |bytes: &[u8]| {
+            for &b in bytes {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        };
+        for (_, v) in self.dims.named() {
+            eat(&v.to_le_bytes());
+        }
+        for f in Field::ALL {
+            eat(f.name().as_bytes());
+        }
+        h
+    }
+
+    /// The arrays of a payload of this layout (`payload.len()` must equal [`Self::len`]).
+    pub fn arrays<'a>(&self, payload: &'a [f32]) -> RolloutArrays<'a> {
+        let mut rest = payload;
+        let mut take = |f: Field| {
+            let (head, tail) = rest.split_at(self.range(f).len());
+            rest = tail;
+            head
+        };
+        RolloutArrays {
+            obs: take(Field::Obs),
+            state: take(Field::State),
+            mask: take(Field::Mask),
+            choice: take(Field::Choice),
+            drive: take(Field::Drive),
+            logp: take(Field::LogProb),
+            value: take(Field::Value),
+            reward: take(Field::Reward),
+            terms: take(Field::Terms),
+            done: take(Field::Done),
+            truncated: take(Field::Truncated),
+            active: take(Field::Active),
+            policy_version: take(Field::PolicyVersion),
+            next_value: take(Field::NextValue),
+            next_state: take(Field::NextState),
+        }
+    }
+
+    /// The arrays of a payload of this layout, mutable and disjoint (`payload.len()` must equal
+    /// [`Self::len`]).
+    pub fn arrays_mut<'a>(&self, payload: &'a mut [f32]) -> RolloutArraysMut<'a> {
+        let mut rest = payload;
+        let mut take = |f: Field| {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(self.range(f).len());
+            rest = tail;
+            head
+        };
+        RolloutArraysMut {
+            layout: *self,
+            obs: take(Field::Obs),
+            state: take(Field::State),
+            mask: take(Field::Mask),
+            choice: take(Field::Choice),
+            drive: take(Field::Drive),
+            logp: take(Field::LogProb),
+            value: take(Field::Value),
+            reward: take(Field::Reward),
+            terms: take(Field::Terms),
+            done: take(Field::Done),
+            truncated: take(Field::Truncated),
+            active: take(Field::Active),
+            policy_version: take(Field::PolicyVersion),
+            next_value: take(Field::NextValue),
+            next_state: take(Field::NextState),
+        }
+    }
+
+    /// Checks a received header and payload length against this layout, field by field; the
+    /// error names the first field that differs.
+    pub fn validate(&self, schema_version: u32, header: &ChunkHeader, payload_len: usize) -> Result<()> {
+        check_schema(schema_version, header.schema_version)
+            .map_err(|error| IpcError::Schema { service: "rollout chunk header".into(), error })?;
+        let bad = |field, expected: u64, got: u64| IpcError::InvalidMessage {
+            message: "rollout chunk",
+            field,
+            expected,
+            got,
+        };
+        for ((field, ours), (_, theirs)) in self.dims.named().into_iter().zip(header.dims.named()) {
+            if ours != theirs {
+                return Err(bad(field, ours as u64, theirs as u64));
+            }
+        }
+        if header.layout_hash != self.hash() {
+            return Err(bad("layout_hash", self.hash(), header.layout_hash));
+        }
+        if header.payload_len != self.len() as u64 {
+            return Err(bad("payload_len", self.len() as u64, header.payload_len));
+        }
+        if payload_len != self.len() {
+            return Err(bad("payload length", self.len() as u64, payload_len as u64));
+        }
+        if header.policy_version_min > header.policy_version_max {
+            return Err(bad("policy_version_min", header.policy_version_max, header.policy_version_min));
+        }
+        Ok(())
+    }
+}
+
+/// Read-only views of every array of a chunk (see the table in [`crate::rollout`]).
+#[derive(Debug, Clone, Copy)]
+#[allow(missing_docs)]
+pub struct RolloutArrays<'a> {
+    pub obs: &'a [f32],
+    pub state: &'a [f32],
+    pub mask: &'a [f32],
+    pub choice: &'a [f32],
+    pub drive: &'a [f32],
+    pub logp: &'a [f32],
+    pub value: &'a [f32],
+    pub reward: &'a [f32],
+    pub terms: &'a [f32],
+    pub done: &'a [f32],
+    pub truncated: &'a [f32],
+    pub active: &'a [f32],
+    pub policy_version: &'a [f32],
+    pub next_value: &'a [f32],
+    pub next_state: &'a [f32],
+}
+
+/// Mutable, disjoint views of every array of a chunk, for writing in place.
+#[derive(Debug)]
+#[allow(missing_docs)]
+pub struct RolloutArraysMut<'a> {
+    layout: RolloutLayout,
+    pub obs: &'a mut [f32],
+    pub state: &'a mut [f32],
+    pub mask: &'a mut [f32],
+    pub choice: &'a mut [f32],
+    pub drive: &'a mut [f32],
+    pub logp: &'a mut [f32],
+    pub value: &'a mut [f32],
+    pub reward: &'a mut [f32],
+    pub terms: &'a mut [f32],
+    pub done: &'a mut [f32],
+    pub truncated: &'a mut [f32],
+    pub active: &'a mut [f32],
+    pub policy_version: &'a mut [f32],
+    pub next_value: &'a mut [f32],
+    pub next_state: &'a mut [f32],
+}
+
+/// Mutable views of one step of every step-indexed array (what one `VecEnv::step` and one policy
+/// forward pass write).
+#[derive(Debug)]
+#[allow(missing_docs)]
+pub struct StepMut<'s> {
+    pub obs: &'s mut [f32],
+    pub state: &'s mut [f32],
+    pub mask: &'s mut [f32],
+    pub choice: &'s mut [f32],
+    pub drive: &'s mut [f32],
+    pub logp: &'s mut [f32],
+    pub value: &'s mut [f32],
+    pub reward: &'s mut [f32],
+    pub terms: &'s mut [f32],
+    pub done: &'s mut [f32],
+    pub truncated: &'s mut [f32],
+    pub active: &'s mut [f32],
+    pub policy_version: &'s mut f32,
+}
+
+impl RolloutArraysMut<'_> {
+    /// Step `t` (< T) of every step-indexed array.
+    pub fn step(&mut self, t: usize) -> StepMut<'_> {
+        let l = self.layout;
+        let at = |f: Field| {
+            let n = l.per_step(f);
+            t * n..(t + 1) * n
+        };
+        StepMut {
+            obs: &mut self.obs[at(Field::Obs)],
+            state: &mut self.state[at(Field::State)],
+            mask: &mut self.mask[at(Field::Mask)],
+            choice: &mut self.choice[at(Field::Choice)],
+            drive: &mut self.drive[at(Field::Drive)],
+            logp: &mut self.logp[at(Field::LogProb)],
+            value: &mut self.value[at(Field::Value)],
+            reward: &mut self.reward[at(Field::Reward)],
+            terms: &mut self.terms[at(Field::Terms)],
+            done: &mut self.done[at(Field::Done)],
+            truncated: &mut self.truncated[at(Field::Truncated)],
+            active: &mut self.active[at(Field::Active)],
+            policy_version: &mut self.policy_version[t],
+        }
+    }
+}
+
+/// The per-chunk user header. `#[repr(C)]`, no padding (88 bytes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct ChunkHeader {
+    /// [`crate::SCHEMA_VERSION`] of the sender.
+    pub schema_version: u32,
+    /// Which actor sent it.
+    pub actor_id: u32,
+    /// Which life of that actor (bumped on every restart), so a restarted actor's `seq` starting
+    /// over is not a duplicate.
+    pub incarnation: u32,
+    /// Reserved, 0.
+    pub flags: u32,
+    /// Per (actor, incarnation) sequence number, from 0, one per chunk sent.
+    pub seq: u64,
+    /// Lowest policy version of the chunk's steps.
+    pub policy_version_min: u64,
+    /// Highest policy version of the chunk's steps.
+    pub policy_version_max: u64,
+    /// Floats in the payload.
+    pub payload_len: u64,
+    /// [`RolloutLayout::hash`].
+    pub layout_hash: u64,
+    /// The dims of the chunk.
+    pub dims: RolloutDims,
+}
+
+/// Service-level settings of the rollout service; every process of a run must use the same.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RolloutOptions {
+    /// Actors (publishers) the service takes.
+    pub max_publishers: usize,
+    /// Subscribers (the learner, a monitor).
+    pub max_subscribers: usize,
+    /// Largest subscriber buffer, in chunks per actor.
+    pub max_buffer: usize,
+    /// Safe overflow off + `RetryUntilDelivered` (true, the default) or safe overflow on: a slow
+    /// learner loses the oldest chunks and actors never wait (for measurements only).
+    pub lossless: bool,
+}
+
+impl Default for RolloutOptions {
+    fn default() -> Self {
+        Self { max_publishers: 64, max_subscribers: 2, max_buffer: 16, lossless: true }
+    }
+}
+
+type Factory = PubSubFactory<ipc::Service, [f32], ChunkHeader>;
+
+/// "Subscriber `subscriber_id` has opened its connection to publisher `publisher_id`" (the
+/// iceoryx2 port ids, as two u64 halves each).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct RolloutAck {
+    /// [`crate::SCHEMA_VERSION`] of the learner.
+    pub schema_version: u32,
+    /// Reserved, 0.
+    pub reserved: u32,
+    /// Low half of the publisher's port id.
+    pub publisher_lo: u64,
+    /// High half of the publisher's port id.
+    pub publisher_hi: u64,
+    /// Low half of the subscriber's port id.
+    pub subscriber_lo: u64,
+    /// High half of the subscriber's port id.
+    pub subscriber_hi: u64,
+}
+
+fn halves(v: u128) -> (u64, u64) {
+    (v as u64, (v >> 64) as u64)
+}
+
+fn join(lo: u64, hi: u64) -> u128 {
+    (hi as u128) << 64 | lo as u128
+}
+
+/// Acks an actor's ack subscriber can hold before the oldest is overwritten.
+const ACK_BUFFER: usize = 256;
+
+type AckFactory = PubSubFactory<ipc::Service, RolloutAck, ()>;
+
+fn open_acks(ctx: &IpcContext, options: &RolloutOptions) -> Result<AckFactory> {
+    ctx.check_peer_schema(Channel::RolloutsAck, MessagingPattern::PublishSubscribe)?;
+    let name = ctx.iox_service_name(Channel::RolloutsAck)?;
+    ctx.node()
+        .service_builder(&name)
+        .publish_subscribe::<RolloutAck>()
+        .enable_safe_overflow(true)
+        .history_size(0)
+        .subscriber_max_buffer_size(ACK_BUFFER)
+        .subscriber_max_borrowed_samples(1)
+        .max_publishers(options.max_subscribers)
+        .max_subscribers(options.max_publishers)
+        .max_nodes(options.max_publishers + options.max_subscribers + 8)
+        .open_or_create_with_attributes(&ctx.schema_verifier()?)
+        .map_err(|e| IpcError::ipc(format!("open service {name}"), e))
+}
+
+fn open_rollouts(ctx: &IpcContext, options: &RolloutOptions) -> Result<Factory> {
+    ctx.check_peer_schema(Channel::Rollouts, MessagingPattern::PublishSubscribe)?;
+    let name = ctx.iox_service_name(Channel::Rollouts)?;
+    ctx.node()
+        .service_builder(&name)
+        .publish_subscribe::<[f32]>()
+        .user_header::<ChunkHeader>()
+        .enable_safe_overflow(!options.lossless)
+        .history_size(0)
+        .subscriber_max_buffer_size(options.max_buffer)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(options.max_publishers)
+        .max_subscribers(options.max_subscribers)
+        .max_nodes(options.max_publishers + options.max_subscribers + 8)
+        .open_or_create_with_attributes(&ctx.schema_verifier()?)
+        .map_err(|e| IpcError::ipc(format!("open service {name}"), e))
+}
+
+/// An actor's end of the rollout service.
+#[derive(Debug)]
+pub struct RolloutPublisher {
+    layout: RolloutLayout,
+    template: ChunkHeader,
+    next_seq: u64,
+    publisher: Publisher<ipc::Service, [f32], ChunkHeader>,
+    service: Factory,
+    wake: Wake,
+    acks: Subscriber<ipc::Service, RolloutAck, ()>,
+    acked_by: HashSet<u128>,
+    _ack_service: AckFactory,
+}
+
+impl RolloutPublisher {
+    /// Opens (or creates) the run's rollout service with the default [`RolloutOptions`].
+    pub fn new(ctx: &IpcContext, dims: RolloutDims, actor_id: u32, incarnation: u32) -> Result<Self> {
+        Self::with_options(ctx, dims, actor_id, incarnation, RolloutOptions::default())
+    }
+
+    /// Opens (or creates) the run's rollout service with `options`.
+    pub fn with_options(
+        ctx: &IpcContext,
+        dims: RolloutDims,
+        actor_id: u32,
+        incarnation: u32,
+        options: RolloutOptions,
+    ) -> Result<Self> {
+        let layout = RolloutLayout::new(dims)?;
+        // The ack subscriber exists before the publisher, so no ack for it can come too early.
+        let ack_service = open_acks(ctx, &options)?;
+        let acks = ack_service.subscriber_builder().buffer_size(ACK_BUFFER).create().map_err(|e| {
+            IpcError::ipc(format!("create a subscriber on {}", ctx.service_name(Channel::RolloutsAck)), e)
+        })?;
+        let service = open_rollouts(ctx, &options)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(layout.len())
+            .allocation_strategy(AllocationStrategy::Static)
+            .backpressure_strategy(if options.lossless {
+                BackpressureStrategy::RetryUntilDelivered
+            } else {
+                BackpressureStrategy::DiscardData
+            })
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| IpcError::ipc(format!("create a publisher on {}", ctx.service_name(Channel::Rollouts)), e))?;
+        let wake = Wake::new(ctx, Channel::RolloutsReady)?;
+        let template = ChunkHeader {
+            schema_version: ctx.schema_version(),
+            actor_id,
+            incarnation,
+            flags: 0,
+            seq: 0,
+            policy_version_min: 0,
+            policy_version_max: 0,
+            payload_len: layout.len() as u64,
+            layout_hash: layout.hash(),
+            dims,
+        };
+        Ok(Self {
+            layout,
+            template,
+            next_seq: 0,
+            publisher,
+            service,
+            wake,
+            acks,
+            acked_by: HashSet::new(),
+            _ack_service: ack_service,
+        })
+    }
+
+    /// The layout of its chunks.
+    pub fn layout(&self) -> &RolloutLayout {
+        &self.layout
+    }
+
+    /// The sequence number the next chunk gets.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    /// Subscribers of the rollout service now.
+    pub fn subscribers(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+
+    /// Subscribers that have acknowledged their connection to this publisher and still exist.
+    pub fn connected_subscribers(&mut self) -> Result<usize> {
+        let me = self.publisher.id().value();
+        while let Some(ack) = self.acks.receive().map_err(|e| IpcError::ipc("receive a rollout ack", e))? {
+            if join(ack.publisher_lo, ack.publisher_hi) == me {
+                self.acked_by.insert(join(ack.subscriber_lo, ack.subscriber_hi));
+            }
+        }
+        let mut alive = HashSet::new();
+        self.service.dynamic_config().list_subscribers(|d| {
+            alive.insert(d.subscriber_id.value());
+            CallbackProgression::Continue
+        });
+        self.acked_by.retain(|id| alive.contains(id));
+        Ok(self.acked_by.len())
+    }
+
+    /// Waits until at least `n` subscribers have opened their connection to this publisher (the
+    /// handshake of [`crate::rollout`]), waking the learner meanwhile. Call it before the first
+    /// chunk and after a learner restart; from then on no chunk is lost.
+    pub fn wait_for_subscribers(&mut self, n: usize, timeout: Duration) -> Result<()> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if self.connected_subscribers()? >= n {
+                return self
+                    .publisher
+                    .update_connections()
+                    .map_err(|e| IpcError::ipc("connect to the rollout subscribers", e));
+            }
+            if Instant::now() >= deadline {
+                return Err(IpcError::Timeout { what: format!("{n} connected rollout subscriber(s)") });
+            }
+            self.wake.notify()?;
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// Loans the next chunk in shared memory, zero-filled, its header filled (seq included).
+    pub fn loan(&mut self) -> Result<RolloutChunkMut<'_>> {
+        let mut sample =
+            self.publisher.loan_slice(self.layout.len()).map_err(|e| IpcError::ipc("loan a rollout chunk", e))?;
+        *sample.user_header_mut() = ChunkHeader { seq: self.next_seq, ..self.template };
+        Ok(RolloutChunkMut { sample, owner: self })
+    }
+}
+
+/// A loaned chunk: write the arrays in place, then [`send`](Self::send) it. Dropping it unsent
+/// returns the memory and uses no sequence number.
+#[derive(Debug)]
+pub struct RolloutChunkMut<'p> {
+    sample: SampleMut<ipc::Service, [f32], ChunkHeader>,
+    owner: &'p mut RolloutPublisher,
+}
+
+impl RolloutChunkMut<'_> {
+    /// Its header.
+    pub fn header(&self) -> &ChunkHeader {
+        self.sample.user_header()
+    }
+
+    /// Its header, mutable. The identity fields (schema version, dims, hash, length) are filled;
+    /// changing them makes the receiver refuse the chunk.
+    pub fn header_mut(&mut self) -> &mut ChunkHeader {
+        self.sample.user_header_mut()
+    }
+
+    /// The layout.
+    pub fn layout(&self) -> &RolloutLayout {
+        &self.owner.layout
+    }
+
+    /// The whole payload.
+    pub fn payload(&self) -> &[f32] {
+        self.sample.payload()
+    }
+
+    /// The whole payload, mutable.
+    pub fn payload_mut(&mut self) -> &mut [f32] {
+        self.sample.payload_mut()
+    }
+
+    /// Mutable views of every array.
+    pub fn arrays_mut(&mut self) -> RolloutArraysMut<'_> {
+        let layout = self.owner.layout;
+        layout.arrays_mut(self.sample.payload_mut())
+    }
+
+    /// Sends it: sets `policy_version_min/max` from the per-step `policy_version` array, passes
+    /// the chunk to every subscriber (waiting while a lossless subscriber's buffer is full), wakes
+    /// the learner, and returns how many subscribers got it.
+    pub fn send(mut self) -> Result<usize> {
+        let layout = self.owner.layout;
+        let versions = &self.sample.payload()[layout.range(Field::PolicyVersion)];
+        let (lo, hi) = versions.iter().fold((u64::MAX, 0u64), |(lo, hi), &v| (lo.min(v as u64), hi.max(v as u64)));
+        let header = self.sample.user_header_mut();
+        header.policy_version_min = lo;
+        header.policy_version_max = hi;
+        let seq = header.seq;
+        let receivers = self.sample.send().map_err(|e| IpcError::ipc(format!("send rollout chunk {seq}"), e))?;
+        self.owner.next_seq = seq + 1;
+        self.owner.wake.notify()?;
+        Ok(receivers)
+    }
+}
+
+/// The learner's end of the rollout service.
+#[derive(Debug)]
+pub struct RolloutSubscriber {
+    layout: RolloutLayout,
+    schema_version: u32,
+    subscriber: Subscriber<ipc::Service, [f32], ChunkHeader>,
+    service: Factory,
+    wake: WakeListener,
+    ack: Publisher<ipc::Service, RolloutAck, ()>,
+    acked: RefCell<HashSet<u128>>,
+    receives: Cell<u32>,
+    _ack_service: AckFactory,
+}
+
+/// [`RolloutSubscriber::receive`] runs the handshake at least every this many calls.
+const CONNECT_EVERY: u32 = 64;
+
+impl RolloutSubscriber {
+    /// Opens (or creates) the run's rollout service with the default [`RolloutOptions`]; `buffer`
+    /// is how many chunks per actor may wait (1 ..= `max_buffer`).
+    pub fn new(ctx: &IpcContext, dims: RolloutDims, buffer: usize) -> Result<Self> {
+        Self::with_options(ctx, dims, buffer, RolloutOptions::default())
+    }
+
+    /// Opens (or creates) the run's rollout service with `options`.
+    pub fn with_options(ctx: &IpcContext, dims: RolloutDims, buffer: usize, options: RolloutOptions) -> Result<Self> {
+        let layout = RolloutLayout::new(dims)?;
+        let service = open_rollouts(ctx, &options)?;
+        let subscriber =
+            service.subscriber_builder().buffer_size(buffer).create().map_err(|e| {
+                IpcError::ipc(format!("create a subscriber on {}", ctx.service_name(Channel::Rollouts)), e)
+            })?;
+        let wake = WakeListener::new(ctx, Channel::RolloutsReady)?;
+        let ack_service = open_acks(ctx, &options)?;
+        let ack = ack_service.publisher_builder().create().map_err(|e| {
+            IpcError::ipc(format!("create a publisher on {}", ctx.service_name(Channel::RolloutsAck)), e)
+        })?;
+        let sub = Self {
+            layout,
+            schema_version: ctx.schema_version(),
+            subscriber,
+            service,
+            wake,
+            ack,
+            acked: RefCell::new(HashSet::new()),
+            receives: Cell::new(0),
+            _ack_service: ack_service,
+        };
+        sub.connect()?;
+        Ok(sub)
+    }
+
+    /// Opens the connections to every publisher registered now and acknowledges the new ones
+    /// (the handshake of [`crate::rollout`]). `receive`, `has_chunks` and `wait_timeout` call it.
+    pub fn connect(&self) -> Result<()> {
+        // Listed before the update, so every listed publisher is connected after it.
+        let mut ids = Vec::new();
+        self.service.dynamic_config().list_publishers(|d| {
+            ids.push(d.publisher_id.value());
+            CallbackProgression::Continue
+        });
+        self.subscriber.update_connections().map_err(|e| IpcError::ipc("connect to the rollout publishers", e))?;
+        let (subscriber_lo, subscriber_hi) = halves(self.subscriber.id().value());
+        let mut acked = self.acked.borrow_mut();
+        acked.retain(|id| ids.contains(id));
+        for id in ids {
+            if acked.insert(id) {
+                let (publisher_lo, publisher_hi) = halves(id);
+                let ack = RolloutAck {
+                    schema_version: self.schema_version,
+                    reserved: 0,
+                    publisher_lo,
+                    publisher_hi,
+                    subscriber_lo,
+                    subscriber_hi,
+                };
+                self.ack.send_copy(ack).map_err(|e| IpcError::ipc("send a rollout ack", e))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The layout it expects.
+    pub fn layout(&self) -> &RolloutLayout {
+        &self.layout
+    }
+
+    /// Publishers (actors) of the rollout service now.
+    pub fn publishers(&self) -> usize {
+        self.service.dynamic_config().number_of_publishers()
+    }
+
+    /// The next chunk, if one is waiting. A chunk whose header disagrees with this end's layout or
+    /// schema version is released and returned as an error naming the field.
+    pub fn receive(&self) -> Result<Option<RolloutChunk>> {
+        let n = self.receives.get().wrapping_add(1);
+        self.receives.set(n);
+        if n.is_multiple_of(CONNECT_EVERY) {
+            self.connect()?;
+        }
+        let Some(sample) = self.subscriber.receive().map_err(|e| IpcError::ipc("receive a rollout chunk", e))? else {
+            self.connect()?;
+            return Ok(None);
+        };
+        self.layout.validate(self.schema_version, sample.user_header(), sample.payload().len())?;
+        Ok(Some(RolloutChunk { sample, layout: self.layout }))
+    }
+
+    /// Whether a chunk is waiting.
+    pub fn has_chunks(&self) -> Result<bool> {
+        self.connect()?;
+        self.subscriber.has_samples().map_err(|e| IpcError::ipc("look for rollout chunks", e))
+    }
+
+    /// Sleeps until a chunk is waiting (woken by the actors' event) or `timeout` passes; returns
+    /// whether one is waiting.
+    pub fn wait_timeout(&self, timeout: Duration) -> Result<bool> {
+        self.wake.wait_until(timeout, || self.has_chunks())
+    }
+}
+
+/// A received chunk; holds the shared memory until dropped.
+#[derive(Debug)]
+pub struct RolloutChunk {
+    sample: Sample<ipc::Service, [f32], ChunkHeader>,
+    layout: RolloutLayout,
+}
+
+impl RolloutChunk {
+    /// Its header (validated).
+    pub fn header(&self) -> &ChunkHeader {
+        self.sample.user_header()
+    }
+
+    /// The whole payload.
+    pub fn payload(&self) -> &[f32] {
+        self.sample.payload()
+    }
+
+    /// One array.
+    pub fn field(&self, field: Field) -> &[f32] {
+        &self.sample.payload()[self.layout.range(field)]
+    }
+
+    /// Every array.
+    pub fn arrays(&self) -> RolloutArrays<'_> {
+        self.layout.arrays(self.sample.payload())
+    }
+
+    /// The layout.
+    pub fn layout(&self) -> &RolloutLayout {
+        &self.layout
+    }
+}
+
+/// What [`SeqTracker::observe`] found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SeqCheck {
+    /// The next chunk of a known (actor, incarnation), or the first one seen.
+    InOrder,
+    /// Chunks `expected .. got` are missing.
+    Gap {
+        /// The seq that should have come.
+        expected: u64,
+        /// The seq that came.
+        got: u64,
+    },
+    /// A seq seen before (or older).
+    Duplicate {
+        /// The seq that should have come.
+        expected: u64,
+        /// The seq that came.
+        got: u64,
+    },
+    /// A new incarnation of an actor (restarted); counting starts over.
+    NewIncarnation,
+}
+
+/// Follows the sequence numbers of every actor to find lost or repeated chunks.
+#[derive(Debug, Clone, Default)]
+pub struct SeqTracker {
+    next: HashMap<u32, (u32, u64)>,
+}
+
+impl SeqTracker {
+    /// An empty tracker.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Records a chunk header and says how it fits.
+    pub fn observe(&mut self, header: &ChunkHeader) -> SeqCheck {
+        let got = header.seq;
+        let entry = self.next.entry(header.actor_id);
+        match entry {
+            std::collections::hash_map::Entry::Vacant(v) => {
+                v.insert((header.incarnation, got + 1));
+                SeqCheck::InOrder
+            }
+            std::collections::hash_map::Entry::Occupied(mut o) => {
+                let (inc, expected) = *o.get();
+                if inc != header.incarnation {
+                    o.insert((header.incarnation, got + 1));
+                    return SeqCheck::NewIncarnation;
+                }
+                if got < expected {
+                    return SeqCheck::Duplicate { expected, got };
+                }
+                o.insert((inc, got + 1));
+                if got == expected { SeqCheck::InOrder } else { SeqCheck::Gap { expected, got } }
+            }
+        }
+    }
+
+    /// The next seq expected from an actor.
+    pub fn expected(&self, actor_id: u32) -> Option<u64> {
+        self.next.get(&actor_id).map(|&(_, n)| n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> RolloutDims {
+        RolloutDims { steps: 2, envs: 3, robots: 2, obs: 5, state: 7, choices: 4, drive: 2, terms: 3 }
+    }
+
+    #[test]
+    fn layout_offsets_by_hand() {
+        let l = RolloutLayout::new(small()).unwrap();
+        // T=2, E=3, R=2: E·R = 6, T·E·R = 12.
+        let expect: [(Field, usize, usize); 15] = [
+            (Field::Obs, 0, 60),            // 12·5
+            (Field::State, 60, 84),         // 12·7
+            (Field::Mask, 144, 48),         // 12·4
+            (Field::Choice, 192, 12),       // 12
+            (Field::Drive, 204, 24),        // 12·2
+            (Field::LogProb, 228, 12),      // 12
+            (Field::Value, 240, 12),        // 12
+            (Field::Reward, 252, 12),       // 12
+            (Field::Terms, 264, 36),        // 12·3
+            (Field::Done, 300, 6),          // T·E
+            (Field::Truncated, 306, 6),     // T·E
+            (Field::Active, 312, 12),       // 12
+            (Field::PolicyVersion, 324, 2), // T
+            (Field::NextValue, 326, 6),     // E·R
+            (Field::NextState, 332, 42),    // E·R·7
+        ];
+        for (f, off, len) in expect {
+            assert_eq!(l.range(f), off..off + len, "{}", f.name());
+        }
+        assert_eq!(l.len(), 374);
+        assert_eq!(l.bytes(), 374 * 4);
+        assert_eq!(l.per_step(Field::Obs), 30);
+        assert_eq!(l.step_range(Field::Obs, 1), 30..60);
+        assert_eq!(l.step_range(Field::Done, 1), 303..306);
+        assert_eq!(l.rows(Field::NextValue), 1);
+        assert_eq!(l.step_range(Field::PolicyVersion, 1), 325..326);
+    }
+
+    #[test]
+    fn arrays_split_where_the_ranges_say() {
+        let l = RolloutLayout::new(small()).unwrap();
+        let mut buf: Vec<f32> = (0..l.len()).map(|i| i as f32).collect();
+        {
+            let mut a = l.arrays_mut(&mut buf);
+            assert_eq!(a.obs.len(), 60);
+            assert_eq!(a.next_value.len(), 6);
+            let s = a.step(1);
+            assert_eq!(s.done.len(), 3);
+            assert_eq!(s.done[0], 303.0);
+            *s.policy_version = -1.0;
+            s.terms[0] = -2.0;
+        }
+        assert_eq!(buf[325], -1.0);
+        assert_eq!(buf[l.step_range(Field::Terms, 1).start], -2.0);
+        let a = l.arrays(&buf);
+        for f in Field::ALL {
+            let got = match f {
+                Field::Obs => a.obs,
+                Field::State => a.state,
+                Field::Mask => a.mask,
+                Field::Choice => a.choice,
+                Field::Drive => a.drive,
+                Field::LogProb => a.logp,
+                Field::Value => a.value,
+                Field::Reward => a.reward,
+                Field::Terms => a.terms,
+                Field::Done => a.done,
+                Field::Truncated => a.truncated,
+                Field::Active => a.active,
+                Field::PolicyVersion => a.policy_version,
+                Field::NextValue => a.next_value,
+                Field::NextState => a.next_state,
+            };
+            assert_eq!(got, &buf[l.range(f)], "{}", f.name());
+        }
+    }
+
+    #[test]
+    fn zero_dims_are_refused_and_hash_tracks_dims() {
+        let e = RolloutLayout::new(RolloutDims { robots: 0, ..small() }).unwrap_err();
+        assert!(e.to_string().contains("dims.robots"), "{e}");
+        let a = RolloutLayout::new(small()).unwrap();
+        let b = RolloutLayout::new(RolloutDims { terms: 4, ..small() }).unwrap();
+        assert_ne!(a.hash(), b.hash());
+        assert_eq!(size_of::<ChunkHeader>(), 88);
+    }
+
+    #[test]
+    fn validate_names_the_field() {
+        let l = RolloutLayout::new(small()).unwrap();
+        let good = ChunkHeader {
+            schema_version: 1,
+            payload_len: l.len() as u64,
+            layout_hash: l.hash(),
+            dims: small(),
+            ..ChunkHeader::default()
+        };
+        assert!(l.validate(1, &good, l.len()).is_ok());
+        let cases = [
+            (ChunkHeader { dims: RolloutDims { obs: 6, ..small() }, ..good }, l.len(), "dims.obs"),
+            (ChunkHeader { layout_hash: 7, ..good }, l.len(), "layout_hash"),
+            (ChunkHeader { payload_len: 3, ..good }, l.len(), "payload_len"),
+            (good, l.len() - 1, "payload length"),
+            (ChunkHeader { policy_version_min: 5, policy_version_max: 4, ..good }, l.len(), "policy_version_min"),
+        ];
+        for (h, len, field) in cases {
+            match l.validate(1, &h, len) {
+                Err(IpcError::InvalidMessage { field: f, .. }) => assert_eq!(f, field),
+                other => panic!("{field}: {other:?}"),
+            }
+        }
+        let e = l.validate(1, &ChunkHeader { schema_version: 9, ..good }, l.len()).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains("schema version 1") && msg.contains("schema version 9"), "{msg}");
+    }
+
+    #[test]
+    fn seq_tracker_finds_gaps_and_duplicates() {
+        let h = |actor_id, incarnation, seq| ChunkHeader { actor_id, incarnation, seq, ..ChunkHeader::default() };
+        let mut t = SeqTracker::new();
+        assert_eq!(t.observe(&h(1, 0, 0)), SeqCheck::InOrder);
+        assert_eq!(t.observe(&h(1, 0, 1)), SeqCheck::InOrder);
+        assert_eq!(t.observe(&h(2, 0, 0)), SeqCheck::InOrder);
+        assert_eq!(t.observe(&h(1, 0, 3)), SeqCheck::Gap { expected: 2, got: 3 });
+        assert_eq!(t.observe(&h(1, 0, 3)), SeqCheck::Duplicate { expected: 4, got: 3 });
+        assert_eq!(t.observe(&h(1, 1, 0)), SeqCheck::NewIncarnation);
+        assert_eq!(t.expected(1), Some(1));
+    }
+}

@@ -1,0 +1,1671 @@
+//! MAPPO's PPO update, top to bottom in the order it runs (after CleanRL's single-file PPO).
+//!
+//! 1. [`PpoConfig`]: hyperparameters, defaults from the MAPPO reference implementation.
+//! 2. [`Batch`]: one update's rollout samples, time-major (`row = t · envs + column`, a column being
+//!    one robot of one environment).
+//! 3. [`compute_gae`], [`ValueNorm`], the loss head [`ppo_head`] / [`ppo_loss`], the global-norm clip
+//!    [`clip_grad_global_norm`].
+//! 4. [`Ppo::update`]:
+//!    * **policy lag**: samples more than `max_lag` policy versions old are dropped (counted, and the
+//!      lag reported);
+//!    * **values and GAE on the learner**: the *current* critic evaluates `state` and `next_state` of
+//!      every row, [`compute_gae`] turns them into advantages and returns. The actor never runs the
+//!      critic: its copy would be up to `max_lag` versions stale, the advantages of a lagged batch
+//!      would then mix critics, and the actor would spend its time on a network it does not need for
+//!      acting. The two batched no-grad critic passes cost the learner ~5 ms, 3% of an update. The
+//!      value-clip reference ("old value") is this same pre-update critic output, in normalized units;
+//!    * **value normalization** ([`ValueNorm`]): the critic predicts normalized returns; the running
+//!      statistics are updated once per update with the batch's returns, before the epochs;
+//!    * **advantage normalization** once over the whole (fresh) batch, as MAPPO does (not per
+//!      minibatch as CleanRL does; at 2048-row minibatches the two hardly differ);
+//!    * `epochs` × `minibatches` shuffled minibatch steps: clipped surrogate, clipped value loss (Huber
+//!      or squared, the larger of clipped and unclipped), entropy bonus; one Adam over both networks;
+//!      one global-norm gradient clip.
+//! 5. [`Ppo::state_bytes`] / [`Ppo::from_state_bytes`]: exact resume (weights with their parameter
+//!    ids, Adam moments and step counts, value-norm statistics, version, seed).
+//! 6. [`bench_update`]: sample-passes per second of [`Ppo::update`].
+//!
+//! **One optimizer.** Actor and critic share no parameter and Adam is per-parameter, so one Adam over
+//! both is exactly MAPPO's two Adams (same lr and eps), in one step instead of two. What couples the
+//! networks is the gradient clip: here it is one global norm over every gradient, as the issue asks
+//! (MAPPO clips each network separately at 10); actor and critic norms are reported separately.
+//!
+//! **`value_coef` = 1**, MAPPO's value. With disjoint parameters and Adam the coefficient scales only
+//! the critic's gradients, which Adam divides out again; it matters only through the shared clip. If
+//! `grad_norm_critic` dominates `grad_norm`, lowering it (CleanRL's 0.5 comes from a shared trunk)
+//! keeps the clip from shrinking the actor's steps.
+//!
+//! **Speed.** The networks run in burn (flex, autodiff); the loss head after the network outputs
+//! runs on the host with a hand-written gradient (see [`ppo_head`]), which removes over a hundred
+//! tiny tensor ops (forward and backward) per minibatch step. For the issue's shapes (actor
+//! 48→64→64→(8+2), critic 96→64→64→1, batch 8192,
+//! 10 epochs × 4 minibatches) an update takes ~155 ms on the 2-core dev machine (≈ 520k
+//! sample-passes/s, median of 5 × 7 updates with other sessions' builds on the machine): minibatch
+//! gathers + burn forward + host head ~45%, burn backward ~45% (gemm about half of those two),
+//! clip + Adam ~5%, critic passes + GAE ~5%. `cargo run --release -p sitecrew-learner --example
+//! bench_update` prints the figures as JSON.
+
+use std::time::Instant;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device, Tensor, TensorData};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+use sitecrew_ipc_schema::ModelDims;
+
+use crate::LearnerError;
+use crate::model::{Policy, to_vec};
+
+/// ln(2π).
+const LN_2PI: f64 = 1.837_877_066_409_345_5;
+
+// ------------------------------------------------------------------------------------------------
+// 1. Configuration
+// ------------------------------------------------------------------------------------------------
+
+/// PPO hyperparameters. Defaults: the MAPPO reference implementation (marlbenchmark/on-policy),
+/// except `epochs`/`minibatches` (MAPPO: 15 × 1; 10 on MPE spread), set to the issue's 10 × 4.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Adam learning rate (actor and critic).
+    pub lr: f64,
+    /// Adam epsilon.
+    pub adam_eps: f32,
+    /// PPO ratio clip ε.
+    pub clip: f32,
+    /// Value clip around the pre-update prediction, in normalized units (`None`: unclipped).
+    pub value_clip: Option<f32>,
+    /// Discount γ.
+    pub gamma: f32,
+    /// GAE λ.
+    pub gae_lambda: f32,
+    /// Entropy bonus coefficient.
+    pub entropy_coef: f32,
+    /// Value loss coefficient.
+    pub value_coef: f32,
+    /// Huber δ of the value loss (`None`: ½ e²).
+    pub huber_delta: Option<f32>,
+    /// Global gradient-norm clip (`None`: no clip).
+    pub max_grad_norm: Option<f32>,
+    /// Passes over the batch per update.
+    pub epochs: usize,
+    /// Minibatches per pass.
+    pub minibatches: usize,
+    /// Normalize the critic's targets with running statistics.
+    pub value_norm: bool,
+    /// Decay β of [`ValueNorm`].
+    pub value_norm_beta: f64,
+    /// Normalize advantages over the batch.
+    pub norm_adv: bool,
+    /// Samples whose policy version is more than this many updates old are dropped.
+    pub max_lag: u64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            lr: 5e-4,
+            adam_eps: 1e-5,
+            clip: 0.2,
+            value_clip: Some(0.2),
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            // MAPPO uses 0.01. Measured on `paper-simplified` (no masking, 2 actors, 2.5 min):
+            // with 0.01 the entropy bonus keeps the task head choosing out of order now and then
+            // (the drive head's std grows unchecked since the env clips), and the share of
+            // episodes with the schedule fully followed wanders between 0.76 and 0.96; with 0.001
+            // it stays at 0.89–0.99 from the first 30 s on.
+            entropy_coef: 0.001,
+            value_coef: 1.0,
+            huber_delta: Some(10.0),
+            max_grad_norm: Some(10.0),
+            epochs: 10,
+            minibatches: 4,
+            value_norm: true,
+            value_norm_beta: 0.99999,
+            norm_adv: true,
+            max_lag: 4,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Refuses values that make no sense, naming the key.
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let bad = |key, reason: &str| Err(LearnerError::Config { key, reason: reason.to_string() });
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad("lr", "must be > 0");
+        }
+        if !(self.adam_eps.is_finite() && self.adam_eps > 0.0) {
+            return bad("adam_eps", "must be > 0");
+        }
+        if !(self.clip.is_finite() && self.clip > 0.0) {
+            return bad("clip", "must be > 0");
+        }
+        if self.value_clip.is_some_and(|c| !(c.is_finite() && c > 0.0)) {
+            return bad("value_clip", "must be > 0");
+        }
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return bad("gamma", "must be in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.gae_lambda) {
+            return bad("gae_lambda", "must be in [0, 1]");
+        }
+        if !(self.entropy_coef.is_finite() && self.entropy_coef >= 0.0) {
+            return bad("entropy_coef", "must be >= 0");
+        }
+        if !(self.value_coef.is_finite() && self.value_coef >= 0.0) {
+            return bad("value_coef", "must be >= 0");
+        }
+        if self.huber_delta.is_some_and(|d| !(d.is_finite() && d > 0.0)) {
+            return bad("huber_delta", "must be > 0");
+        }
+        if self.max_grad_norm.is_some_and(|g| !(g.is_finite() && g > 0.0)) {
+            return bad("max_grad_norm", "must be > 0");
+        }
+        if self.epochs == 0 {
+            return bad("epochs", "must be >= 1");
+        }
+        if self.minibatches == 0 {
+            return bad("minibatches", "must be >= 1");
+        }
+        if !(0.0..1.0).contains(&self.value_norm_beta) {
+            return bad("value_norm_beta", "must be in [0, 1)");
+        }
+        Ok(())
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// 2. The batch
+// ------------------------------------------------------------------------------------------------
+
+/// One update's samples, time-major: row `t · envs + c` is step `t` of column `c` (one robot of
+/// one environment). Every array is row-major, `n = steps · envs` rows.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Batch {
+    /// T: steps per column.
+    pub steps: usize,
+    /// N: columns (environments × robots).
+    pub envs: usize,
+    /// Observations `[n × obs]` (role and agent id included).
+    pub obs: Vec<f32>,
+    /// Centralized state before the step `[n × state]`.
+    pub state: Vec<f32>,
+    /// Centralized state after the step, before any auto-reset `[n × state]` (the bootstrap state of
+    /// a truncated episode and of the batch's last step; unused where `done`).
+    pub next_state: Vec<f32>,
+    /// Action masks `[n × choices]`, 1 = allowed.
+    pub mask: Vec<u8>,
+    /// Sampled task choice `[n]`.
+    pub task: Vec<u32>,
+    /// Sampled drive action, unsquashed (before the env's clip to [-1, 1]) `[n × drive]`.
+    pub drive: Vec<f32>,
+    /// Joint log-probability of (task, drive) under the behaviour policy `[n]`.
+    pub logp: Vec<f32>,
+    /// Reward `[n]`.
+    pub reward: Vec<f32>,
+    /// Terminated at this step (no bootstrap) `[n]`.
+    pub done: Vec<bool>,
+    /// Truncated at this step (time limit: bootstrap from `next_state`, then cut the trace) `[n]`.
+    pub truncated: Vec<bool>,
+    /// Policy version (learner update count) whose weights acted `[n]`.
+    pub version: Vec<u64>,
+}
+
+impl Batch {
+    /// Rows.
+    pub fn len(&self) -> usize {
+        self.steps * self.envs
+    }
+
+    /// Whether it holds no rows.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Checks every length against `dims`, choices against the mask, and finiteness of rewards.
+    pub fn validate(&self, dims: &ModelDims) -> Result<(), LearnerError> {
+        let n = self.len();
+        let (o, s, c, d) = (dims.obs as usize, dims.state as usize, dims.choices as usize, dims.drive as usize);
+        let lens = [
+            ("obs", self.obs.len(), n * o),
+            ("state", self.state.len(), n * s),
+            ("next_state", self.next_state.len(), n * s),
+            ("mask", self.mask.len(), n * c),
+            ("task", self.task.len(), n),
+            ("drive", self.drive.len(), n * d),
+            ("logp", self.logp.len(), n),
+            ("reward", self.reward.len(), n),
+            ("done", self.done.len(), n),
+            ("truncated", self.truncated.len(), n),
+            ("version", self.version.len(), n),
+        ];
+        for (field, got, expected) in lens {
+            if got != expected {
+                return Err(LearnerError::Shape { field, expected, got });
+            }
+        }
+        for row in 0..n {
+            let k = self.task[row] as usize;
+            if k >= c {
+                return Err(LearnerError::BatchValue { row, reason: format!("task choice {k} >= choices {c}") });
+            }
+            if self.mask[row * c + k] == 0 {
+                return Err(LearnerError::BatchValue { row, reason: format!("task choice {k} is masked") });
+            }
+            if !self.reward[row].is_finite() || !self.logp[row].is_finite() {
+                return Err(LearnerError::BatchValue { row, reason: "reward or logp is not finite".into() });
+            }
+        }
+        Ok(())
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// GAE
+// ------------------------------------------------------------------------------------------------
+
+/// Generalized advantage estimation over time-major `[t_len × n]` arrays.
+///
+/// `values[i]` = V(s_t), `next_values[i]` = V(s_{t+1}) of the same column (the pre-reset next state).
+/// `dones[i]`: terminated at step t — the bootstrap is 0 and the trace is cut. `truncated[i]`: the
+/// episode was cut by a time limit — bootstrap from `next_values[i]`, but cut the trace (step t+1
+/// belongs to a new episode). The last step of the batch bootstraps from `next_values`.
+///
+/// δ_t = r_t + γ (1 − done_t) V(s_{t+1}) − V(s_t);  A_t = δ_t + γλ (1 − done_t)(1 − trunc_t) A_{t+1};
+/// returns R_t = A_t + V(s_t).
+///
+/// # Panics
+/// If a slice is shorter than `t_len · n` ([`Ppo::update`] validates its batch first).
+#[allow(clippy::too_many_arguments)]
+pub fn compute_gae(
+    rewards: &[f32],
+    values: &[f32],
+    next_values: &[f32],
+    dones: &[bool],
+    truncated: &[bool],
+    gamma: f32,
+    lambda: f32,
+    t_len: usize,
+    n: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let rows = t_len * n;
+    debug_assert!(
+        [rewards.len(), values.len(), next_values.len(), dones.len(), truncated.len()].iter().all(|&l| l == rows)
+    );
+    let mut adv = vec![0.0f32; rows];
+    let mut last = vec![0.0f32; n];
+    for t in (0..t_len).rev() {
+        for (c, last_c) in last.iter_mut().enumerate() {
+            let i = t * n + c;
+            let bootstrap = if dones[i] { 0.0 } else { next_values[i] };
+            let delta = rewards[i] + gamma * bootstrap - values[i];
+            let carry = if dones[i] || truncated[i] { 0.0 } else { gamma * lambda * *last_c };
+            *last_c = delta + carry;
+            adv[i] = *last_c;
+        }
+    }
+    let ret = adv.iter().zip(values).map(|(a, v)| a + v).collect();
+    (adv, ret)
+}
+
+// ------------------------------------------------------------------------------------------------
+// Value normalization
+// ------------------------------------------------------------------------------------------------
+
+/// MAPPO's `ValueNorm`: exponentially weighted mean and mean square with decay β (0.99999) and a
+/// debiasing term, so early estimates are not pulled toward 0; variance floored at 1e-2. The update
+/// uses the batch mean and mean square, once per PPO update. Before the first update it is the
+/// identity (MAPPO would scale by 0.1 then).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValueNorm {
+    /// Decay β.
+    pub beta: f64,
+    /// Running mean (biased).
+    pub running_mean: f64,
+    /// Running mean of squares (biased).
+    pub running_mean_sq: f64,
+    /// Debiasing term 1 − β^k.
+    pub debias: f64,
+}
+
+impl ValueNorm {
+    /// A fresh one (identity until updated).
+    pub fn new(beta: f64) -> Self {
+        Self { beta, running_mean: 0.0, running_mean_sq: 0.0, debias: 0.0 }
+    }
+
+    /// Folds a batch of raw returns in.
+    pub fn update(&mut self, xs: &[f32]) {
+        if xs.is_empty() {
+            return;
+        }
+        let n = xs.len() as f64;
+        let mean = xs.iter().map(|&x| x as f64).sum::<f64>() / n;
+        let mean_sq = xs.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>() / n;
+        let b = self.beta;
+        self.running_mean = b * self.running_mean + (1.0 - b) * mean;
+        self.running_mean_sq = b * self.running_mean_sq + (1.0 - b) * mean_sq;
+        self.debias = b * self.debias + (1.0 - b);
+    }
+
+    /// `(mean, std)` of the raw returns.
+    pub fn mean_std(&self) -> (f64, f64) {
+        if self.debias <= 0.0 {
+            return (0.0, 1.0);
+        }
+        let d = self.debias.max(1e-5);
+        let mean = self.running_mean / d;
+        let var = (self.running_mean_sq / d - mean * mean).max(1e-2);
+        (mean, var.sqrt())
+    }
+
+    /// raw → normalized.
+    pub fn normalize(&self, x: f32) -> f32 {
+        let (m, s) = self.mean_std();
+        ((x as f64 - m) / s) as f32
+    }
+
+    /// normalized → raw.
+    pub fn denormalize(&self, x: f32) -> f32 {
+        let (m, s) = self.mean_std();
+        (x as f64 * s + m) as f32
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// The action distribution and the loss
+// ------------------------------------------------------------------------------------------------
+//
+// The networks run in burn with autodiff; the loss *head* — everything after the logits, the drive
+// mean, `log_std` and the value, which is ~60 elementwise tensor ops on `[m, ≤ 8]` tensors — runs
+// here on the host, in f64, with its gradient written out by hand. Back in burn the gradient is
+// injected with one surrogate, Σ logits ⊙ g_logits + Σ mean ⊙ g_mean + Σ value ⊙ g_value +
+// Σ log_std ⊙ g_log_std, whose backward through the networks is exactly ∂L/∂θ. On flex that cut
+// the backward by ~15% and the update by ~7% next to building the head from tensor ops (each its
+// own kernel, allocation and autodiff node), measured on the default build; the head itself costs
+// ~0.2 ms per 2048-row minibatch. `tests::head_gradient_matches_burn_autodiff` checks it against
+// the tensor-op formulation differentiated by burn.
+
+/// Log-probabilities `[choices]` and entropy of a masked categorical (`mask[i] == 0`: forbidden,
+/// probability exactly 0, log-probability −∞, no entropy). `logits` are the raw head outputs.
+pub fn masked_categorical(logits: &[f32], mask: &[u8]) -> (Vec<f64>, f64) {
+    let (mut logp, mut p) = (vec![0.0; logits.len()], vec![0.0; logits.len()]);
+    let h = masked_categorical_into(logits, mask, &mut logp, &mut p);
+    (logp, h)
+}
+
+/// [`masked_categorical`] into caller buffers: log-probabilities and probabilities; returns the
+/// entropy.
+fn masked_categorical_into(logits: &[f32], mask: &[u8], logp: &mut [f64], p: &mut [f64]) -> f64 {
+    let mut max = f64::NEG_INFINITY;
+    for (&z, &m) in logits.iter().zip(mask) {
+        if m != 0 {
+            max = max.max(z as f64);
+        }
+    }
+    let mut sum = 0.0;
+    for i in 0..logits.len() {
+        p[i] = if mask[i] != 0 { (logits[i] as f64 - max).exp() } else { 0.0 };
+        sum += p[i];
+    }
+    let (log_sum, inv_sum) = (sum.ln(), 1.0 / sum);
+    let mut entropy = 0.0;
+    for i in 0..logits.len() {
+        if mask[i] != 0 {
+            logp[i] = logits[i] as f64 - max - log_sum;
+            p[i] *= inv_sum;
+            entropy -= p[i] * logp[i];
+        } else {
+            logp[i] = f64::NEG_INFINITY;
+        }
+    }
+    entropy
+}
+
+/// Log-density of a diagonal Gaussian: Σ_d −½ ((a − μ)/σ)² − log σ − ½ ln 2π, σ = exp(log_std).
+pub fn gaussian_log_prob(action: &[f32], mean: &[f32], log_std: &[f32]) -> f64 {
+    action
+        .iter()
+        .zip(mean)
+        .zip(log_std)
+        .map(|((&a, &m), &l)| {
+            let z = (a as f64 - m as f64) / (l as f64).exp();
+            -0.5 * z * z - l as f64 - 0.5 * LN_2PI
+        })
+        .sum()
+}
+
+/// Entropy of the diagonal Gaussian: Σ_d log σ + ½ (1 + ln 2π).
+pub fn gaussian_entropy(log_std: &[f32]) -> f64 {
+    log_std.iter().map(|&l| l as f64 + 0.5 * (1.0 + LN_2PI)).sum()
+}
+
+/// The network outputs of one minibatch of `m` rows, on the host.
+#[derive(Debug, Clone, Copy)]
+pub struct HeadOutputs<'a> {
+    /// Raw task logits `[m × choices]` (unmasked).
+    pub logits: &'a [f32],
+    /// Drive means `[m × drive]`.
+    pub mean: &'a [f32],
+    /// `log_std [drive]`.
+    pub log_std: &'a [f32],
+    /// Critic outputs `[m]`.
+    pub value: &'a [f32],
+}
+
+/// What the loss compares the outputs with, `m` rows.
+#[derive(Debug, Clone, Copy)]
+pub struct HeadTargets<'a> {
+    /// Action masks `[m × choices]`, 1 = allowed.
+    pub mask: &'a [u8],
+    /// Taken task choices `[m]`.
+    pub task: &'a [u32],
+    /// Taken drive actions `[m × drive]`.
+    pub drive: &'a [f32],
+    /// Behaviour log-probabilities `[m]`.
+    pub old_logp: &'a [f32],
+    /// (Normalized) advantages `[m]`.
+    pub adv: &'a [f32],
+    /// Value targets in the critic's space `[m]`.
+    pub ret: &'a [f32],
+    /// Pre-update critic outputs `[m]`.
+    pub old_v: &'a [f32],
+}
+
+/// The loss and its parts (means over the minibatch).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LossParts {
+    /// `policy_loss − entropy_coef · entropy + value_coef · value_loss`.
+    pub total: f64,
+    /// −E[min(r A, clip(r, 1 ± ε) A)].
+    pub policy_loss: f64,
+    /// E[max(h(R − V), h(R − V_clipped))], h Huber or ½ e².
+    pub value_loss: f64,
+    /// E[H(categorical)] + H(Gaussian).
+    pub entropy: f64,
+    /// E[(r − 1) − log r].
+    pub approx_kl: f64,
+    /// E[|r − 1| > ε].
+    pub clip_fraction: f64,
+}
+
+/// ∂L/∂(outputs), shaped like [`HeadOutputs`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct HeadGrads {
+    /// `[m × choices]` (0 on masked choices).
+    pub logits: Vec<f32>,
+    /// `[m × drive]`.
+    pub mean: Vec<f32>,
+    /// `[drive]`.
+    pub log_std: Vec<f32>,
+    /// `[m]`.
+    pub value: Vec<f32>,
+}
+
+/// The PPO loss of one minibatch and its gradient with respect to the network outputs.
+///
+/// Per row j (m rows, means carry 1/m): log π = log p_k + log N(a; μ, σ); r = exp(log π − log π_old);
+/// * surrogate: ∂/∂log π of −min(rA, clip(r)A) is −rA where the unclipped term is the minimum, else 0;
+///   ∂log p_k/∂z_i = 1[i = k] − p_i; ∂log N/∂μ_d = u_d/σ_d, ∂log N/∂log σ_d = u_d² − 1 (u = (a − μ)/σ);
+/// * entropy bonus −β H: ∂H_cat/∂z_i = −p_i (log p_i + H_cat), ∂H_gauss/∂log σ_d = 1;
+/// * value: the larger of h(R − v) and h(R − v_c), v_c = V₀ + clip(v − V₀, ±c); h′(e) = clip(e, ±δ)
+///   (Huber) or e; ∂v_c/∂v = 1 inside the clip range, else 0.
+///
+/// # Panics
+/// If the slices disagree on `m`, or a task choice is ≥ choices ([`Ppo::update`] validates first).
+pub fn ppo_head(cfg: &PpoConfig, out: HeadOutputs<'_>, tgt: HeadTargets<'_>) -> (LossParts, HeadGrads) {
+    let m = tgt.old_logp.len();
+    let (c, d) = (out.logits.len() / m.max(1), out.log_std.len());
+    let inv_m = 1.0 / m.max(1) as f64;
+    let (clip, beta) = (cfg.clip as f64, cfg.entropy_coef as f64);
+    let mut g =
+        HeadGrads { logits: vec![0.0; m * c], mean: vec![0.0; m * d], log_std: vec![0.0; d], value: vec![0.0; m] };
+    let mut lp = LossParts::default();
+    let mut g_log_std = vec![0.0f64; d];
+    let log_sigma: Vec<f64> = out.log_std.iter().map(|&l| l as f64).collect();
+    let inv_sigma: Vec<f64> = log_sigma.iter().map(|&l| (-l).exp()).collect();
+    let gauss_const = -(log_sigma.iter().sum::<f64>() + 0.5 * LN_2PI * d as f64);
+    let (mut logp_cat, mut p_cat) = (vec![0.0f64; c], vec![0.0f64; c]);
+    let huber = |e: f64| -> (f64, f64) {
+        match cfg.huber_delta {
+            Some(delta) => {
+                let delta = delta as f64;
+                if e.abs() <= delta { (0.5 * e * e, e) } else { (delta * (e.abs() - 0.5 * delta), delta * e.signum()) }
+            }
+            None => (0.5 * e * e, e),
+        }
+    };
+    for j in 0..m {
+        // Policy.
+        let (z, mask) = (&out.logits[j * c..(j + 1) * c], &tgt.mask[j * c..(j + 1) * c]);
+        let h_cat = masked_categorical_into(z, mask, &mut logp_cat, &mut p_cat);
+        let k = tgt.task[j] as usize;
+        let (mu, a) = (&out.mean[j * d..(j + 1) * d], &tgt.drive[j * d..(j + 1) * d]);
+        let mut logp_drive = gauss_const;
+        for q in 0..d {
+            let u = (a[q] as f64 - mu[q] as f64) * inv_sigma[q];
+            logp_drive -= 0.5 * u * u;
+        }
+        let logp = logp_cat[k] + logp_drive;
+        let logratio = logp - tgt.old_logp[j] as f64;
+        let ratio = logratio.exp();
+        let adv = tgt.adv[j] as f64;
+        let (s1, s2) = (ratio * adv, ratio.clamp(1.0 - clip, 1.0 + clip) * adv);
+        lp.policy_loss -= s1.min(s2) * inv_m;
+        lp.approx_kl += ((ratio - 1.0) - logratio) * inv_m;
+        if (ratio - 1.0).abs() > clip {
+            lp.clip_fraction += inv_m;
+        }
+        lp.entropy += h_cat * inv_m;
+        // ∂L/∂log π (the unclipped term is the minimum, or both are equal inside the clip range).
+        let g_logp = if s1 <= s2 || (ratio - 1.0).abs() <= clip { -s1 * inv_m } else { 0.0 };
+        let gz = &mut g.logits[j * c..(j + 1) * c];
+        for i in 0..c {
+            if mask[i] == 0 {
+                continue;
+            }
+            let p = p_cat[i];
+            let onehot = if i == k { 1.0 } else { 0.0 };
+            gz[i] = (g_logp * (onehot - p) + beta * inv_m * p * (logp_cat[i] + h_cat)) as f32;
+        }
+        for q in 0..d {
+            let u = (a[q] as f64 - mu[q] as f64) * inv_sigma[q];
+            g.mean[j * d + q] = (g_logp * u * inv_sigma[q]) as f32;
+            g_log_std[q] += g_logp * (u * u - 1.0);
+        }
+
+        // Value.
+        let (v, v0, r) = (out.value[j] as f64, tgt.old_v[j] as f64, tgt.ret[j] as f64);
+        let (l1, d1) = huber(r - v);
+        let (loss_v, dv) = match cfg.value_clip {
+            Some(vc) => {
+                let vc = vc as f64;
+                let inside = (v - v0).abs() <= vc;
+                let (l2, d2) = huber(r - (v0 + (v - v0).clamp(-vc, vc)));
+                if l1 >= l2 { (l1, -d1) } else { (l2, if inside { -d2 } else { 0.0 }) }
+            }
+            None => (l1, -d1),
+        };
+        lp.value_loss += loss_v * inv_m;
+        g.value[j] = (cfg.value_coef as f64 * dv * inv_m) as f32;
+    }
+    lp.entropy += gaussian_entropy(out.log_std);
+    for (gl, &x) in g.log_std.iter_mut().zip(&g_log_std) {
+        *gl = (x - beta) as f32;
+    }
+    lp.total = lp.policy_loss - beta * lp.entropy + cfg.value_coef as f64 * lp.value_loss;
+    (lp, g)
+}
+
+/// One minibatch's network inputs on the training device.
+pub struct Minibatch {
+    /// `[m, obs]`.
+    pub obs: Tensor<2>,
+    /// `[m, state]`.
+    pub state: Tensor<2>,
+}
+
+/// Forward both networks on a minibatch, evaluate [`ppo_head`] on the host, and return the
+/// surrogate Σ outputs ⊙ ∂L/∂outputs (a constant), whose backward gives ∂L/∂θ, with the loss parts.
+pub fn ppo_loss(
+    policy: &Policy,
+    mb: Minibatch,
+    tgt: HeadTargets<'_>,
+    cfg: &PpoConfig,
+) -> Result<(Tensor<1>, LossParts), LearnerError> {
+    let (logits, mean) = policy.actor.heads(mb.obs);
+    let value = policy.critic.forward(mb.state);
+    let log_std = policy.actor.log_std.val();
+    let (zl, ml, vl, ll) =
+        (to_vec(logits.clone())?, to_vec(mean.clone())?, to_vec(value.clone())?, to_vec(log_std.clone())?);
+    let (parts, g) = ppo_head(cfg, HeadOutputs { logits: &zl, mean: &ml, log_std: &ll, value: &vl }, tgt);
+    let dev = logits.device();
+    let like = |v: Vec<f32>, t: &Tensor<2>| Tensor::<2>::from_data(TensorData::new(v, t.shape()), &dev);
+    let g_logits = like(g.logits, &logits);
+    let g_mean = like(g.mean, &mean);
+    let g_value = like(g.value, &value);
+    let g_log_std = Tensor::<1>::from_data(TensorData::new(g.log_std, log_std.shape()), &dev);
+    let surrogate =
+        (logits * g_logits).sum() + (mean * g_mean).sum() + (value * g_value).sum() + (log_std * g_log_std).sum();
+    Ok((surrogate, parts))
+}
+
+// ------------------------------------------------------------------------------------------------
+// Global-norm gradient clipping
+// ------------------------------------------------------------------------------------------------
+
+/// Sums of squares of the gradients of the actor's and the critic's parameters.
+struct GradSquares<'a> {
+    grads: &'a GradientsParams,
+    path: Vec<String>,
+    actor: Vec<Tensor<1>>,
+    critic: Vec<Tensor<1>>,
+}
+
+impl ModuleVisitor for GradSquares<'_> {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.get::<D>(param.id) {
+            let sq = g.square().sum();
+            if self.path.first().is_some_and(|p| p == "critic") { self.critic.push(sq) } else { self.actor.push(sq) }
+        }
+    }
+}
+
+/// Multiplies every gradient by one factor.
+struct GradScale<'a> {
+    grads: &'a mut GradientsParams,
+    scale: f32,
+}
+
+impl ModuleVisitor for GradScale<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.remove::<D>(param.id) {
+            self.grads.register(param.id, g.mul_scalar(self.scale));
+        }
+    }
+}
+
+/// Gradient L2 norms `(global, actor, critic)` over every parameter of `policy`.
+pub fn grad_norms(policy: &Policy, grads: &GradientsParams) -> Result<(f32, f32, f32), LearnerError> {
+    let mut v = GradSquares { grads, path: Vec::new(), actor: Vec::new(), critic: Vec::new() };
+    policy.visit(&mut v);
+    let sum = |parts: Vec<Tensor<1>>| -> Result<f32, LearnerError> {
+        if parts.is_empty() {
+            return Ok(0.0);
+        }
+        Ok(to_vec(Tensor::cat(parts, 0).sum())?.first().copied().unwrap_or(0.0))
+    };
+    let (a, c) = (sum(v.actor)?, sum(v.critic)?);
+    Ok(((a + c).sqrt(), a.sqrt(), c.sqrt()))
+}
+
+/// Scales every gradient by `min(1, max_norm / (‖g‖ + 1e-6))`, ‖g‖ the norm over *all* of them
+/// (torch's `clip_grad_norm_`; burn's `GradientClippingConfig::Norm` clips each tensor on its own).
+/// Returns the norms `(global, actor, critic)` before clipping.
+pub fn clip_grad_global_norm(
+    policy: &Policy,
+    grads: &mut GradientsParams,
+    max_norm: f32,
+) -> Result<(f32, f32, f32), LearnerError> {
+    let norms = grad_norms(policy, grads)?;
+    let scale = max_norm / (norms.0 + 1e-6);
+    if scale < 1.0 {
+        policy.visit(&mut GradScale { grads, scale });
+    }
+    Ok(norms)
+}
+
+// ------------------------------------------------------------------------------------------------
+// 3. The update
+// ------------------------------------------------------------------------------------------------
+
+/// What one [`Ppo::update`] did (losses are means over its minibatch steps).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    /// Clipped surrogate loss (negated objective).
+    pub policy_loss: f32,
+    /// Value loss (normalized units).
+    pub value_loss: f32,
+    /// Mean entropy of the joint action distribution.
+    pub entropy: f32,
+    /// CleanRL's approx KL(old ‖ new).
+    pub approx_kl: f32,
+    /// Fraction of samples whose ratio left [1 − ε, 1 + ε].
+    pub clip_fraction: f32,
+    /// 1 − Var(R − V) / Var(R) of the pre-update critic on the batch (raw units).
+    pub explained_variance: f32,
+    /// Mean global gradient norm before clipping.
+    pub grad_norm: f32,
+    /// Mean actor gradient norm before clipping.
+    pub grad_norm_actor: f32,
+    /// Mean critic gradient norm before clipping.
+    pub grad_norm_critic: f32,
+    /// Fraction of minibatch steps whose gradient was clipped.
+    pub grad_clipped_fraction: f32,
+    /// Minibatch steps taken.
+    pub steps: usize,
+    /// Samples trained on.
+    pub samples_used: usize,
+    /// Samples dropped for lag > `max_lag`.
+    pub samples_dropped: usize,
+    /// Mean policy lag (versions) of the batch.
+    pub lag_mean: f32,
+    /// Largest policy lag in the batch.
+    pub lag_max: u64,
+    /// Mean raw return (GAE target) of the used samples.
+    pub return_mean: f32,
+    /// Value-normalization mean and std after the update of the statistics.
+    pub value_norm_mean: f32,
+    /// See `value_norm_mean`.
+    pub value_norm_std: f32,
+    /// Policy version after the update.
+    pub version: u64,
+    /// Wall time of the whole update.
+    pub time_total_ms: f64,
+    /// … spent before the first minibatch (validation, critic passes, GAE, normalizations).
+    pub time_prepare_ms: f64,
+    /// … gathering minibatches, forward passes and the loss head.
+    pub time_forward_ms: f64,
+    /// … in burn's backward.
+    pub time_backward_ms: f64,
+    /// … clipping gradients and stepping Adam.
+    pub time_step_ms: f64,
+}
+
+/// The PPO learner: policy, optimizer, value normalization, version.
+pub struct Ppo {
+    /// The configuration.
+    pub config: PpoConfig,
+    dims: ModelDims,
+    device: Device,
+    policy: Policy,
+    optim: ModuleOptimizer,
+    value_norm: ValueNorm,
+    version: u64,
+    seed: u64,
+}
+
+/// Checkpoint container magic.
+const STATE_MAGIC: &[u8; 8] = b"SCPPO\x00\x00\x01";
+
+/// The scalar part of a checkpoint.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StateMeta {
+    config: PpoConfig,
+    dims: [u32; 5],
+    value_norm: ValueNorm,
+    version: u64,
+    seed: u64,
+}
+
+impl Ppo {
+    /// A fresh learner on `Device::flex().autodiff()`; `seed` fixes the initial weights and every
+    /// minibatch shuffle.
+    pub fn new(dims: ModelDims, config: PpoConfig, seed: u64) -> Result<Self, LearnerError> {
+        config.validate()?;
+        let device = Device::flex().autodiff();
+        let policy = Policy::new(&dims, seed, &device);
+        let optim = Self::adam(&config);
+        let value_norm = ValueNorm::new(config.value_norm_beta);
+        Ok(Self { config, dims, device, policy, optim, value_norm, version: 0, seed })
+    }
+
+    fn adam(config: &PpoConfig) -> ModuleOptimizer {
+        AdamConfig::new().with_epsilon(config.adam_eps).init()
+    }
+
+    /// The policy (autodiff parameters; use [`Policy::forward`] or `policy().valid()` for inference).
+    pub fn policy(&self) -> &Policy {
+        &self.policy
+    }
+
+    /// The network dims.
+    pub fn dims(&self) -> ModelDims {
+        self.dims
+    }
+
+    /// Updates done so far (the version stamped on weights published after them).
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// The value normalization statistics.
+    pub fn value_norm(&self) -> &ValueNorm {
+        &self.value_norm
+    }
+
+    /// The current weights message.
+    pub fn weights(&self) -> Vec<f32> {
+        self.policy.to_flat()
+    }
+
+    /// Critic outputs for `states [n × state]`, without autodiff.
+    fn critic_values(&self, states: &[f32]) -> Result<Vec<f32>, LearnerError> {
+        let s = self.dims.state as usize;
+        let n = states.len() / s.max(1);
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let critic = self.policy.critic.valid();
+        let device = critic.l1.weight.device();
+        let x = Tensor::<2>::from_data(TensorData::new(states.to_vec(), [n, s]), &device);
+        to_vec(critic.forward(x))
+    }
+
+    /// One PPO update on `batch`: see the module documentation for the steps.
+    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, LearnerError> {
+        let t_start = Instant::now();
+        batch.validate(&self.dims)?;
+        let cfg = self.config.clone();
+        let n = batch.len();
+        let (o, s, c, d) =
+            (self.dims.obs as usize, self.dims.state as usize, self.dims.choices as usize, self.dims.drive as usize);
+        let mut stats = UpdateStats::default();
+
+        // Policy lag: keep samples at most `max_lag` versions old.
+        let mut lag_sum = 0u64;
+        let mut fresh = Vec::with_capacity(n);
+        for (row, &v) in batch.version.iter().enumerate() {
+            if v > self.version {
+                return Err(LearnerError::BatchValue {
+                    row,
+                    reason: format!("policy version {v} is newer than the learner's {}", self.version),
+                });
+            }
+            let lag = self.version - v;
+            lag_sum += lag;
+            stats.lag_max = stats.lag_max.max(lag);
+            if lag <= cfg.max_lag {
+                fresh.push(row);
+            }
+        }
+        stats.lag_mean = if n > 0 { lag_sum as f32 / n as f32 } else { 0.0 };
+        stats.samples_used = fresh.len();
+        stats.samples_dropped = n - fresh.len();
+
+        // Values with the current critic, raw units; GAE over the whole batch (dropped rows too: they
+        // still carry the reward chain of their column).
+        let critic_out = self.critic_values(&batch.state)?;
+        let next_out = self.critic_values(&batch.next_state)?;
+        let raw = |x: f32| if cfg.value_norm { self.value_norm.denormalize(x) } else { x };
+        let values: Vec<f32> = critic_out.iter().map(|&x| raw(x)).collect();
+        let next_values: Vec<f32> = next_out.iter().map(|&x| raw(x)).collect();
+        let (mut adv, ret) = compute_gae(
+            &batch.reward,
+            &values,
+            &next_values,
+            &batch.done,
+            &batch.truncated,
+            cfg.gamma,
+            cfg.gae_lambda,
+            batch.steps,
+            batch.envs,
+        );
+
+        let fresh_ret: Vec<f32> = fresh.iter().map(|&i| ret[i]).collect();
+        stats.explained_variance =
+            explained_variance(&fresh.iter().map(|&i| values[i]).collect::<Vec<_>>(), &fresh_ret);
+        stats.return_mean = mean(&fresh_ret);
+        if cfg.value_norm {
+            self.value_norm.update(&fresh_ret);
+        }
+        let (vm, vs) = self.value_norm.mean_std();
+        (stats.value_norm_mean, stats.value_norm_std) = (vm as f32, vs as f32);
+        // Targets in the critic's space; the clip reference is the critic's own pre-update output.
+        let target: Vec<f32> =
+            if cfg.value_norm { ret.iter().map(|&r| self.value_norm.normalize(r)).collect() } else { ret };
+
+        if cfg.norm_adv && !fresh.is_empty() {
+            let fa: Vec<f32> = fresh.iter().map(|&i| adv[i]).collect();
+            let m = mean(&fa);
+            let sd = (fa.iter().map(|&a| (a - m) * (a - m)).sum::<f32>() / fa.len() as f32).sqrt();
+            adv.iter_mut().for_each(|a| *a = (*a - m) / (sd + 1e-8));
+        }
+
+        let old_v = if cfg.value_norm { critic_out } else { values };
+
+        stats.time_prepare_ms = ms_since(t_start);
+
+        // Epochs × minibatches.
+        let mut rng = Pcg64Mcg::seed_from_u64(self.seed ^ self.version.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut order = fresh;
+        let mut sums = [0.0f64; 5];
+        let (mut gsum, mut gasum, mut gcsum, mut clipped) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+        for _epoch in 0..cfg.epochs {
+            shuffle(&mut order, &mut rng);
+            let m_total = order.len();
+            for k in 0..cfg.minibatches {
+                // Minibatch k: rows [k·M/mb, (k+1)·M/mb) of the shuffled order (sizes differ by ≤ 1).
+                let idx = &mut order[k * m_total / cfg.minibatches..(k + 1) * m_total / cfg.minibatches];
+                if idx.is_empty() {
+                    continue;
+                }
+                // The loss is a mean over the minibatch, so its row order is free: sorted rows make the
+                // gathers below run through memory in order.
+                idx.sort_unstable();
+                let idx = &*idx;
+                let t0 = Instant::now();
+
+                // Forward, loss head on the host.
+                let mb = Minibatch {
+                    obs: gather_tensor(&batch.obs, o, idx, &self.device),
+                    state: gather_tensor(&batch.state, s, idx, &self.device),
+                };
+                let (mask, task) = (gather(&batch.mask, c, idx), gather(&batch.task, 1, idx));
+                let (drive, old_logp) = (gather(&batch.drive, d, idx), gather(&batch.logp, 1, idx));
+                let (adv_mb, ret_mb, old_v_mb) =
+                    (gather(&adv, 1, idx), gather(&target, 1, idx), gather(&old_v, 1, idx));
+                let tgt = HeadTargets {
+                    mask: &mask,
+                    task: &task,
+                    drive: &drive,
+                    old_logp: &old_logp,
+                    adv: &adv_mb,
+                    ret: &ret_mb,
+                    old_v: &old_v_mb,
+                };
+                let (surrogate, parts) = ppo_loss(&self.policy, mb, tgt, &cfg)?;
+                let t1 = Instant::now();
+
+                // Backward.
+                let mut grads = GradientsParams::from_grads(surrogate.backward(), &self.policy);
+                let t2 = Instant::now();
+
+                // Global-norm clip, Adam.
+                let norms = match cfg.max_grad_norm {
+                    Some(max) => clip_grad_global_norm(&self.policy, &mut grads, max)?,
+                    None => grad_norms(&self.policy, &grads)?,
+                };
+                if cfg.max_grad_norm.is_some_and(|max| norms.0 > max) {
+                    clipped += 1;
+                }
+                self.policy = self.optim.step(cfg.lr, self.policy.clone(), grads);
+
+                stats.time_forward_ms += (t1 - t0).as_secs_f64() * 1e3;
+                stats.time_backward_ms += (t2 - t1).as_secs_f64() * 1e3;
+                stats.time_step_ms += ms_since(t2);
+                let part_values =
+                    [parts.policy_loss, parts.value_loss, parts.entropy, parts.approx_kl, parts.clip_fraction];
+                for (acc, x) in sums.iter_mut().zip(part_values) {
+                    *acc += x;
+                }
+                gsum += norms.0 as f64;
+                gasum += norms.1 as f64;
+                gcsum += norms.2 as f64;
+                stats.steps += 1;
+            }
+        }
+
+        let k = stats.steps.max(1) as f64;
+        stats.policy_loss = (sums[0] / k) as f32;
+        stats.value_loss = (sums[1] / k) as f32;
+        stats.entropy = (sums[2] / k) as f32;
+        stats.approx_kl = (sums[3] / k) as f32;
+        stats.clip_fraction = (sums[4] / k) as f32;
+        stats.grad_norm = (gsum / k) as f32;
+        stats.grad_norm_actor = (gasum / k) as f32;
+        stats.grad_norm_critic = (gcsum / k) as f32;
+        stats.grad_clipped_fraction = (clipped as f64 / k) as f32;
+        self.version += 1;
+        stats.version = self.version;
+        stats.time_total_ms = ms_since(t_start);
+        Ok(stats)
+    }
+
+    // --------------------------------------------------------------------------------------------
+    // 4. Exact resume
+    // --------------------------------------------------------------------------------------------
+
+    /// Everything needed to continue exactly: config, dims, value-norm statistics, version and seed
+    /// (JSON), the module record (burnpack: weights with their parameter ids) and the Adam record
+    /// (burnpack: moments and step counts keyed by those ids).
+    pub fn state_bytes(&self) -> Result<Vec<u8>, LearnerError> {
+        let d = self.dims;
+        let meta = StateMeta {
+            config: self.config.clone(),
+            dims: [d.obs, d.state, d.hidden, d.choices, d.drive],
+            value_norm: self.value_norm.clone(),
+            version: self.version,
+            seed: self.seed,
+        };
+        let meta = serde_json::to_vec(&meta).map_err(|e| LearnerError::State(e.to_string()))?;
+        let model =
+            self.policy.clone().into_record().into_bytes().map_err(|e| LearnerError::Backend(format!("{e:?}")))?;
+        let optim = self.optim.into_bytes().map_err(|e| LearnerError::Backend(format!("{e:?}")))?;
+        let mut out = Vec::with_capacity(8 + 24 + meta.len() + model.len() + optim.len());
+        out.extend_from_slice(STATE_MAGIC);
+        for part in [&meta[..], &model[..], &optim[..]] {
+            out.extend_from_slice(&(part.len() as u64).to_le_bytes());
+            out.extend_from_slice(part);
+        }
+        Ok(out)
+    }
+
+    /// The learner [`Ppo::state_bytes`] saved.
+    pub fn from_state_bytes(bytes: &[u8]) -> Result<Self, LearnerError> {
+        let bad = |what: &str| LearnerError::State(what.to_string());
+        let rest = bytes.strip_prefix(&STATE_MAGIC[..]).ok_or_else(|| bad("not a sitecrew PPO state (bad magic)"))?;
+        let mut parts = Vec::with_capacity(3);
+        let mut rest = rest;
+        for name in ["meta", "model", "optimizer"] {
+            let (len, tail) = rest.split_first_chunk::<8>().ok_or_else(|| bad(&format!("truncated before {name}")))?;
+            let len = usize::try_from(u64::from_le_bytes(*len)).map_err(|_| bad("section too large"))?;
+            if tail.len() < len {
+                return Err(bad(&format!("truncated {name}: {len} bytes announced, {} present", tail.len())));
+            }
+            let (part, tail) = tail.split_at(len);
+            parts.push(part);
+            rest = tail;
+        }
+        if !rest.is_empty() {
+            return Err(bad("trailing bytes"));
+        }
+        let meta: StateMeta = serde_json::from_slice(parts[0]).map_err(|e| LearnerError::State(e.to_string()))?;
+        meta.config.validate()?;
+        let [obs, state, hidden, choices, drive] = meta.dims;
+        let dims = ModelDims { obs, state, hidden, choices, drive };
+        let device = Device::flex().autodiff();
+        let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(parts[1].to_vec()))
+            .map_err(|e| LearnerError::State(format!("model record: {e:?}")))?;
+        let policy = Policy::new(&dims, 0, &device)
+            .try_load_record(record)
+            .map_err(|e| LearnerError::State(format!("model record: {e:?}")))?;
+        let optim = Self::adam(&meta.config)
+            .from_bytes(Bytes::from_bytes_vec(parts[2].to_vec()))
+            .map_err(|e| LearnerError::State(format!("optimizer record: {e:?}")))?;
+        Ok(Self {
+            config: meta.config,
+            dims,
+            device,
+            policy,
+            optim,
+            value_norm: meta.value_norm,
+            version: meta.version,
+            seed: meta.seed,
+        })
+    }
+}
+
+/// Rows `idx` of a row-major `[_, w]` array, in order.
+fn gather<T: Copy>(src: &[T], w: usize, idx: &[usize]) -> Vec<T> {
+    let mut out = Vec::with_capacity(idx.len() * w);
+    for &i in idx {
+        out.extend_from_slice(&src[i * w..(i + 1) * w]);
+    }
+    out
+}
+
+/// [`gather`] as a `[idx.len(), w]` tensor.
+fn gather_tensor(src: &[f32], w: usize, idx: &[usize], device: &Device) -> Tensor<2> {
+    Tensor::<2>::from_data(TensorData::new(gather(src, w, idx), [idx.len(), w]), device)
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn shuffle(xs: &mut [usize], rng: &mut Pcg64Mcg) {
+    for i in (1..xs.len()).rev() {
+        let j = rng.random_range(0..=i);
+        xs.swap(i, j);
+    }
+}
+
+fn mean(xs: &[f32]) -> f32 {
+    if xs.is_empty() { 0.0 } else { (xs.iter().map(|&x| x as f64).sum::<f64>() / xs.len() as f64) as f32 }
+}
+
+/// 1 − Var(y − ŷ) / Var(y); NaN-free: 0 when Var(y) is 0.
+pub fn explained_variance(pred: &[f32], target: &[f32]) -> f32 {
+    let var = |xs: &mut dyn Iterator<Item = f64>, n: f64| -> f64 {
+        let v: Vec<f64> = xs.collect();
+        let m = v.iter().sum::<f64>() / n;
+        v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n
+    };
+    let n = target.len() as f64;
+    if target.is_empty() {
+        return 0.0;
+    }
+    let vy = var(&mut target.iter().map(|&x| x as f64), n);
+    if vy <= 0.0 {
+        return 0.0;
+    }
+    let vr = var(&mut target.iter().zip(pred).map(|(&y, &p)| (y - p) as f64), n);
+    (1.0 - vr / vy) as f32
+}
+
+// ------------------------------------------------------------------------------------------------
+// 5. Benchmark
+// ------------------------------------------------------------------------------------------------
+
+/// What [`bench_update`] measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BenchResult {
+    /// `batch × epochs / median update time`.
+    pub sample_passes_per_s: f64,
+    /// Median update time.
+    pub update_ms_p50: f64,
+    /// Fastest update.
+    pub update_ms_min: f64,
+    /// Slowest update.
+    pub update_ms_max: f64,
+    /// Median CPU time of an update, all threads of the process (`CLOCK_PROCESS_CPUTIME_ID`): on a
+    /// loaded machine the wall-clock figures include waiting for a core, this does not.
+    pub update_cpu_ms_p50: f64,
+    /// `batch × epochs / median CPU time`.
+    pub sample_passes_per_cpu_s: f64,
+    /// Median time per update before the first minibatch (critic passes, GAE, normalizations).
+    pub prepare_ms_p50: f64,
+    /// Median time per update gathering minibatches, in forward passes and the loss head.
+    pub forward_ms_p50: f64,
+    /// Median time per update in burn's backward.
+    pub backward_ms_p50: f64,
+    /// Median time per update clipping gradients and stepping Adam.
+    pub step_ms_p50: f64,
+    /// Timed updates (after one warm-up).
+    pub runs: usize,
+    /// Samples per update.
+    pub batch: usize,
+    /// Epochs per update.
+    pub epochs: usize,
+    /// Minibatches per epoch.
+    pub minibatches: usize,
+    /// The network dims.
+    pub dims: [u32; 5],
+}
+
+/// CPU seconds used by the whole process so far (0 where the clock is unavailable).
+pub fn process_cpu_s() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `clock_gettime` writes one `timespec` through a valid pointer.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return 0.0;
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// A synthetic batch of `steps × envs` rows for `dims` (uniform observations and states, allowed
+/// random choices, Gaussian drive actions, rewards in [-1, 1], a few terminations and truncations).
+pub fn synthetic_batch(dims: &ModelDims, steps: usize, envs: usize, seed: u64) -> Batch {
+    let mut rng = Pcg64Mcg::seed_from_u64(seed);
+    let n = steps * envs;
+    let (o, s, c, d) = (dims.obs as usize, dims.state as usize, dims.choices as usize, dims.drive as usize);
+    let uni = |len: usize, rng: &mut Pcg64Mcg| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    let obs = uni(n * o, &mut rng);
+    let state = uni(n * s, &mut rng);
+    let next_state = uni(n * s, &mut rng);
+    let drive = uni(n * d, &mut rng);
+    let reward = uni(n, &mut rng);
+    let mut mask = vec![1u8; n * c];
+    let mut task = vec![0u32; n];
+    for i in 0..n {
+        for k in 0..c.saturating_sub(1) {
+            mask[i * c + k] = u8::from(rng.random_range(0..4) != 0);
+        }
+        let allowed: Vec<usize> = (0..c).filter(|&k| mask[i * c + k] != 0).collect();
+        if !allowed.is_empty() {
+            task[i] = allowed[rng.random_range(0..allowed.len())] as u32;
+        }
+    }
+    let logp = (0..n).map(|_| rng.random_range(-4.0..-1.0)).collect();
+    let done = (0..n).map(|_| rng.random_range(0..100) == 0).collect();
+    let truncated = (0..n).map(|_| rng.random_range(0..200) == 0).collect();
+    Batch { steps, envs, obs, state, next_state, mask, task, drive, logp, reward, done, truncated, version: vec![0; n] }
+}
+
+/// Times [`Ppo::update`] on a synthetic batch of `batch` rows: one warm-up update, then `runs` timed
+/// ones (every sample stamped with the learner's current version, so none is dropped).
+pub fn bench_update(
+    dims: ModelDims,
+    batch: usize,
+    epochs: usize,
+    minibatches: usize,
+    runs: usize,
+) -> Result<BenchResult, LearnerError> {
+    let config = PpoConfig { epochs, minibatches, ..PpoConfig::default() };
+    let mut ppo = Ppo::new(dims, config, 0)?;
+    let envs = 64.min(batch.max(1));
+    let mut b = synthetic_batch(&dims, batch / envs, envs, 1);
+    let mut times = Vec::with_capacity(runs);
+    let mut cpu = Vec::with_capacity(runs);
+    let mut phases: [Vec<f64>; 4] = Default::default();
+    for run in 0..=runs {
+        b.version.iter_mut().for_each(|v| *v = ppo.version());
+        let (t0, c0) = (Instant::now(), process_cpu_s());
+        let st = ppo.update(&b)?;
+        if run > 0 {
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+            cpu.push((process_cpu_s() - c0) * 1e3);
+            for (p, x) in
+                phases.iter_mut().zip([st.time_prepare_ms, st.time_forward_ms, st.time_backward_ms, st.time_step_ms])
+            {
+                p.push(x);
+            }
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    let (p50, cpu_p50) = (median(&mut times), median(&mut cpu));
+    let [pp, pf, pb, ps] = phases.each_mut().map(median);
+    Ok(BenchResult {
+        sample_passes_per_s: (b.len() * epochs) as f64 / (p50 / 1e3),
+        update_ms_p50: p50,
+        update_ms_min: times.first().copied().unwrap_or(f64::NAN),
+        update_ms_max: times.last().copied().unwrap_or(f64::NAN),
+        update_cpu_ms_p50: cpu_p50,
+        sample_passes_per_cpu_s: (b.len() * epochs) as f64 / (cpu_p50 / 1e3),
+        prepare_ms_p50: pp,
+        forward_ms_p50: pf,
+        backward_ms_p50: pb,
+        step_ms_p50: ps,
+        runs: times.len(),
+        batch: b.len(),
+        epochs,
+        minibatches,
+        dims: [dims.obs, dims.state, dims.hidden, dims.choices, dims.drive],
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: f32, b: f32, tol: f32) -> bool {
+        (a - b).abs() <= tol
+    }
+
+    #[test]
+    fn gae_three_steps_with_a_done_and_a_truncation() {
+        // Two columns, three steps, time-major (i = t·2 + c), γ = 0.9, λ = 0.8.
+        // Column 0 terminates at t = 1; column 1 is truncated at t = 1.
+        let rewards = [1.0, 0.0, 2.0, 1.0, 3.0, 0.0];
+        let values = [0.5, 1.0, 1.0, 2.0, 1.5, 3.0];
+        let next_values = [1.0, 2.0, 9.0, 5.0, 2.0, 4.0];
+        let dones = [false, false, true, false, false, false];
+        let truncated = [false, false, false, true, false, false];
+        let (adv, ret) = compute_gae(&rewards, &values, &next_values, &dones, &truncated, 0.9, 0.8, 3, 2);
+        // Column 0: t2: δ = 3 + 0.9·2 − 1.5 = 3.3; t1 (done): δ = 2 − 1 = 1, no carry;
+        //           t0: δ = 1 + 0.9·1 − 0.5 = 1.4, A = 1.4 + 0.72·1 = 2.12.
+        // Column 1: t2: δ = 0.9·4 − 3 = 0.6; t1 (truncated): δ = 1 + 0.9·5 − 2 = 3.5, no carry;
+        //           t0: δ = 0.9·2 − 1 = 0.8, A = 0.8 + 0.72·3.5 = 3.32.
+        let want_adv = [2.12, 3.32, 1.0, 3.5, 3.3, 0.6];
+        let want_ret = [2.62, 4.32, 2.0, 5.5, 4.8, 3.6];
+        for i in 0..6 {
+            assert!(close(adv[i], want_adv[i], 1e-5), "adv[{i}] = {} != {}", adv[i], want_adv[i]);
+            assert!(close(ret[i], want_ret[i], 1e-5), "ret[{i}] = {} != {}", ret[i], want_ret[i]);
+        }
+    }
+
+    #[test]
+    fn masked_categorical_and_gaussian_log_prob_and_entropy() {
+        // logits [0, ln 3, 5] with choice 2 masked → p = [1/4, 3/4, 0].
+        let (logp, h) = masked_categorical(&[0.0, 3f32.ln(), 5.0], &[1, 1, 0]);
+        assert!(close64(logp[0], 0.25f64.ln(), 1e-7) && close64(logp[1], 0.75f64.ln(), 1e-7));
+        assert_eq!(logp[2], f64::NEG_INFINITY);
+        // −(¼ ln ¼ + ¾ ln ¾) = 0.562335; the masked choice adds nothing.
+        assert!(close64(h, 0.562_335_144, 1e-8), "{h}");
+        // Unmasked, the 5 dominates: entropy drops, choice 1 gets less.
+        let (logp_all, h_all) = masked_categorical(&[0.0, 3f32.ln(), 5.0], &[1, 1, 1]);
+        assert!(logp_all[1] < logp[1] && h_all < h);
+        // Drive: μ = 1, σ = 2, a = 2 → z = 0.5: −0.125 − ln 2 − ½ ln 2π = −1.737086.
+        assert!(close64(gaussian_log_prob(&[2.0], &[1.0], &[2f32.ln()]), -1.737_085_6, 1e-6));
+        // ln 2 + ½ (1 + ln 2π) = 2.112086.
+        assert!(close64(gaussian_entropy(&[2f32.ln()]), 2.112_085_7, 1e-6));
+        // Joint log-prob of choice 1 and a = 2: ln 0.75 − 1.737086 = −2.024768.
+        assert!(close64(logp[1] + gaussian_log_prob(&[2.0], &[1.0], &[2f32.ln()]), -2.024_767_7, 1e-6));
+    }
+
+    fn close64(a: f64, b: f64, tol: f64) -> bool {
+        (a - b).abs() <= tol
+    }
+
+    /// The tensor-op formulation of the loss, for burn's autodiff to differentiate.
+    fn reference_loss(cfg: &PpoConfig, t: [Tensor<2>; 10], log_std: Tensor<1>) -> Tensor<1> {
+        use burn::tensor::activation::log_softmax;
+        let [logits, mask_add, onehot, mean, drive, value, old_logp, adv, ret, old_v] = t;
+        let d = log_std.dims()[0] as f64;
+        let lp = log_softmax(logits + mask_add, 1);
+        let logp_task = (lp.clone() * onehot).sum_dim(1);
+        let ent_cat = (lp.clone().exp() * lp).sum_dim(1).neg();
+        let ls = log_std.clone().unsqueeze::<2>();
+        let z = (drive - mean) * ls.clone().neg().exp();
+        let logp_drive = (z.square().mul_scalar(-0.5) - ls).sum_dim(1).sub_scalar(0.5 * LN_2PI * d);
+        let ent = ent_cat.mean() + log_std.sum().add_scalar(0.5 * (1.0 + LN_2PI) * d);
+        let ratio = (logp_task + logp_drive - old_logp).exp();
+        let s1 = ratio.clone() * adv.clone();
+        let s2 = ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip) * adv;
+        let pg = s1.min_pair(s2).mean().neg();
+        let delta = cfg.huber_delta.unwrap_or(1.0);
+        let h = |e: Tensor<2>| {
+            let a = e.abs();
+            let q = a.clone().clamp_max(delta);
+            q.clone().square().mul_scalar(0.5) + (a - q).mul_scalar(delta)
+        };
+        let vc = cfg.value_clip.unwrap_or(1.0);
+        let clipped = old_v.clone() + (value.clone() - old_v).clamp(-vc, vc);
+        let vl = h(ret.clone() - value).max_pair(h(ret - clipped)).mean();
+        pg - ent.mul_scalar(cfg.entropy_coef) + vl.mul_scalar(cfg.value_coef)
+    }
+
+    #[test]
+    fn head_gradient_matches_burn_autodiff() {
+        // Ratios far from 1 (both clip branches), values inside and outside the value clip, errors
+        // inside and beyond the Huber δ, a masked choice per row.
+        let cfg = PpoConfig { huber_delta: Some(0.7), entropy_coef: 0.05, value_coef: 0.8, ..PpoConfig::default() };
+        let (m, c, d) = (6usize, 3usize, 2usize);
+        let mut rng = Pcg64Mcg::seed_from_u64(4);
+        let mut r = |lo: f32, hi: f32, n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(lo..hi)).collect() };
+        let logits = r(-2.0, 2.0, m * c);
+        let mean = r(-1.0, 1.0, m * d);
+        let drive = r(-1.5, 1.5, m * d);
+        let log_std = vec![-0.3f32, 0.2];
+        let value = r(-2.0, 2.0, m);
+        let old_v = r(-2.0, 2.0, m);
+        let ret = r(-2.0, 2.0, m);
+        let adv = r(-1.0, 1.0, m);
+        let old_logp = r(-4.0, -1.0, m);
+        let mask: Vec<u8> = (0..m * c).map(|i| u8::from(i % c != (i / c) % c || i / c == 0)).collect();
+        let task: Vec<u32> = (0..m).map(|j| (0..c).find(|&k| mask[j * c + k] != 0).unwrap_or(0) as u32).collect();
+        let out = HeadOutputs { logits: &logits, mean: &mean, log_std: &log_std, value: &value };
+        let tgt = HeadTargets {
+            mask: &mask,
+            task: &task,
+            drive: &drive,
+            old_logp: &old_logp,
+            adv: &adv,
+            ret: &ret,
+            old_v: &old_v,
+        };
+        let (parts, g) = ppo_head(&cfg, out, tgt);
+        assert!(parts.clip_fraction > 0.0 && parts.clip_fraction < 1.0, "{parts:?}");
+
+        let dev = Device::flex().autodiff();
+        let leaf =
+            |v: &Vec<f32>, w: usize| Tensor::<2>::from_data(TensorData::new(v.clone(), [m, w]), &dev).require_grad();
+        let cst = |v: Vec<f32>, w: usize| Tensor::<2>::from_data(TensorData::new(v, [m, w]), &dev);
+        let (tl, tm, tv) = (leaf(&logits, c), leaf(&mean, d), leaf(&value, 1));
+        let tls = Tensor::<1>::from_data(TensorData::new(log_std.clone(), [d]), &dev).require_grad();
+        let mut onehot = vec![0.0; m * c];
+        (0..m).for_each(|j| onehot[j * c + task[j] as usize] = 1.0);
+        let loss = reference_loss(
+            &cfg,
+            [
+                tl.clone(),
+                cst(crate::model::mask_to_additive(&mask), c),
+                cst(onehot, c),
+                tm.clone(),
+                cst(drive.clone(), d),
+                tv.clone(),
+                cst(old_logp.clone(), 1),
+                cst(adv.clone(), 1),
+                cst(ret.clone(), 1),
+                cst(old_v.clone(), 1),
+            ],
+            tls.clone(),
+        );
+        let total = to_vec(loss.clone()).unwrap()[0];
+        assert!(close(total, parts.total as f32, 1e-4), "{total} vs {}", parts.total);
+        let grads = loss.backward();
+        let check = |name: &str, burn: Vec<f32>, host: &[f32]| {
+            for (i, (b, h)) in burn.iter().zip(host).enumerate() {
+                assert!(close(*b, *h, 1e-5), "{name}[{i}]: burn {b} vs host {h}");
+            }
+        };
+        check("logits", to_vec(tl.grad(&grads).unwrap()).unwrap(), &g.logits);
+        check("mean", to_vec(tm.grad(&grads).unwrap()).unwrap(), &g.mean);
+        check("value", to_vec(tv.grad(&grads).unwrap()).unwrap(), &g.value);
+        check("log_std", to_vec(tls.grad(&grads).unwrap()).unwrap(), &g.log_std);
+    }
+
+    /// Registers gradient `k` everywhere (1 on the actor, 2 on the critic).
+    struct FillGrads<'a> {
+        grads: &'a mut GradientsParams,
+        path: Vec<String>,
+    }
+
+    impl ModuleVisitor for FillGrads<'_> {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let k = if self.path[0] == "critic" { 2.0 } else { 1.0 };
+            self.grads.register(param.id, param.val().ones_like().mul_scalar(k));
+        }
+    }
+
+    fn grad_values(policy: &Policy, grads: &GradientsParams) -> (Vec<f32>, Vec<f32>) {
+        let a = to_vec(grads.get::<2>(policy.actor.l2.weight.id).unwrap()).unwrap();
+        let c = to_vec(grads.get::<1>(policy.critic.value.bias.as_ref().unwrap().id).unwrap()).unwrap();
+        (a, c)
+    }
+
+    #[test]
+    fn global_norm_clip_uses_one_scale_for_all_gradients() {
+        let dims = ModelDims { obs: 3, state: 4, hidden: 5, choices: 2, drive: 1 };
+        let policy = Policy::new(&dims, 0, &Device::flex());
+        let mut grads = GradientsParams::new();
+        policy.visit(&mut FillGrads { grads: &mut grads, path: Vec::new() });
+        let (na, nc) = (dims.actor_len() as f32, (dims.total_len() - dims.actor_len()) as f32);
+        let want = (na + 4.0 * nc).sqrt();
+        // Above the norm: nothing changes.
+        let (g, ga, gc) = clip_grad_global_norm(&policy, &mut grads, want + 1.0).unwrap();
+        assert!(close(g, want, 1e-3) && close(ga, na.sqrt(), 1e-3) && close(gc, 2.0 * nc.sqrt(), 1e-3));
+        assert_eq!(grad_values(&policy, &grads), (vec![1.0; 25], vec![2.0]));
+        // Clip to 1: every gradient × 1/‖g‖, so the actor/critic ratio stays 1 : 2 (a per-tensor clip
+        // would make every tensor's norm 1 instead).
+        clip_grad_global_norm(&policy, &mut grads, 1.0).unwrap();
+        let scale = 1.0 / (want + 1e-6);
+        let (a, c) = grad_values(&policy, &grads);
+        assert!(a.iter().all(|&x| close(x, scale, 1e-6)), "{a:?}");
+        assert!(close(c[0], 2.0 * scale, 1e-6));
+        let (after, _, _) = grad_norms(&policy, &grads).unwrap();
+        assert!(close(after, 1.0, 1e-4), "{after}");
+    }
+
+    #[test]
+    fn value_norm_debiased_statistics() {
+        let mut vn = ValueNorm::new(0.5);
+        assert_eq!(vn.normalize(3.0), 3.0); // identity before any update
+        vn.update(&[1.0, 2.0, 3.0]);
+        // running mean 0.5·2 = 1, debias 0.5 → mean 2; mean square 14/3 → var 14/3 − 4 = 2/3.
+        let (m, s) = vn.mean_std();
+        assert!((m - 2.0).abs() < 1e-12 && (s - (2.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert!(close(vn.normalize(3.0), 1.224_745, 1e-5));
+        assert!(close(vn.denormalize(vn.normalize(-7.5)), -7.5, 1e-5));
+    }
+
+    #[test]
+    fn config_defaults_and_unknown_keys() {
+        let c: PpoConfig = serde_json::from_str("{}").unwrap();
+        assert_eq!(c, PpoConfig::default());
+        assert_eq!((c.lr, c.adam_eps, c.clip, c.gamma, c.gae_lambda), (5e-4, 1e-5, 0.2, 0.99, 0.95));
+        assert_eq!(
+            (c.entropy_coef, c.huber_delta, c.max_grad_norm, c.value_norm),
+            (0.01, Some(10.0), Some(10.0), true)
+        );
+        let err = serde_json::from_str::<PpoConfig>(r#"{"learning_rate": 1.0}"#).unwrap_err();
+        assert!(err.to_string().contains("learning_rate"), "{err}");
+        let bad = PpoConfig { minibatches: 0, ..PpoConfig::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("minibatches"));
+    }
+
+    #[test]
+    fn first_minibatch_of_an_on_policy_batch_has_ratio_one() {
+        // With old log-probs taken from the current policy, ratio = 1: approx_kl = 0, clip_fraction 0,
+        // and the surrogate is −mean(adv).
+        let dims = ModelDims { obs: 4, state: 5, hidden: 8, choices: 3, drive: 2 };
+        let ppo = Ppo::new(dims, PpoConfig::default(), 3).unwrap();
+        let b = synthetic_batch(&dims, 1, 16, 9);
+        let out = ppo.policy().forward(&b.obs, &b.state, &b.mask).unwrap();
+        let logp: Vec<f32> = (0..16).map(|i| cpu_log_prob(&out, &b, i, 3, 2)).collect();
+        let adv: Vec<f32> = (0..16).map(|i| i as f32 - 7.0).collect();
+        let zeros = vec![0.0; 16];
+        let (parts, _) = ppo_head(
+            &ppo.config,
+            HeadOutputs { logits: &out.logits, mean: &out.drive_mean, log_std: &out.log_std, value: &out.value },
+            HeadTargets {
+                mask: &b.mask,
+                task: &b.task,
+                drive: &b.drive,
+                old_logp: &logp,
+                adv: &adv,
+                ret: &zeros,
+                old_v: &out.value,
+            },
+        );
+        assert!(close64(parts.policy_loss, -mean(&adv) as f64, 1e-4), "{parts:?}");
+        assert!(parts.approx_kl.abs() < 1e-6 && parts.clip_fraction == 0.0, "{parts:?}");
+    }
+
+    /// log π(task, drive | obs) on the host from a forward's outputs.
+    fn cpu_log_prob(out: &crate::model::PolicyOutput, b: &Batch, i: usize, c: usize, d: usize) -> f32 {
+        let l = &out.logits[i * c..(i + 1) * c];
+        let mx = l.iter().cloned().fold(f32::MIN, f32::max);
+        let lse = mx + l.iter().map(|x| (x - mx).exp()).sum::<f32>().ln();
+        let mut lp = l[b.task[i] as usize] - lse;
+        for k in 0..d {
+            let z = (b.drive[i * d + k] - out.drive_mean[i * d + k]) / out.log_std[k].exp();
+            lp += -0.5 * z * z - out.log_std[k] - 0.5 * LN_2PI as f32;
+        }
+        lp
+    }
+
+    #[test]
+    fn state_bytes_resume_is_exact() {
+        let dims = ModelDims { obs: 6, state: 7, hidden: 16, choices: 4, drive: 2 };
+        let config = PpoConfig { epochs: 2, minibatches: 2, ..PpoConfig::default() };
+        let mut a = Ppo::new(dims, config, 11).unwrap();
+        let mut b1 = synthetic_batch(&dims, 4, 16, 1);
+        a.update(&b1).unwrap();
+        let saved = a.state_bytes().unwrap();
+        let mut b = Ppo::from_state_bytes(&saved).unwrap();
+        assert_eq!(a.weights(), b.weights());
+        assert_eq!((a.version(), a.value_norm()), (b.version(), b.value_norm()));
+        b1.version.iter_mut().for_each(|v| *v = 1);
+        let untimed = |s: UpdateStats| UpdateStats {
+            time_total_ms: 0.0,
+            time_prepare_ms: 0.0,
+            time_forward_ms: 0.0,
+            time_backward_ms: 0.0,
+            time_step_ms: 0.0,
+            ..s
+        };
+        let sa = untimed(a.update(&b1).unwrap());
+        let sb = untimed(b.update(&b1).unwrap());
+        assert_eq!(a.weights(), b.weights(), "resumed learner diverged");
+        assert_eq!(sa, sb);
+        // A fresh learner with the same seed but no Adam history lands elsewhere: the moments matter.
+        let mut fresh = Ppo::new(dims, PpoConfig { epochs: 2, minibatches: 2, ..PpoConfig::default() }, 11).unwrap();
+        fresh.policy = fresh.policy.clone().load_flat(&Ppo::from_state_bytes(&saved).unwrap().weights()).unwrap();
+        fresh.value_norm = a.value_norm.clone();
+        fresh.version = 1;
+        let mut aa = Ppo::from_state_bytes(&saved).unwrap();
+        aa.update(&b1).unwrap();
+        fresh.update(&b1).unwrap();
+        assert_ne!(aa.weights(), fresh.weights());
+        // Damaged states are refused, not panicked on.
+        assert!(Ppo::from_state_bytes(&saved[..saved.len() - 3]).is_err());
+        assert!(Ppo::from_state_bytes(b"nonsense").is_err());
+    }
+
+    #[test]
+    fn stale_samples_are_dropped_and_lag_reported() {
+        let dims = ModelDims { obs: 4, state: 4, hidden: 8, choices: 3, drive: 1 };
+        let mut ppo =
+            Ppo::new(dims, PpoConfig { max_lag: 1, epochs: 1, minibatches: 1, ..PpoConfig::default() }, 0).unwrap();
+        let mut b = synthetic_batch(&dims, 2, 8, 0);
+        for _ in 0..3 {
+            b.version.iter_mut().for_each(|v| *v = ppo.version());
+            ppo.update(&b).unwrap();
+        }
+        // Learner at version 3: rows from versions 3, 2, 1, 0 have lag 0, 1, 2, 3.
+        for (i, v) in b.version.iter_mut().enumerate() {
+            *v = 3 - (i % 4) as u64;
+        }
+        let st = ppo.update(&b).unwrap();
+        assert_eq!((st.samples_used, st.samples_dropped, st.lag_max), (8, 8, 3));
+        assert!(close(st.lag_mean, 1.5, 1e-6));
+        b.version[0] = 99;
+        assert!(ppo.update(&b).unwrap_err().to_string().contains("newer"));
+    }
+
+    #[test]
+    fn batch_validation_names_the_problem() {
+        let dims = ModelDims { obs: 4, state: 4, hidden: 8, choices: 3, drive: 1 };
+        let mut ppo = Ppo::new(dims, PpoConfig::default(), 0).unwrap();
+        let mut b = synthetic_batch(&dims, 2, 4, 0);
+        b.reward.pop();
+        assert!(ppo.update(&b).unwrap_err().to_string().contains("`reward`"));
+        let mut b = synthetic_batch(&dims, 2, 4, 0);
+        b.mask[3 * 3 + b.task[3] as usize] = 0;
+        assert!(ppo.update(&b).unwrap_err().to_string().contains("row 3"));
+    }
+
+    /// Contextual bandit: obs = [f0, f1, f2, target]; reward = 1[task = argmax f] − (a − target)².
+    #[test]
+    fn learns_a_contextual_bandit() {
+        let dims = ModelDims { obs: 4, state: 4, hidden: 32, choices: 3, drive: 1 };
+        let config = PpoConfig { lr: 3e-3, epochs: 4, minibatches: 4, ..PpoConfig::default() };
+        let mut ppo = Ppo::new(dims, config, 5).unwrap();
+        let mut rng = Pcg64Mcg::seed_from_u64(17);
+        let n = 1024;
+        let mut history = Vec::new();
+        for _ in 0..40 {
+            let obs: Vec<f32> = (0..n * 4)
+                .map(|k| if k % 4 == 3 { rng.random_range(-0.5..0.5) } else { rng.random_range(0.0..1.0) })
+                .collect();
+            let mask = vec![1u8; n * 3];
+            let out = ppo.policy().forward(&obs, &obs, &mask).unwrap();
+            let mut b = Batch {
+                steps: 1,
+                envs: n,
+                obs: obs.clone(),
+                state: obs.clone(),
+                next_state: obs.clone(),
+                mask,
+                done: vec![true; n],
+                truncated: vec![false; n],
+                version: vec![ppo.version(); n],
+                ..Batch::default()
+            };
+            let (mut task_hits, mut drive_r) = (0.0, 0.0);
+            for i in 0..n {
+                let l = &out.logits[i * 3..i * 3 + 3];
+                let mx = l.iter().cloned().fold(f32::MIN, f32::max);
+                let p: Vec<f32> = l.iter().map(|x| (x - mx).exp()).collect();
+                let u = rng.random_range(0.0..p.iter().sum::<f32>());
+                let k = if u < p[0] {
+                    0
+                } else if u < p[0] + p[1] {
+                    1
+                } else {
+                    2
+                };
+                let eps = {
+                    let (u1, u2): (f32, f32) = (rng.random_range(1e-7..1.0), rng.random_range(0.0..1.0));
+                    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+                };
+                let a = out.drive_mean[i] + out.log_std[0].exp() * eps;
+                let f = &obs[i * 4..i * 4 + 3];
+                let best = (0..3).max_by(|&x, &y| f[x].total_cmp(&f[y])).unwrap_or(0);
+                let hit = f32::from(k == best);
+                let dr = -(a - obs[i * 4 + 3]).powi(2);
+                task_hits += hit;
+                drive_r += dr;
+                b.task.push(k as u32);
+                b.drive.push(a);
+                b.reward.push(hit + dr);
+            }
+            b.logp = (0..n).map(|i| cpu_log_prob(&out, &b, i, 3, 1)).collect();
+            history.push((task_hits / n as f32, drive_r / n as f32));
+            ppo.update(&b).unwrap();
+        }
+        let (acc0, dr0) = history[0];
+        let (acc, dr) = history[history.len() - 5..].iter().fold((0.0, 0.0), |s, h| (s.0 + h.0 / 5.0, s.1 + h.1 / 5.0));
+        eprintln!("bandit: task accuracy {acc0:.3} → {acc:.3}, drive reward {dr0:.3} → {dr:.3}");
+        assert!(acc0 < 0.45, "{acc0}");
+        assert!(acc > 0.8, "task accuracy after 40 updates: {acc}");
+        assert!(dr > dr0 + 0.3, "drive reward {dr0} → {dr}");
+    }
+}

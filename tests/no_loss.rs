@@ -1,0 +1,52 @@
+//! No loss over iceoryx2: the learner accounts every chunk by (actor id, incarnation, sequence
+//! number). After a short run with two actors, every chunk the actors say they sent was received,
+//! none twice, none missing, and each was used in an update or (sent last, during shutdown)
+//! counted as unused at stop. The run leaves no shared-memory file behind.
+
+mod common;
+
+#[test]
+fn every_chunk_sent_is_received_once_and_accounted() {
+    let dir = common::run_dir("noloss");
+    let s = common::train(&[
+        "--scenario",
+        "default",
+        "--actors",
+        "2",
+        "--envs-per-actor",
+        "8",
+        "--steps-per-chunk",
+        "16",
+        "--samples-per-update",
+        "768",
+        "--updates",
+        "25",
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    let sent: u64 = (0..2)
+        .map(|i| {
+            let lines = common::json_lines(&dir.join(format!("actor-{i}.log")));
+            let report = lines.iter().find(|l| l.get("chunks_sent").is_some()).expect("actor report");
+            report["chunks_sent"].as_u64().unwrap()
+        })
+        .collect::<Vec<_>>()
+        .iter()
+        .sum();
+    let last = common::json_lines(&dir.join("metrics.jsonl"))
+        .into_iter()
+        .rev()
+        .find(|m| m["final"] == true)
+        .expect("final line");
+    let c = &last["chunks"];
+    let get = |k: &str| c[k].as_u64().unwrap();
+    assert!(sent > 25, "only {sent} chunks sent");
+    assert_eq!(get("received"), sent, "{c}");
+    assert_eq!(get("duplicates"), 0, "{c}");
+    assert_eq!(get("missing"), 0, "{c}");
+    assert_eq!(get("rejected"), 0, "{c}");
+    assert_eq!(get("used") + get("dropped_lag") + get("unused_at_stop"), get("received"), "{c}");
+    assert!(get("used") >= 25, "{c}");
+    assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
+    std::fs::remove_dir_all(dir).ok();
+}
