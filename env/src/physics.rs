@@ -233,8 +233,15 @@ impl Physics {
 
     /// Site-local pose `(position, heading)` of robot `i` of env `e`.
     pub fn robot_pose(&self, e: usize, i: usize) -> (Vector, f32) {
+        let (pos, heading, _) = self.robot_pose_facing(e, i);
+        (pos, heading)
+    }
+
+    /// Like [`Physics::robot_pose`], with the heading also as a unit vector (no trigonometry).
+    pub fn robot_pose_facing(&self, e: usize, i: usize) -> (Vector, f32, Vector) {
         let body = &self.world.bodies[self.robots[e * self.n_robots + i]];
-        (body.translation() - self.origins[e], body.rotation().angle())
+        let rot = body.rotation();
+        (body.translation() - self.origins[e], rot.angle(), Vector::new(rot.cos(), rot.sin()))
     }
 
     /// Advances the whole world by one step and appends each collision that started, as

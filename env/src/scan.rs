@@ -119,6 +119,20 @@ impl Scanner {
         out: &mut [f32],
     ) -> f32 {
         let (s, c) = heading.sin_cos();
+        self.cast_facing(origin, Vector::new(c, s), dynamic, skip, dirs, out)
+    }
+
+    /// [`Scanner::cast`] with the heading given as a unit vector.
+    pub fn cast_facing(
+        &self,
+        origin: Vector,
+        facing: Vector,
+        dynamic: &[ScanShape],
+        skip: usize,
+        dirs: &mut [Vector],
+        out: &mut [f32],
+    ) -> f32 {
+        let (c, s) = (facing.x, facing.y);
         let range = self.max_range;
         out.fill(range);
         for (d, local) in dirs.iter_mut().zip(&self.dirs) {

@@ -117,6 +117,8 @@ pub struct Robot {
     pub pos: Vector,
     /// Heading, radians.
     pub heading: f32,
+    /// Heading as a unit vector `(cos, sin)`.
+    pub facing: Vector,
     /// Commanded forward speed, m/s.
     pub v: f32,
     /// Commanded turn rate, rad/s.
@@ -324,6 +326,7 @@ impl VecEnv {
                         role: r.role,
                         pos: Vector::new(r.start[0], r.start[1]),
                         heading: 0.0,
+                        facing: Vector::new(1.0, 0.0),
                         v: 0.0,
                         w: 0.0,
                         task: None,
@@ -555,6 +558,7 @@ fn reset_env(site: &Site, env: &mut EnvState, physics: &mut Physics, e: usize, t
             role: r.role,
             pos,
             heading,
+            facing: Vector::new(heading.cos(), heading.sin()),
             v: 0.0,
             w: 0.0,
             task: None,
@@ -723,8 +727,9 @@ fn post_step(
     env.t = env.metrics.steps as f32 * dt;
     let mut collided = false;
     for i in 0..n {
-        let (pos, heading) = physics.robot_pose(e, i);
+        let (pos, heading, facing) = physics.robot_pose_facing(e, i);
         let r = &mut env.robots[i];
+        r.facing = facing;
         let moved = (pos - r.pos).length();
         r.travel += moved;
         env.metrics.distance_m += moved;
@@ -929,14 +934,14 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
         let o = &mut out.obs[a * lay.len..(a + 1) * lay.len];
         let r = &env.robots[i];
         let clearance = if lay.rays > 0 {
-            let min = site.scanner.cast(r.pos, r.heading, &env.dyn_shapes, i, &mut env.rays, &mut o[..lay.rays]);
+            let min = site.scanner.cast_facing(r.pos, r.facing, &env.dyn_shapes, i, &mut env.rays, &mut o[..lay.rays]);
             let inv = 1.0 / site.scanner.max_range;
             o[..lay.rays].iter_mut().for_each(|x| *x *= inv);
             min - radius
         } else {
             f32::INFINITY
         };
-        let (s, c) = r.heading.sin_cos();
+        let (c, s) = (r.facing.x, r.facing.y);
         let to_local = |d: Vector| Vector::new(c * d.x + s * d.y, -s * d.x + c * d.y);
         o[lay.velocity] = r.v / sc.robot.max_speed;
         o[lay.velocity + 1] = r.w / sc.robot.max_turn_rate;
