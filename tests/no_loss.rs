@@ -48,5 +48,28 @@ fn every_chunk_sent_is_received_once_and_accounted() {
     assert_eq!(get("used") + get("dropped_lag") + get("unused_at_stop"), get("received"), "{c}");
     assert!(get("used") >= 25, "{c}");
     assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
+
+    // The run's checkpoint evaluates as the learned policy, with the keys of `eval --policy`.
+    let ckpt = dir.join("latest.bin");
+    let eval = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew")).arg("eval").args(args).output().unwrap()
+    };
+    let out = eval(&["--checkpoint", ckpt.to_str().unwrap(), "--episodes", "4", "--seed", "9000", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().next().unwrap()).unwrap();
+    assert_eq!(v["policy"], "learned");
+    for key in ["success_rate", "collision_rate", "mean_makespan_s", "mean_distance_m", "logic_violations"] {
+        assert!(v[key].is_number(), "{key} missing: {v}");
+    }
+    // A checkpoint for another scenario's networks, and a truncated one, are refused by name.
+    let out = eval(&["--checkpoint", ckpt.to_str().unwrap(), "--scenario", "paper-simplified", "--episodes", "1"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("do not fit"));
+    let bytes = std::fs::read(&ckpt).unwrap();
+    let cut = dir.join("cut.bin");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let out = eval(&["--checkpoint", cut.to_str().unwrap(), "--episodes", "1"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("cut.bin") && !err.contains("panicked"), "{err}");
     std::fs::remove_dir_all(dir).ok();
 }

@@ -11,9 +11,13 @@ use sitecrew_env::{EpisodeMetrics, Scenario, TERM_NAMES};
 /// Arguments of `sitecrew eval`.
 #[derive(Args)]
 pub struct EvalArgs {
-    /// Policy to evaluate: random, greedy or oracle; repeat it, or give `all`, for several.
-    #[arg(long, default_value = "oracle")]
+    /// Policy to evaluate: random, greedy or oracle; repeat it, or give `all`, for several
+    /// (default: oracle, or none when --checkpoint is given).
+    #[arg(long)]
     policy: Vec<String>,
+    /// A training checkpoint (`runs/<run>/latest.bin`): evaluate the learned policy too.
+    #[arg(long)]
+    checkpoint: Option<std::path::PathBuf>,
     /// Embedded scenario name or path to a scenario TOML file.
     #[arg(long, default_value = "default")]
     scenario: String,
@@ -35,7 +39,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
         bail!("--episodes must be at least 1");
     }
     let mut names: Vec<String> = Vec::new();
-    for p in &args.policy {
+    let requested = if args.policy.is_empty() && args.checkpoint.is_none() {
+        vec!["oracle".to_string()]
+    } else {
+        args.policy.clone()
+    };
+    for p in &requested {
         for name in p.split(',') {
             match name {
                 "all" => names.extend(BASELINES.iter().map(|s| s.to_string())),
@@ -45,6 +54,17 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
     }
     let mut rows = Vec::new();
+    if let Some(path) = &args.checkpoint {
+        let ckpt = std::sync::Arc::new(crate::learned::Checkpoint::load(path)?);
+        ckpt.check_fits(&scenario)?;
+        let episodes = policy::run_episodes(&scenario, args.seed..args.seed + args.episodes, &|_| {
+            Box::new(crate::learned::LearnedPolicy::new(ckpt.clone()))
+        })?;
+        let mut row = summarize("learned", &scenario, &episodes);
+        row["checkpoint"] = serde_json::json!(path.display().to_string());
+        row["policy_version"] = serde_json::json!(ckpt.version);
+        rows.push(row);
+    }
     for name in &names {
         let episodes = policy::run_episodes(&scenario, args.seed..args.seed + args.episodes, &|seed| {
             policy::baseline(name, seed).expect("name checked above")

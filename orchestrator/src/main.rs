@@ -10,6 +10,7 @@
 
 mod bench;
 mod eval;
+mod learned;
 mod render;
 mod train;
 
