@@ -1482,7 +1482,7 @@ mod tests {
         assert_eq!((c.lr, c.adam_eps, c.clip, c.gamma, c.gae_lambda), (5e-4, 1e-5, 0.2, 0.99, 0.95));
         assert_eq!(
             (c.entropy_coef, c.huber_delta, c.max_grad_norm, c.value_norm),
-            (0.01, Some(10.0), Some(10.0), true)
+            (0.001, Some(10.0), Some(10.0), true)
         );
         let err = serde_json::from_str::<PpoConfig>(r#"{"learning_rate": 1.0}"#).unwrap_err();
         assert!(err.to_string().contains("learning_rate"), "{err}");
