@@ -154,3 +154,19 @@ fn sitecrew_default_toml() -> String {
     let _: toml::Value = toml::from_str(&text).expect("default scenario is TOML");
     text
 }
+
+#[test]
+fn bench_learner_reports_sample_passes_per_second() {
+    let out =
+        ok(&["bench", "learner", "--batch", "512", "--epochs", "2", "--minibatches", "2", "--runs", "1", "--json"]);
+    let v: Value = serde_json::from_str(out.trim()).expect("valid JSON");
+    assert!(v["sample_passes_per_s"].as_f64().unwrap() > 0.0, "{v}");
+}
+
+#[test]
+fn bench_train_reports_frames_per_second() {
+    let out = ok(&["bench", "train", "--scenario", "paper-simplified", "--seconds", "4", "--json"]);
+    let v: Value = serde_json::from_str(out.lines().last().unwrap()).expect("valid JSON");
+    assert!(v["frames_per_s"].as_f64().unwrap() > 100.0, "{v}");
+    assert_eq!(v["chunks"]["missing"], 0, "{v}");
+}

@@ -1,8 +1,12 @@
 //! `sitecrew bench`: throughput measurements.
 //!
-//! `bench env`: agent-steps per second of the simulator with random actions. Every thread steps
-//! its own [`VecEnv`] of `--envs` environments (threads over environments); the figure is the
-//! median over `--repeats` timed windows of all threads together.
+//! - `bench env`: agent-steps per second of the simulator with random actions. Every thread steps
+//!   its own [`VecEnv`] of `--envs` environments (threads over environments); the figure is the
+//!   median over `--repeats` timed windows of all threads together.
+//! - `bench learner`: PPO sample-passes per second (batch × epochs ÷ update time) of the learner's
+//!   update for given network shapes, median over runs.
+//! - `bench train`: the whole training loop (`sitecrew train` with real processes) for a while,
+//!   reporting env frames per second consumed by the learner.
 
 use std::time::{Duration, Instant};
 
@@ -18,6 +22,62 @@ use sitecrew_env::{Actions, Buffers, Scenario, VecEnv};
 pub enum BenchWhat {
     /// Agent-steps per second of the simulator with random actions, threads over envs.
     Env(EnvBenchArgs),
+    /// PPO sample-passes per second of the learner's update.
+    Learner(LearnerBenchArgs),
+    /// Env frames per second of the whole training loop (real processes).
+    Train(TrainBenchArgs),
+}
+
+/// Arguments of `sitecrew bench learner`.
+#[derive(Args)]
+pub struct LearnerBenchArgs {
+    /// Actor input length.
+    #[arg(long, default_value_t = 48)]
+    obs: u32,
+    /// Critic input length.
+    #[arg(long, default_value_t = 96)]
+    state: u32,
+    /// Hidden units.
+    #[arg(long, default_value_t = 64)]
+    hidden: u32,
+    /// Task choices.
+    #[arg(long, default_value_t = 8)]
+    choices: u32,
+    /// Drive action dimensions.
+    #[arg(long, default_value_t = 2)]
+    drive: u32,
+    /// Samples per update.
+    #[arg(long, default_value_t = 8192)]
+    batch: usize,
+    /// Epochs per update.
+    #[arg(long, default_value_t = 10)]
+    epochs: usize,
+    /// Minibatches per epoch.
+    #[arg(long, default_value_t = 4)]
+    minibatches: usize,
+    /// Timed updates (after one warm-up).
+    #[arg(long, default_value_t = 7)]
+    runs: usize,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Arguments of `sitecrew bench train`.
+#[derive(Args)]
+pub struct TrainBenchArgs {
+    /// Embedded scenario name or path to a scenario TOML file.
+    #[arg(long, default_value = "default")]
+    scenario: String,
+    /// Seconds to train.
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+    /// Actor processes.
+    #[arg(long, default_value_t = 2)]
+    actors: usize,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Arguments of `sitecrew bench env`.
@@ -47,6 +107,8 @@ pub struct EnvBenchArgs {
 pub fn run(what: BenchWhat) -> Result<()> {
     match what {
         BenchWhat::Env(args) => bench_env(args),
+        BenchWhat::Learner(args) => bench_learner(args),
+        BenchWhat::Train(args) => bench_train(args),
     }
 }
 
@@ -126,6 +188,67 @@ fn bench_env(args: EnvBenchArgs) -> Result<()> {
         println!(
             "{}: {:.0} agent-steps/s ({:.0} env-steps/s), {threads} threads × {} envs, median of {} windows",
             scenario.name, median, env_steps, args.envs, args.repeats
+        );
+    }
+    Ok(())
+}
+
+fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
+    let dims = sitecrew_ipc_schema::ModelDims {
+        obs: args.obs,
+        state: args.state,
+        hidden: args.hidden,
+        choices: args.choices,
+        drive: args.drive,
+    };
+    if args.batch == 0 || args.epochs == 0 || args.minibatches == 0 || args.runs == 0 {
+        bail!("--batch, --epochs, --minibatches and --runs must be positive");
+    }
+    let r = sitecrew_learner::ppo::bench_update(dims, args.batch, args.epochs, args.minibatches, args.runs)?;
+    if args.json {
+        let mut v = serde_json::to_value(&r)?;
+        v["bench"] = json!("learner");
+        println!("{}", serde_json::to_string(&v)?);
+    } else {
+        println!(
+            "learner: {:.0} sample-passes/s, {:.1} ms per update (median of {}), batch {} × {} epochs × {} minibatches",
+            r.sample_passes_per_s, r.update_ms_p50, args.runs, args.batch, args.epochs, args.minibatches
+        );
+    }
+    Ok(())
+}
+
+fn bench_train(args: TrainBenchArgs) -> Result<()> {
+    if !args.seconds.is_finite() || args.seconds <= 0.0 {
+        bail!("--seconds must be positive");
+    }
+    let dir = std::env::temp_dir().join(format!("sitecrew-bench-train-{}", std::process::id()));
+    let train = crate::train::TrainArgs::parse_defaults(&args.scenario, args.actors, args.seconds / 60.0, dir.clone());
+    let summary = crate::train::train(train)?;
+    let scenario = Scenario::load(&args.scenario)?;
+    let robots = scenario.robots.len() as f64;
+    let samples = summary["samples"].as_f64().unwrap_or(0.0);
+    let elapsed = summary["elapsed_s"].as_f64().unwrap_or(f64::NAN);
+    let frames_per_s = samples / robots / elapsed;
+    let out = json!({
+        "bench": "train",
+        "scenario": scenario.name,
+        "actors": args.actors,
+        "seconds": elapsed,
+        "samples": samples,
+        "robot_steps_per_s": samples / elapsed,
+        "frames_per_s": frames_per_s,
+        "updates": summary["updates"],
+        "chunks": summary["chunks"],
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+    if args.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!(
+            "train: {frames_per_s:.0} env frames/s consumed by the learner ({} s, {} actors)",
+            elapsed.round(),
+            args.actors
         );
     }
     Ok(())

@@ -78,8 +78,34 @@ struct Proc {
     child: Child,
 }
 
-/// Runs `sitecrew train`.
-pub fn run(mut args: TrainArgs) -> Result<()> {
+impl TrainArgs {
+    /// The defaults of `sitecrew train` for `scenario`, with `actors` actors, a time budget and a
+    /// run directory (for benchmarks).
+    pub fn parse_defaults(scenario: &str, actors: usize, minutes: f64, run_dir: PathBuf) -> Self {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Wrap {
+            #[command(flatten)]
+            args: TrainArgs,
+        }
+        let mut args = Wrap::parse_from(["train"]).args;
+        args.scenario = scenario.to_string();
+        args.actors = actors;
+        args.minutes = Some(minutes);
+        args.run_dir = Some(run_dir);
+        args
+    }
+}
+
+/// Runs `sitecrew train` and prints its summary line.
+pub fn run(args: TrainArgs) -> Result<()> {
+    let summary = train(args)?;
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(())
+}
+
+/// Trains until a budget is reached and returns the summary.
+pub fn train(mut args: TrainArgs) -> Result<Value> {
     if args.updates.is_none()
         && args.samples.is_none()
         && args.minutes.is_none()
@@ -193,7 +219,7 @@ fn supervise(
     model: sitecrew_ipc_schema::ModelDims,
     rdims: sitecrew_ipc_schema::RolloutDims,
     stop: &AtomicBool,
-) -> Result<()> {
+) -> Result<Value> {
     let ctx = IpcContext::new(run_id)?;
     let mut control = ControlPublisher::new(&ctx)?;
     let s = |v: &dyn ToString| v.to_string();
@@ -333,9 +359,5 @@ fn supervise(
             "chunks": m["chunks"],
         })
     });
-    match summary {
-        Some(s) => println!("{}", serde_json::to_string(&s)?),
-        None => println!("{}", json!({ "why": why, "run": run_id, "updates": 0 })),
-    }
-    Ok(())
+    Ok(summary.unwrap_or_else(|| json!({ "why": why, "run": run_id, "updates": 0 })))
 }
