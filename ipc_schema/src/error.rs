@@ -70,6 +70,9 @@ pub enum IpcError {
         /// The iceoryx2 error (Debug form, which names the variant).
         detail: String,
     },
+    /// Every connection that has a chunk waiting has already lent its most (the receiver holds
+    /// them): release one before receiving more.
+    BorrowLimit,
     /// A wait was interrupted by a signal (SIGINT/SIGTERM).
     Interrupted,
     /// A wait for a peer ran out of time.
@@ -95,6 +98,7 @@ impl fmt::Display for IpcError {
             }
             IpcError::InvalidDims { reason } => write!(f, "invalid dims: {reason}"),
             IpcError::Iceoryx { op, detail } => write!(f, "iceoryx2: could not {op}: {detail}"),
+            IpcError::BorrowLimit => write!(f, "every waiting connection has lent its most chunks; release one first"),
             IpcError::Interrupted => write!(f, "interrupted by a signal"),
             IpcError::Timeout { what } => write!(f, "timed out waiting for {what}"),
         }

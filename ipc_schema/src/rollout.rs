@@ -891,7 +891,11 @@ impl RolloutSubscriber {
         if n.is_multiple_of(CONNECT_EVERY) {
             self.connect()?;
         }
-        let Some(sample) = self.subscriber.receive().map_err(|e| IpcError::ipc("receive a rollout chunk", e))? else {
+        let received = self.subscriber.receive().map_err(|e| match e {
+            iceoryx2::port::ReceiveError::ExceedsMaxBorrows => IpcError::BorrowLimit,
+            e => IpcError::ipc("receive a rollout chunk", e),
+        })?;
+        let Some(sample) = received else {
             self.connect()?;
             return Ok(None);
         };

@@ -23,8 +23,8 @@ use std::time::{Duration, Instant};
 use clap::Args;
 use serde_json::json;
 use sitecrew_ipc_schema::{
-    Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, IpcError, ModelDims, RolloutChunk,
-    RolloutDims, RolloutSubscriber, SeqCheck, SeqTracker, WeightsPublisher,
+    ChunkHeader, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, IpcError, ModelDims,
+    RolloutChunk, RolloutDims, RolloutSubscriber, SeqCheck, SeqTracker, WeightsPublisher,
 };
 
 use crate::LearnerError;
@@ -108,6 +108,22 @@ pub struct Accounting {
 }
 
 impl Accounting {
+    /// Counts a received chunk by its `(actor, incarnation, seq)`; false for a duplicate, which
+    /// must not be used.
+    fn observe(&mut self, seqs: &mut SeqTracker, header: &ChunkHeader) -> bool {
+        match seqs.observe(header) {
+            SeqCheck::InOrder => {}
+            SeqCheck::NewIncarnation => self.incarnations += 1,
+            SeqCheck::Duplicate { .. } => {
+                self.duplicates += 1;
+                return false;
+            }
+            SeqCheck::Gap { expected, got } => self.missing += got.saturating_sub(expected),
+        }
+        self.received += 1;
+        true
+    }
+
     fn json(&self) -> serde_json::Value {
         json!({
             "received": self.received, "used": self.used, "dropped_lag": self.dropped_lag,
@@ -258,7 +274,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
                     continue;
                 }
                 // Every connection with data has lent its two chunks: the held ones must go first.
-                Err(e) if e.to_string().contains("ExceedsMaxBorrows") => {
+                Err(IpcError::BorrowLimit) => {
                     force_relax = true;
                     continue;
                 }
@@ -270,16 +286,9 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             };
             idle_since = Instant::now();
             let h = *chunk.header();
-            match seqs.observe(&h) {
-                SeqCheck::InOrder => {}
-                SeqCheck::NewIncarnation => acct.incarnations += 1,
-                SeqCheck::Duplicate { .. } => {
-                    acct.duplicates += 1;
-                    continue;
-                }
-                SeqCheck::Gap { expected, got } => acct.missing += got.saturating_sub(expected),
+            if !acct.observe(&mut seqs, &h) {
+                continue;
             }
-            acct.received += 1;
             if !chunk.payload().iter().all(|v| v.is_finite()) {
                 acct.rejected += 1;
                 tracing::warn!(actor = h.actor_id, seq = h.seq, "rejected a chunk with a non-finite value");
@@ -330,14 +339,9 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     while quiet.elapsed() < Duration::from_millis(200) {
         match rollouts.receive() {
             Ok(Some(chunk)) => {
-                match seqs.observe(chunk.header()) {
-                    SeqCheck::Duplicate { .. } => acct.duplicates += 1,
-                    SeqCheck::Gap { expected, got } => acct.missing += got.saturating_sub(expected),
-                    SeqCheck::NewIncarnation => acct.incarnations += 1,
-                    SeqCheck::InOrder => {}
+                if acct.observe(&mut seqs, chunk.header()) {
+                    acct.unused_at_stop += 1;
                 }
-                acct.received += 1;
-                acct.unused_at_stop += 1;
                 quiet = Instant::now();
             }
             Ok(None) => std::thread::sleep(Duration::from_millis(5)),
