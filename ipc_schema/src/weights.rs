@@ -69,7 +69,9 @@ fn open_weights(ctx: &IpcContext) -> Result<Factory> {
         .enable_safe_overflow(true)
         .history_size(1)
         .subscriber_max_buffer_size(2)
-        .subscriber_max_borrowed_samples(2)
+        // An actor holds the weights it acts with while `latest` holds the newest so far and
+        // receives one more: three at once.
+        .subscriber_max_borrowed_samples(3)
         .max_publishers(2)
         .max_subscribers(MAX_WEIGHTS_SUBSCRIBERS)
         .max_nodes(MAX_WEIGHTS_SUBSCRIBERS + 8)

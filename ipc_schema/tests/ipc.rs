@@ -269,6 +269,33 @@ fn weights_late_joiner_gets_the_latest_and_the_event_wakes_a_waiter() {
     assert_clean(&run);
 }
 
+/// An actor keeps the weights it acts with while newer ones arrive: draining to the newest must
+/// not run into iceoryx2's borrow limit (a race once seen as an actor exiting on ExceedsMaxBorrows).
+#[test]
+fn latest_weights_while_holding_the_current_ones() {
+    let run = run_id("hold");
+    let ctx = IpcContext::new(&run).unwrap();
+    let dims = model();
+    let n = dims.total_len();
+    let mut publisher = WeightsPublisher::new(&ctx, dims).unwrap();
+    let sub = WeightsSubscriber::new(&ctx, dims).unwrap();
+    publisher.update_connections().unwrap();
+    publisher.publish(1, &vec![1.0; n]).unwrap();
+    let mut current = sub.latest().unwrap().expect("version 1");
+    for v in 2..=6u64 {
+        publisher.publish(v, &vec![v as f32; n]).unwrap();
+        publisher.publish(v * 100, &vec![0.0; n]).unwrap();
+        // Two are waiting (buffer 2) while `current` is held.
+        let next = sub.latest().unwrap().expect("newer weights");
+        assert_eq!(next.version(), v * 100);
+        current = next;
+    }
+    assert_eq!(current.version(), 600);
+    drop(current);
+    drop((sub, publisher, ctx));
+    cleanup(&run).unwrap();
+}
+
 #[test]
 fn two_runs_do_not_see_each_other() {
     let (a, b) = (run_id("iso-a"), run_id("iso-b"));
