@@ -26,7 +26,7 @@ use sitecrew_env::{Actions, EndReason, EpisodeMetrics, N_TERMS, Scenario, StepOu
 use sitecrew_ipc_schema::stats::{END_COLLISION, END_DONE, END_TIMEOUT};
 use sitecrew_ipc_schema::{
     Command, ControlSubscriber, EpisodePublisher, EpisodeStat, IpcContext, IpcError, MAX_ROBOTS, MAX_TERMS, ModelDims,
-    RolloutDims, RolloutPublisher, WeightsSample, WeightsSubscriber,
+    RolloutDims, RolloutPublisher, StatusPublisher, WeightsSample, WeightsSubscriber, status,
 };
 
 use crate::kernel::{self, KernelError, Scratch};
@@ -61,6 +61,10 @@ pub struct ActorArgs {
     /// How long to wait for the learner (its rollout subscription and first weights), seconds.
     #[arg(long, default_value_t = 60.0)]
     pub connect_timeout_s: f64,
+    /// Test only: write a NaN reward into every K-th chunk before sending it (the learner must
+    /// reject and count it, and training go on).
+    #[arg(long, hide = true)]
+    pub inject_nan_every: Option<u64>,
 }
 
 /// What went wrong in an actor.
@@ -224,6 +228,8 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
     let weights_sub = WeightsSubscriber::new(&ctx, model)?;
     let episodes = EpisodePublisher::new(&ctx)?;
     let control = ControlSubscriber::new(&ctx)?;
+    let mut beat = Beat::new(&ctx, args)?;
+    beat.send(status::STATE_STARTING, 0, &ActorReport::default())?;
     rollouts.wait_for_subscribers(1, timeout)?;
     let Some(mut weights) = first_weights(&weights_sub, &control, args.actor_id, timeout)? else {
         return Ok(ActorReport::default());
@@ -263,6 +269,7 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
             Some(Command::Resume) => paused = false,
             None => {}
         }
+        beat.tick(if paused { status::STATE_PAUSED } else { status::STATE_RUNNING }, weights.version(), &report)?;
         if paused {
             control.wait_timeout(Duration::from_millis(50))?;
             continue;
@@ -355,11 +362,69 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         }
         a.next_state.copy_from_slice(&crit_last);
         kernel::value(&model, weights.weights(), &crit_last, n, &mut scratch, a.next_value)?;
+        if args.inject_nan_every.is_some_and(|k| k > 0 && (report.chunks + 1).is_multiple_of(k)) {
+            a.reward[0] = f32::NAN;
+            tracing::warn!(actor = args.actor_id, chunk = report.chunks, "injected a NaN reward (test flag)");
+        }
         chunk.send()?;
         report.chunks += 1;
     }
+    beat.send(status::STATE_STOPPING, weights.version(), &report)?;
     tracing::info!(actor = args.actor_id, chunks = report.chunks, "stopped");
     Ok(report)
+}
+
+/// The actor's heartbeats: sent every [`status::HEARTBEAT_PERIOD`] and at once when the policy
+/// version changes, with the rate of robot-steps since the previous one.
+struct Beat {
+    publisher: StatusPublisher,
+    template: status::Heartbeat,
+    robots_per_step: u64,
+    since: (Instant, u64),
+}
+
+impl Beat {
+    fn new(ctx: &IpcContext, args: &ActorArgs) -> Result<Self, ActorError> {
+        let template = status::Heartbeat {
+            role: status::ROLE_ACTOR,
+            id: args.actor_id,
+            incarnation: args.incarnation,
+            pid: std::process::id(),
+            ..Default::default()
+        };
+        let robots = Scenario::load(&args.scenario).map(|s| s.robots.len()).unwrap_or(1);
+        let robots_per_step = (args.envs * robots) as u64;
+        Ok(Self { publisher: StatusPublisher::new(ctx)?, template, robots_per_step, since: (Instant::now(), 0) })
+    }
+
+    /// Sends a heartbeat if one is due or the version changed.
+    fn tick(&mut self, state: u32, version: u64, report: &ActorReport) -> Result<(), ActorError> {
+        if version != self.template.policy_version || state != self.template.state || self.publisher.due() {
+            self.send(state, version, report)?;
+        }
+        Ok(())
+    }
+
+    fn send(&mut self, state: u32, version: u64, report: &ActorReport) -> Result<(), ActorError> {
+        if version != self.template.policy_version || self.template.version_since_unix_ns == 0 {
+            self.template.version_since_unix_ns = status::unix_ns();
+        }
+        let samples = report.steps * self.robots_per_step;
+        let dt = self.since.0.elapsed().as_secs_f64();
+        let rate = if dt > 0.0 { (samples - self.since.1) as f64 / dt } else { 0.0 };
+        self.since = (Instant::now(), samples);
+        self.template = status::Heartbeat {
+            state,
+            policy_version: version,
+            chunks: report.chunks,
+            samples,
+            count: report.episodes,
+            samples_per_s: rate as f32,
+            ..self.template
+        };
+        self.publisher.send(&self.template)?;
+        Ok(())
+    }
 }
 
 /// Waits for the first weights; `None` when told to stop first.

@@ -11,6 +11,8 @@
 //! | [`weights`] | `weights` + event `weights-ready` | learner → actors | latest wins, history 1 |
 //! | [`stats`] | `episodes` | actors → learner / orchestrator | lossless, 256 per actor buffered |
 //! | [`control`] | `control` + event `control-ready` | orchestrator → all | latest wins, history 1 |
+//! | [`status`] | `status` | actors, learner → orchestrator | latest wins (heartbeats) |
+//! | [`request`] | `requests`, `learner-requests` | CLI → orchestrator → learner | request-response, resent until answered |
 //!
 //! **What it receives:** a run id (`[a-z0-9-]{1,40}`) and the sizes of the messages
 //! ([`RolloutDims`], [`ModelDims`]). **What it produces:** an [`IpcContext`] per process (an
@@ -27,28 +29,32 @@
 pub mod control;
 mod error;
 pub mod model;
+pub mod request;
 pub mod rollout;
 pub mod run;
 pub mod stats;
+pub mod status;
 mod wake;
 pub mod weights;
 
 pub use control::{Command, Control, ControlPublisher, ControlSubscriber};
 pub use error::{IpcError, Result, SchemaError, check_schema};
 pub use model::{ModelDims, TENSOR_NAMES, TensorSpec};
+pub use request::{Reply, Request, RequestClient, RequestKind, RequestServer};
 pub use rollout::{
     ChunkHeader, Field, RolloutChunk, RolloutChunkMut, RolloutDims, RolloutLayout, RolloutOptions, RolloutPublisher,
     RolloutSubscriber, SeqCheck, SeqTracker,
 };
 pub use run::{Channel, CleanupReport, IpcContext, cleanup, leftover_files, run_config, run_prefix, validate_run_id};
 pub use stats::{EpisodePublisher, EpisodeStat, EpisodeSubscriber, MAX_ROBOTS, MAX_TERMS};
+pub use status::{Heartbeat, StatusPublisher, StatusSubscriber, unix_ns};
 pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscriber};
 
 /// The iceoryx2 this crate is built on, for services it does not wrap.
 pub use iceoryx2;
 
 /// Version of the shared-memory message layouts. A process refuses a peer whose version differs.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 #[cfg(test)]
 mod tests {

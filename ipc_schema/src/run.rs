@@ -44,11 +44,17 @@ pub enum Channel {
     Control,
     /// Event, orchestrator → everyone: a control command was sent.
     ControlReady,
+    /// Publish-subscribe, actors and learner → orchestrator: heartbeats ([`crate::status`]).
+    Status,
+    /// Request-response, `sitecrew scale`/`swap` → orchestrator ([`crate::request`]).
+    Requests,
+    /// Request-response, orchestrator → learner: swap in a checkpoint ([`crate::request`]).
+    LearnerRequests,
 }
 
 impl Channel {
     /// Every channel.
-    pub const ALL: [Channel; 8] = [
+    pub const ALL: [Channel; 11] = [
         Channel::Rollouts,
         Channel::RolloutsReady,
         Channel::RolloutsAck,
@@ -57,6 +63,9 @@ impl Channel {
         Channel::Episodes,
         Channel::Control,
         Channel::ControlReady,
+        Channel::Status,
+        Channel::Requests,
+        Channel::LearnerRequests,
     ];
 
     /// The last part of its service name.
@@ -70,6 +79,9 @@ impl Channel {
             Channel::Episodes => "episodes",
             Channel::Control => "control",
             Channel::ControlReady => "control-ready",
+            Channel::Status => "status",
+            Channel::Requests => "requests",
+            Channel::LearnerRequests => "learner-requests",
         }
     }
 }
@@ -265,6 +277,41 @@ pub fn cleanup(run: &str) -> Result<CleanupReport> {
         }
     }
     Ok(report)
+}
+
+/// Cleans up every run on this machine that no live process uses any more (all its processes
+/// were SIGKILLed, so nobody ran [`cleanup`]): finds the run ids in the names of `/dev/shm` and
+/// iceoryx2 files with the `sc_<run>_` prefix, and for each whose nodes are all dead, runs
+/// [`cleanup`]. Returns the runs cleaned.
+pub fn cleanup_stale_runs() -> Result<Vec<String>> {
+    let mut runs: Vec<String> = Vec::new();
+    let root = iceoryx2_root("probe")?;
+    let mut names = files_with_prefix(Path::new(SHM_DIR), "sc_", false);
+    names.extend(files_with_prefix(&root, "sc_", true));
+    for path in names {
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
+        let Some(run) = name.strip_prefix("sc_").and_then(|r| r.split('_').next()) else { continue };
+        if validate_run_id(run).is_ok() && !runs.iter().any(|r| r == run) {
+            runs.push(run.to_string());
+        }
+    }
+    let mut cleaned = Vec::new();
+    for run in runs {
+        let config = run_config(&run)?;
+        let mut alive = 0;
+        Node::<ipc::Service>::list(&config, |state| {
+            if matches!(state, NodeState::Alive(_)) {
+                alive += 1;
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| IpcError::ipc(format!("list the nodes of run {run}"), e))?;
+        if alive == 0 {
+            cleanup(&run)?;
+            cleaned.push(run);
+        }
+    }
+    Ok(cleaned)
 }
 
 /// The iceoryx2 root directory of the run's config (`/tmp/iceoryx2/` by default).

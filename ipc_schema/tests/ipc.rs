@@ -181,7 +181,10 @@ fn schema_mismatch_is_refused_naming_both_versions() {
     assert!(msg.contains(&format!("schema version {}", SCHEMA_VERSION + 1)), "{msg}");
     assert!(msg.contains("rollouts"), "{msg}");
     let err = WeightsPublisher::new(&old, model()).and_then(|_| WeightsSubscriber::new(&ours, model())).unwrap_err();
-    assert!(matches!(err, IpcError::Schema { error: SchemaError { ours: 1, theirs: 2 }, .. }), "{err:?}");
+    assert!(
+        matches!(err, IpcError::Schema { error: SchemaError { ours, theirs }, .. } if ours == SCHEMA_VERSION && theirs == SCHEMA_VERSION + 1),
+        "{err:?}"
+    );
     drop((publisher, old, ours));
 
     // Same version at open, a tampered header in flight: refused as a value, not a panic.
@@ -442,4 +445,80 @@ fn files_are_prefixed_and_cleanup_leaves_nothing() {
     assert!(leftover_files(&run).unwrap().is_empty());
     // Cleaning up a finished (or never started) run again is harmless.
     assert_eq!(cleanup(&run).unwrap(), CleanupReport::default());
+}
+
+#[test]
+fn requests_get_one_reply_each_even_when_resent() {
+    let run = run_id("req");
+    {
+        let server_ctx = IpcContext::new(&run).unwrap();
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let handled = std::sync::Arc::new(AtomicU32::new(0));
+        let (stop2, handled2, run2) = (stop.clone(), handled.clone(), run.clone());
+        let server = std::thread::spawn(move || {
+            let _ctx = server_ctx;
+            let ctx = IpcContext::new(&run2).unwrap();
+            let mut server = RequestServer::new(&ctx, Channel::Requests).unwrap();
+            while !stop2.load(Ordering::SeqCst) {
+                let n = server
+                    .serve(|kind, req| match kind {
+                        RequestKind::Scale if req.value <= 8 => Reply::done(req.value, "scaled"),
+                        RequestKind::Scale => Reply::refused("at most 8 actors"),
+                        RequestKind::Swap => Reply::done(41, &req.text()),
+                    })
+                    .unwrap();
+                handled2.fetch_add(n as u32, Ordering::SeqCst);
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        });
+        let ctx = IpcContext::new(&run).unwrap();
+        let mut client = RequestClient::new(&ctx, Channel::Requests).unwrap();
+        let r = client.call(&Request::new(RequestKind::Scale, 3, ""), Duration::from_secs(5)).unwrap();
+        assert!(r.is_ok() && r.value == 3, "{r:?}");
+        let r = client.call(&Request::new(RequestKind::Scale, 30, ""), Duration::from_secs(5)).unwrap();
+        assert!(!r.is_ok() && r.text().contains("at most 8"), "{}", r.text());
+        let r = client.call(&Request::new(RequestKind::Swap, 0, "/x/y.safetensors"), Duration::from_secs(5)).unwrap();
+        assert_eq!((r.value, r.text().as_str()), (41, "/x/y.safetensors"));
+        // Each call was handled once, however often it was resent.
+        assert_eq!(handled.load(Ordering::SeqCst), 3);
+        stop.store(true, Ordering::SeqCst);
+        server.join().unwrap();
+        // Nobody serves another channel: the call times out with a clear error.
+        let mut lonely = RequestClient::new(&ctx, Channel::LearnerRequests).unwrap();
+        let e = lonely.call(&Request::new(RequestKind::Swap, 0, "a"), Duration::from_millis(300)).unwrap_err();
+        assert!(e.to_string().contains("learner-requests"), "{e}");
+    }
+    assert_clean(&run);
+}
+
+#[test]
+fn heartbeats_reach_the_orchestrator() {
+    let run = run_id("hb");
+    {
+        let ctx = IpcContext::new(&run).unwrap();
+        let sub = StatusSubscriber::new(&ctx).unwrap();
+        let mut publisher = StatusPublisher::new(&ctx).unwrap();
+        assert!(publisher.due());
+        let beat = Heartbeat {
+            role: status::ROLE_ACTOR,
+            id: 3,
+            incarnation: 2,
+            pid: 77,
+            policy_version: 9,
+            ..Default::default()
+        };
+        publisher.send(&beat).unwrap();
+        assert!(!publisher.due());
+        publisher.send_if_due(|| panic!("not due yet")).unwrap();
+        let mut got = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(2);
+        while got.is_empty() && Instant::now() < deadline {
+            sub.drain_into(&mut got).unwrap();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert_eq!(got.len(), 1);
+        assert_eq!((got[0].id, got[0].incarnation, got[0].policy_version), (3, 2, 9));
+        assert!(got[0].sent_unix_ns > 0 && got[0].schema_version == SCHEMA_VERSION);
+    }
+    assert_clean(&run);
 }

@@ -24,7 +24,7 @@ use clap::Args;
 use serde_json::json;
 use sitecrew_ipc_schema::{
     ChunkHeader, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, IpcError, ModelDims,
-    RolloutChunk, RolloutDims, RolloutSubscriber, SeqCheck, SeqTracker, WeightsPublisher,
+    RolloutChunk, RolloutDims, RolloutSubscriber, SeqCheck, SeqTracker, StatusPublisher, WeightsPublisher, status,
 };
 
 use crate::LearnerError;
@@ -215,6 +215,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     let rollouts = RolloutSubscriber::new(&ctx, rdims, args.buffer).map_err(ipc)?;
     let episodes = EpisodeSubscriber::new(&ctx).map_err(ipc)?;
     let control = ControlSubscriber::new(&ctx).map_err(ipc)?;
+    let mut beat = LearnerBeat::new(&ctx, ppo.version())?;
     let per_chunk = (args.steps * args.envs * args.robots) as usize;
     let chunks_per_update = args.samples_per_update.div_ceil(per_chunk).max(1);
     let mut acct = Accounting::default();
@@ -267,6 +268,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             }
             weights.update_connections().map_err(ipc)?;
             drain_episodes(&episodes, &mut stat_buf, &mut window)?;
+            beat.tick(ppo.version(), acct.used, samples_total, last_lag)?;
             let chunk = match rollouts.receive() {
                 Ok(Some(c)) => c,
                 Ok(None) => {
@@ -310,6 +312,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             last_lag = (lags.iter().sum::<u64>() / lags.len() as u64, *lags.iter().max().unwrap_or(&0));
         }
         drain_episodes(&episodes, &mut stat_buf, &mut window)?;
+        beat.tick(ppo.version(), acct.used, samples_total, last_lag)?;
         let elapsed = start.elapsed().as_secs_f64();
         let line = json!({
             "update": ppo.version(),
@@ -353,6 +356,55 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     writeln!(metrics, "{line}").map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
     tracing::info!(version = ppo.version(), "learner stopped");
     Ok(())
+}
+
+/// The learner's heartbeats: every [`status::HEARTBEAT_PERIOD`] and at once after a publish.
+struct LearnerBeat {
+    publisher: StatusPublisher,
+    beat: status::Heartbeat,
+    since: (Instant, u64),
+}
+
+impl LearnerBeat {
+    fn new(ctx: &IpcContext, version: u64) -> Result<Self, LearnerError> {
+        let beat = status::Heartbeat {
+            role: status::ROLE_LEARNER,
+            pid: std::process::id(),
+            state: status::STATE_RUNNING,
+            policy_version: version,
+            version_since_unix_ns: status::unix_ns(),
+            ..Default::default()
+        };
+        let mut me = Self { publisher: StatusPublisher::new(ctx).map_err(ipc)?, beat, since: (Instant::now(), 0) };
+        me.publisher.send(&me.beat).map_err(ipc)?;
+        Ok(me)
+    }
+
+    fn tick(&mut self, version: u64, chunks: u64, samples: u64, lag: (u64, u64)) -> Result<(), LearnerError> {
+        if version == self.beat.policy_version && !self.publisher.due() {
+            return Ok(());
+        }
+        if version != self.beat.policy_version {
+            self.beat.version_since_unix_ns = status::unix_ns();
+        }
+        let dt = self.since.0.elapsed().as_secs_f64();
+        let rate = if dt > 0.0 { samples.saturating_sub(self.since.1) as f64 / dt } else { 0.0 };
+        // The rate over at least a second, so it does not jump with every update.
+        if dt >= 1.0 {
+            self.since = (Instant::now(), samples);
+            self.beat.samples_per_s = rate as f32;
+        }
+        self.beat = status::Heartbeat {
+            policy_version: version,
+            chunks,
+            samples,
+            count: version,
+            lag_mean: lag.0 as f32,
+            lag_max: lag.1 as u32,
+            ..self.beat
+        };
+        self.publisher.send(&self.beat).map_err(ipc)
+    }
 }
 
 /// Who sent a chunk: `(actor id, incarnation)`.

@@ -9,8 +9,10 @@
 //! and pictures on disk.
 
 mod bench;
+mod config;
 mod eval;
 mod learned;
+mod ops;
 mod render;
 mod train;
 
@@ -41,6 +43,12 @@ enum Command {
     },
     /// Train a policy: one learner and N actor processes over iceoryx2 shared memory.
     Train(train::TrainArgs),
+    /// Show a run's processes, policy versions and rates.
+    Status(ops::StatusArgs),
+    /// Add or remove actor processes of a running training.
+    Scale(ops::ScaleArgs),
+    /// Publish a checkpoint's policy into a running training's actors.
+    Swap(ops::SwapArgs),
     /// An actor process (started by `train`).
     #[command(hide = true)]
     Actor(sitecrew_actor::ActorArgs),
@@ -80,6 +88,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Render(args) => render::run(args),
         Command::Bench { what } => bench::run(what),
         Command::Train(args) => train::run(args),
+        Command::Status(args) => ops::status(args),
+        Command::Scale(args) => ops::scale(args),
+        Command::Swap(args) => ops::swap(args),
         Command::Actor(args) => {
             let report = sitecrew_actor::process::run(&args)?;
             println!("{}", report.json(&args));

@@ -1,11 +1,19 @@
 //! `sitecrew train`: one learner and N actor processes on a fresh run (its own iceoryx2 prefix and
-//! run directory), supervised until a budget is reached or Ctrl-C, then stopped cleanly and the
-//! run's shared memory removed.
+//! run directory), supervised until a budget is reached, Ctrl-C or SIGTERM, then stopped cleanly
+//! and the run's shared memory removed.
 //!
 //! The processes are this same binary started as `sitecrew learner …` and `sitecrew actor …`
 //! (hidden subcommands), each in its own process group so a terminal's Ctrl-C reaches only the
-//! orchestrator, which then tells them to stop over the control channel.
+//! orchestrator, which then tells them to stop over the control channel; each dies with the
+//! orchestrator (`PR_SET_PDEATHSIG`), so a SIGKILLed orchestrator leaves no process behind, only
+//! shared-memory files that the next start removes.
+//!
+//! The supervisor loop ([`Supervisor::run`]) every 20 ms: reaps exited processes and restarts them
+//! with backoff (an actor as a new incarnation, the learner from its last checkpoint), folds the
+//! heartbeats into `status.json`, answers `sitecrew scale`/`swap` requests, follows
+//! `metrics.jsonl` for the progress bar and the budgets.
 
+use std::collections::VecDeque;
 use std::io::{BufRead, BufReader};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -16,48 +24,64 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 use sitecrew_env::Scenario;
 use sitecrew_ipc_schema::control::{ALL_ACTORS, LEARNER};
-use sitecrew_ipc_schema::{Command as Ctl, ControlPublisher, IpcContext, cleanup, leftover_files};
+use sitecrew_ipc_schema::status::{self, Heartbeat};
+use sitecrew_ipc_schema::{
+    Channel, Command as Ctl, ControlPublisher, IpcContext, ModelDims, Reply, Request, RequestClient, RequestKind,
+    RequestServer, RolloutDims, StatusSubscriber, cleanup, leftover_files,
+};
 
-/// Arguments of `sitecrew train`.
-#[derive(Args, Debug, Clone)]
+use crate::config::{MAX_ACTORS, TrainConfig, write_atomic};
+
+/// Arguments of `sitecrew train`. Every flag overrides the same key of `--config`.
+#[derive(Args, Debug, Clone, Default)]
 pub struct TrainArgs {
-    /// Embedded scenario name or path to a scenario TOML file.
-    #[arg(long, default_value = "default")]
-    pub scenario: String,
-    /// Actor processes.
-    #[arg(long, default_value_t = 2)]
-    pub actors: usize,
-    /// Environments per actor.
-    #[arg(long, default_value_t = 32)]
-    pub envs_per_actor: usize,
-    /// Steps per rollout chunk (T).
-    #[arg(long, default_value_t = 32)]
-    pub steps_per_chunk: usize,
-    /// Robot-steps per PPO update (the paper's T^th).
-    #[arg(long, default_value_t = 6144)]
-    pub samples_per_update: usize,
-    /// Hidden units of the policy and critic.
-    #[arg(long, default_value_t = 64)]
-    pub hidden: u32,
-    /// PPO configuration file (TOML, keys of the learner's `PpoConfig`).
+    /// Training config (TOML; see `--print-config` for every key and its default).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Print the full effective config (defaults, file and flags merged) as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+    /// Continue the run in this directory from its latest checkpoint, with its config.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub resume: Option<PathBuf>,
+    /// Embedded scenario name or path to a scenario TOML file [default: default].
+    #[arg(long)]
+    pub scenario: Option<String>,
+    /// Actor processes [default: 2].
+    #[arg(long)]
+    pub actors: Option<usize>,
+    /// Environments per actor [default: 32].
+    #[arg(long)]
+    pub envs_per_actor: Option<usize>,
+    /// Steps per rollout chunk (T) [default: 32].
+    #[arg(long)]
+    pub steps_per_chunk: Option<usize>,
+    /// Robot-steps per PPO update (the paper's T^th) [default: 6144].
+    #[arg(long)]
+    pub samples_per_update: Option<usize>,
+    /// Hidden units of the policy and critic [default: 64].
+    #[arg(long)]
+    pub hidden: Option<u32>,
+    /// PPO hyperparameters (TOML with the keys of the config's `[ppo]` table); replaces `[ppo]`.
     #[arg(long)]
     pub ppo_config: Option<PathBuf>,
-    /// Checkpoint every this many updates.
-    #[arg(long, default_value_t = 10)]
-    pub checkpoint_every: u64,
-    /// Seed of everything.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Stop after this many updates.
+    /// Checkpoint every this many updates [default: 10].
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// Seed of everything [default: 0].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Stop after this many updates (of the whole run, counting those before a resume).
     #[arg(long)]
     pub updates: Option<u64>,
-    /// Stop after this many robot-steps consumed by the learner.
+    /// Stop after this many robot-steps consumed by the learner (of the whole run).
     #[arg(long)]
     pub samples: Option<u64>,
-    /// Stop after this many minutes (15 when no budget is given).
+    /// Stop after this many minutes of this session (15 when no budget is given).
     #[arg(long)]
     pub minutes: Option<f64>,
     /// Stop once the success rate over the last 100 episodes reaches this.
@@ -70,98 +94,133 @@ pub struct TrainArgs {
     /// Run directory (default: runs/<run id>).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
-}
-
-/// A started child process and what it is.
-struct Proc {
-    name: String,
-    child: Child,
+    /// Test only: actor 0 writes a NaN reward into every K-th chunk.
+    #[arg(long, hide = true)]
+    pub inject_nan_every: Option<u64>,
 }
 
 impl TrainArgs {
     /// The defaults of `sitecrew train` for `scenario`, with `actors` actors, a time budget and a
     /// run directory (for benchmarks).
     pub fn parse_defaults(scenario: &str, actors: usize, minutes: f64, run_dir: PathBuf) -> Self {
-        use clap::Parser;
-        #[derive(Parser)]
-        struct Wrap {
-            #[command(flatten)]
-            args: TrainArgs,
+        Self {
+            scenario: Some(scenario.to_string()),
+            actors: Some(actors),
+            minutes: Some(minutes),
+            run_dir: Some(run_dir),
+            ..Self::default()
         }
-        let mut args = Wrap::parse_from(["train"]).args;
-        args.scenario = scenario.to_string();
-        args.actors = actors;
-        args.minutes = Some(minutes);
-        args.run_dir = Some(run_dir);
-        args
+    }
+
+    /// The effective config: defaults < `--config` (or the resumed run's `config.toml`) < flags.
+    pub fn effective(&self) -> Result<TrainConfig> {
+        let mut cfg = match (&self.resume, &self.config) {
+            (Some(_), Some(_)) => bail!("--resume takes the run's own config; leave out --config"),
+            (Some(dir), None) => TrainConfig::load(&dir.join("config.toml"))
+                .with_context(|| format!("cannot resume {}: its config.toml is unusable", dir.display()))?,
+            (None, Some(path)) => TrainConfig::load(path)?,
+            (None, None) => TrainConfig::default(),
+        };
+        let budget_given = self.updates.is_some()
+            || self.samples.is_some()
+            || self.minutes.is_some()
+            || self.target_success.is_some()
+            || self.target_logic.is_some();
+        if self.resume.is_some() && budget_given {
+            // A resumed run gets the budget of this command, not the old one.
+            cfg.budget = Default::default();
+        }
+        macro_rules! set {
+            ($($flag:ident => $($key:ident).+),* $(,)?) => {
+                $(if let Some(v) = &self.$flag { cfg.$($key).+ = v.clone().into(); })*
+            };
+        }
+        set!(scenario => scenario, actors => actors, envs_per_actor => envs_per_actor,
+            steps_per_chunk => steps_per_chunk, samples_per_update => samples_per_update, hidden => hidden,
+            checkpoint_every => checkpoint_every, seed => seed, updates => budget.updates,
+            samples => budget.samples, minutes => budget.minutes, target_success => budget.target_success,
+            target_logic => budget.target_logic);
+        if let Some(path) = &self.ppo_config {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            cfg.ppo = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        }
+        if !cfg.has_budget() {
+            cfg.budget.minutes = Some(15.0);
+        }
+        cfg.validate()?;
+        Ok(cfg)
     }
 }
 
 /// Runs `sitecrew train` and prints its summary line.
 pub fn run(args: TrainArgs) -> Result<()> {
+    if args.print_config {
+        print!("{}", args.effective()?.to_toml()?);
+        return Ok(());
+    }
     let summary = train(args)?;
     println!("{}", serde_json::to_string(&summary)?);
     Ok(())
 }
 
 /// Trains until a budget is reached and returns the summary.
-pub fn train(mut args: TrainArgs) -> Result<Value> {
-    if args.updates.is_none()
-        && args.samples.is_none()
-        && args.minutes.is_none()
-        && args.target_success.is_none()
-        && args.target_logic.is_none()
-    {
-        args.minutes = Some(15.0);
-    }
-    if args.actors == 0 {
-        bail!("--actors must be at least 1");
-    }
-    let scenario = Scenario::load(&args.scenario)?;
+pub fn train(args: TrainArgs) -> Result<Value> {
+    let cfg = args.effective()?;
+    let scenario = Scenario::load(&cfg.scenario)?;
     let (model, rdims) =
-        sitecrew_actor::process::dims_for(&scenario, args.envs_per_actor, args.steps_per_chunk, args.hidden)?;
+        sitecrew_actor::process::dims_for(&scenario, cfg.envs_per_actor, cfg.steps_per_chunk, cfg.hidden)?;
     let run_id = format!(
         "r{:x}-{}",
         std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
         std::process::id()
     );
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from("runs").join(&run_id));
+    let resume_from = match &args.resume {
+        Some(dir) => Some(
+            latest_checkpoint(dir).with_context(|| format!("cannot resume {}: no checkpoint in it", dir.display()))?,
+        ),
+        None => None,
+    };
+    let run_dir =
+        args.resume.clone().or_else(|| args.run_dir.clone()).unwrap_or_else(|| PathBuf::from("runs").join(&run_id));
     std::fs::create_dir_all(&run_dir)
         .with_context(|| format!("cannot create the run directory {}", run_dir.display()))?;
-    let config = json!({
-        "run": run_id,
-        "scenario": scenario.name,
-        "scenario_arg": args.scenario,
-        "actors": args.actors,
-        "envs_per_actor": args.envs_per_actor,
-        "steps_per_chunk": args.steps_per_chunk,
-        "samples_per_update": args.samples_per_update,
-        "hidden": args.hidden,
-        "seed": args.seed,
-        "ppo_config": args.ppo_config,
-        "checkpoint_every": args.checkpoint_every,
-        "budget": {
-            "updates": args.updates, "samples": args.samples, "minutes": args.minutes,
-            "target_success": args.target_success, "target_logic": args.target_logic,
-        },
-        "model": { "obs": model.obs, "state": model.state, "hidden": model.hidden, "choices": model.choices, "drive": model.drive },
-    });
-    std::fs::write(run_dir.join("config.json"), serde_json::to_string_pretty(&config)?)
-        .with_context(|| format!("cannot write {}", run_dir.join("config.json").display()))?;
+    // Leftovers of runs whose processes were all SIGKILLed.
+    match sitecrew_ipc_schema::run::cleanup_stale_runs() {
+        Ok(runs) if !runs.is_empty() => eprintln!("sitecrew train: removed the shared memory of dead runs {runs:?}"),
+        Ok(_) => {}
+        Err(e) => tracing::warn!(error = %e, "could not look for dead runs"),
+    }
+    write_atomic(&run_dir.join("config.toml"), cfg.to_toml()?.as_bytes())?;
+    write_atomic(&run_dir.join("ppo.toml"), toml::to_string_pretty(&cfg.ppo)?.as_bytes())?;
+    write_atomic(
+        &run_dir.join("run.json"),
+        serde_json::to_string_pretty(&json!({
+            "run": run_id,
+            "pid": std::process::id(),
+            "scenario": scenario.name,
+            "model": { "obs": model.obs, "state": model.state, "hidden": model.hidden,
+                       "choices": model.choices, "drive": model.drive },
+            "resumed_from": resume_from.as_ref().map(|p| p.display().to_string()),
+        }))?
+        .as_bytes(),
+    )?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
-        // A second Ctrl-C while stopping is ignored; the children are stopped and reaped anyway.
+        // Ctrl-C and SIGTERM (ctrlc's `termination` feature); a second one while stopping is
+        // ignored: the children are stopped and reaped anyway.
         let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
     }
     eprintln!(
-        "sitecrew train: run {run_id} in {}, {} actors × {} envs of `{}`",
+        "sitecrew train: run {run_id} in {}, {} actors × {} envs of `{}`{}",
         run_dir.display(),
-        args.actors,
-        args.envs_per_actor,
-        scenario.name
+        cfg.actors,
+        cfg.envs_per_actor,
+        scenario.name,
+        resume_from.as_ref().map(|p| format!(", resumed from {}", p.display())).unwrap_or_default()
     );
-    let result = supervise(&args, &run_id, &run_dir, model, rdims, &stop);
+    let result =
+        Supervisor::new(&cfg, &args, &run_id, &run_dir, model, rdims, resume_from).and_then(|mut s| s.run(&stop));
     let report = cleanup(&run_id);
     match (&result, report) {
         (_, Ok(r)) => tracing::info!(?r, "cleaned up the run's shared memory"),
@@ -175,189 +234,661 @@ pub fn train(mut args: TrainArgs) -> Result<Value> {
     result
 }
 
-/// Sends `Stop` to `target` and waits up to 20 s for `procs` to exit; kills what is left.
-fn stop_all(control: &mut ControlPublisher, procs: Vec<&mut Proc>, target: u32) {
-    let _ = control.send(Ctl::Stop, target);
-    let deadline = Instant::now() + Duration::from_secs(20);
-    for p in procs {
-        loop {
-            match p.child.try_wait() {
-                Ok(Some(_)) => break,
-                Ok(None) if Instant::now() < deadline => {
-                    let _ = control.update_connections();
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-                _ => {
-                    eprintln!("warning: the {} did not stop in time; killing it", p.name);
-                    let _ = p.child.kill();
-                    let _ = p.child.wait();
-                    break;
-                }
-            }
+/// Which process a slot holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    Learner,
+    Actor(u32),
+}
+
+/// One supervised process: the child of its current incarnation, its restarts, its last
+/// heartbeat.
+struct Slot {
+    role: Role,
+    child: Option<Child>,
+    incarnation: u32,
+    /// Started at (this incarnation).
+    started: Instant,
+    /// Exit times of recent failures (for `max_restarts` within `window_s`).
+    failures: VecDeque<Instant>,
+    /// Failures in a row since it was last stable.
+    in_a_row: u32,
+    /// When to start it again after a failure.
+    restart_at: Option<Instant>,
+    /// Since when it is down (failure seen, new incarnation not yet heard from).
+    down_since: Option<Instant>,
+    /// Told to stop for good (scale down).
+    retiring: bool,
+    /// Given up on after too many restarts.
+    given_up: bool,
+    restarts: u32,
+    beat: Option<Heartbeat>,
+    beat_at: Option<Instant>,
+}
+
+impl Slot {
+    fn new(role: Role, child: Option<Child>, incarnation: u32) -> Self {
+        Slot {
+            role,
+            child,
+            incarnation,
+            started: Instant::now(),
+            failures: VecDeque::new(),
+            in_a_row: 0,
+            restart_at: None,
+            down_since: None,
+            retiring: false,
+            given_up: false,
+            restarts: 0,
+            beat: None,
+            beat_at: None,
         }
     }
-}
 
-fn spawn(name: &str, args: &[String], log: &Path) -> Result<Proc> {
-    let exe = std::env::current_exe().context("cannot find the sitecrew executable")?;
-    let file = std::fs::File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
-    let child = Command::new(exe)
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(file.try_clone()?)
-        .stderr(file)
-        .process_group(0)
-        .spawn()
-        .with_context(|| format!("cannot start the {name}"))?;
-    Ok(Proc { name: name.to_string(), child })
-}
-
-fn supervise(
-    args: &TrainArgs,
-    run_id: &str,
-    run_dir: &Path,
-    model: sitecrew_ipc_schema::ModelDims,
-    rdims: sitecrew_ipc_schema::RolloutDims,
-    stop: &AtomicBool,
-) -> Result<Value> {
-    let ctx = IpcContext::new(run_id)?;
-    let mut control = ControlPublisher::new(&ctx)?;
-    let s = |v: &dyn ToString| v.to_string();
-    let mut learner_args: Vec<String> = vec![
-        "learner".into(),
-        "--run".into(),
-        run_id.into(),
-        "--run-dir".into(),
-        run_dir.display().to_string(),
-        "--samples-per-update".into(),
-        s(&args.samples_per_update),
-        "--checkpoint-every".into(),
-        s(&args.checkpoint_every),
-        "--seed".into(),
-        s(&args.seed),
-        "--obs".into(),
-        s(&model.obs),
-        "--state".into(),
-        s(&model.state),
-        "--hidden".into(),
-        s(&model.hidden),
-        "--choices".into(),
-        s(&model.choices),
-        "--drive".into(),
-        s(&model.drive),
-        "--steps".into(),
-        s(&rdims.steps),
-        "--envs".into(),
-        s(&rdims.envs),
-        "--robots".into(),
-        s(&rdims.robots),
-        "--terms".into(),
-        s(&rdims.terms),
-    ];
-    if let Some(p) = &args.ppo_config {
-        learner_args.extend(["--ppo-config".into(), p.display().to_string()]);
+    fn name(&self) -> String {
+        match self.role {
+            Role::Learner => "learner".into(),
+            Role::Actor(i) => format!("actor {i}"),
+        }
     }
-    let mut procs = vec![spawn("learner", &learner_args, &run_dir.join("learner.log"))?];
-    for i in 0..args.actors {
-        let a = vec![
+
+    fn pid(&self) -> Option<u32> {
+        self.child.as_ref().map(|c| c.id())
+    }
+
+    fn json(&self) -> Value {
+        let b = self.beat.filter(|b| b.incarnation == self.incarnation);
+        let state = match (&self.child, b.map(|b| b.state)) {
+            (None, _) if self.given_up => "given up",
+            (None, _) => "restarting",
+            (Some(_), Some(status::STATE_RUNNING)) => "running",
+            (Some(_), Some(status::STATE_PAUSED)) => "paused",
+            (Some(_), Some(status::STATE_STOPPING)) => "stopping",
+            (Some(_), _) => "starting",
+        };
+        let mut v = json!({
+            "pid": self.pid(),
+            "incarnation": self.incarnation,
+            "state": state,
+            "restarts": self.restarts,
+            "policy_version": b.map(|b| b.policy_version),
+            "policy_version_since_unix_ms": b.map(|b| b.version_since_unix_ns / 1_000_000),
+            "samples": b.map(|b| b.samples),
+            "samples_per_s": b.map(|b| b.samples_per_s),
+            "chunks": b.map(|b| b.chunks),
+            "heartbeat_age_ms": self.beat_at.filter(|_| b.is_some()).map(|t| t.elapsed().as_millis() as u64),
+        });
+        match self.role {
+            Role::Actor(id) => {
+                v["id"] = json!(id);
+                v["episodes"] = json!(b.map(|b| b.count));
+                v["retiring"] = json!(self.retiring);
+            }
+            Role::Learner => {
+                v["updates"] = json!(b.map(|b| b.count));
+                v["lag_mean"] = json!(b.map(|b| b.lag_mean));
+                v["lag_max"] = json!(b.map(|b| b.lag_max));
+            }
+        }
+        v
+    }
+}
+
+/// The orchestrator of one run.
+struct Supervisor {
+    cfg: TrainConfig,
+    run_id: String,
+    run_dir: PathBuf,
+    model: ModelDims,
+    rdims: RolloutDims,
+    inject_nan_every: Option<u64>,
+    /// The orchestrator's node (its ports live as long as it).
+    _ctx: IpcContext,
+    control: ControlPublisher,
+    status: StatusSubscriber,
+    /// `None` only while it serves (its handler needs the rest of the supervisor).
+    requests: Option<RequestServer>,
+    learner_requests: RequestClient,
+    learner: Slot,
+    actors: Vec<Slot>,
+    /// Actors wanted (changed by `scale`).
+    target_actors: usize,
+    next_actor_id: u32,
+    /// Highest policy version the learner has published (heartbeats): a restarted learner
+    /// continues above it.
+    max_version: u64,
+    /// Down times of restarted processes (failure seen → first heartbeat of the new one), s.
+    recoveries: Vec<f64>,
+    /// Restarts of all processes so far.
+    restarts: u32,
+    start: Instant,
+    started_unix_ms: u64,
+}
+
+impl Supervisor {
+    fn new(
+        cfg: &TrainConfig,
+        args: &TrainArgs,
+        run_id: &str,
+        run_dir: &Path,
+        model: ModelDims,
+        rdims: RolloutDims,
+        resume_from: Option<PathBuf>,
+    ) -> Result<Self> {
+        let ctx = IpcContext::new(run_id)?;
+        let control = ControlPublisher::new(&ctx)?;
+        let status = StatusSubscriber::new(&ctx)?;
+        let requests = RequestServer::new(&ctx, Channel::Requests)?;
+        let learner_requests = RequestClient::new(&ctx, Channel::LearnerRequests)?;
+        let mut me = Supervisor {
+            cfg: cfg.clone(),
+            run_id: run_id.to_string(),
+            run_dir: run_dir.to_path_buf(),
+            model,
+            rdims,
+            inject_nan_every: args.inject_nan_every,
+            _ctx: ctx,
+            control,
+            status,
+            requests: Some(requests),
+            learner_requests,
+            learner: Slot::new(Role::Learner, None, 0),
+            actors: Vec::new(),
+            target_actors: cfg.actors,
+            next_actor_id: 0,
+            max_version: 0,
+            recoveries: Vec::new(),
+            restarts: 0,
+            start: Instant::now(),
+            started_unix_ms: status::unix_ns() / 1_000_000,
+        };
+        me.learner.child = Some(me.spawn_learner(resume_from.as_deref())?);
+        for _ in 0..cfg.actors {
+            me.add_actor()?;
+        }
+        Ok(me)
+    }
+
+    fn learner_args(&self, resume: Option<&Path>) -> Vec<String> {
+        let s = |v: &dyn ToString| v.to_string();
+        let (m, r) = (&self.model, &self.rdims);
+        let mut a: Vec<String> = [
+            "learner",
+            "--run",
+            &self.run_id,
+            "--run-dir",
+            &self.run_dir.display().to_string(),
+            "--ppo-config",
+            &self.run_dir.join("ppo.toml").display().to_string(),
+        ]
+        .map(String::from)
+        .to_vec();
+        let nums = [
+            ("--samples-per-update", s(&self.cfg.samples_per_update)),
+            ("--checkpoint-every", s(&self.cfg.checkpoint_every)),
+            ("--seed", s(&self.cfg.seed)),
+            ("--obs", s(&m.obs)),
+            ("--state", s(&m.state)),
+            ("--hidden", s(&m.hidden)),
+            ("--choices", s(&m.choices)),
+            ("--drive", s(&m.drive)),
+            ("--steps", s(&r.steps)),
+            ("--envs", s(&r.envs)),
+            ("--robots", s(&r.robots)),
+            ("--terms", s(&r.terms)),
+        ];
+        for (k, v) in nums {
+            a.extend([k.to_string(), v]);
+        }
+        if let Some(p) = resume {
+            a.extend(["--resume".into(), p.display().to_string()]);
+            a.extend(["--min-version".into(), s(&self.max_version)]);
+        }
+        a
+    }
+
+    fn spawn_learner(&self, resume: Option<&Path>) -> Result<Child> {
+        spawn("learner", &self.learner_args(resume), &self.run_dir.join("learner.log"))
+    }
+
+    fn spawn_actor(&self, id: u32, incarnation: u32) -> Result<Child> {
+        let s = |v: &dyn ToString| v.to_string();
+        let mut a: Vec<String> = vec![
             "actor".into(),
             "--run".into(),
-            run_id.into(),
+            self.run_id.clone(),
             "--actor-id".into(),
-            s(&i),
+            s(&id),
+            "--incarnation".into(),
+            s(&incarnation),
             "--scenario".into(),
-            args.scenario.clone(),
+            self.cfg.scenario.clone(),
             "--envs".into(),
-            s(&args.envs_per_actor),
+            s(&self.cfg.envs_per_actor),
             "--steps".into(),
-            s(&args.steps_per_chunk),
+            s(&self.cfg.steps_per_chunk),
             "--hidden".into(),
-            s(&args.hidden),
+            s(&self.cfg.hidden),
             "--seed".into(),
-            s(&(args.seed.wrapping_mul(1000) + i as u64)),
+            s(&(self.cfg.seed.wrapping_mul(1000) + id as u64)),
         ];
-        procs.push(spawn(&format!("actor {i}"), &a, &run_dir.join(format!("actor-{i}.log")))?);
+        if id == 0
+            && let Some(k) = self.inject_nan_every
+        {
+            a.extend(["--inject-nan-every".into(), s(&k)]);
+        }
+        spawn(&format!("actor {id}"), &a, &self.run_dir.join(format!("actor-{id}.log")))
     }
-    let start = Instant::now();
-    let metrics_path = run_dir.join("metrics.jsonl");
-    let mut reader: Option<BufReader<std::fs::File>> = None;
-    let mut last: Option<Value> = None;
-    let mut last_print = Instant::now();
-    let outcome: Result<&'static str> = loop {
-        if stop.load(Ordering::SeqCst) {
-            break Ok("interrupted");
+
+    fn add_actor(&mut self) -> Result<()> {
+        let id = self.next_actor_id;
+        let child = self.spawn_actor(id, 0)?;
+        self.next_actor_id += 1;
+        self.actors.push(Slot::new(Role::Actor(id), Some(child), 0));
+        Ok(())
+    }
+
+    fn live_actors(&self) -> usize {
+        self.actors.iter().filter(|a| !a.retiring && !a.given_up).count()
+    }
+
+    /// Starts or retires actors until `target_actors` are live (the newest retire first; each
+    /// finishes its chunk and sends it before it exits).
+    fn scale_to(&mut self, n: usize) -> Result<usize> {
+        if n == 0 || n > MAX_ACTORS {
+            bail!("the actor count must be within 1..={MAX_ACTORS}, got {n}");
         }
-        if let Some(p) = procs.iter_mut().find_map(|p| match p.child.try_wait() {
-            Ok(Some(status)) => Some((p.name.clone(), status)),
-            _ => None,
-        }) {
-            break Err(anyhow::anyhow!("the {} exited ({}) — see its log in {}", p.0, p.1, run_dir.display()));
+        self.target_actors = n;
+        while self.live_actors() < n {
+            self.add_actor()?;
         }
-        if reader.is_none() {
-            reader = std::fs::File::open(&metrics_path).ok().map(BufReader::new);
-        }
-        if let Some(r) = reader.as_mut() {
-            let mut line = String::new();
-            while r.read_line(&mut line).unwrap_or(0) > 0 {
-                if let Ok(v) = serde_json::from_str::<Value>(&line)
-                    && v.get("update").is_some()
-                {
-                    last = Some(v);
+        let mut extra = self.live_actors().saturating_sub(n);
+        for slot in self.actors.iter_mut().rev() {
+            if extra == 0 {
+                break;
+            }
+            if !slot.retiring && !slot.given_up {
+                slot.retiring = true;
+                if let Role::Actor(id) = slot.role {
+                    self.control.send(Ctl::Stop, id)?;
                 }
-                line.clear();
+                extra -= 1;
             }
         }
-        if let Some(m) = &last {
-            let updates = m["update"].as_u64().unwrap_or(0);
-            let samples = m["samples"].as_u64().unwrap_or(0);
-            let success = m["episodes"]["success_rate"].as_f64().unwrap_or(0.0);
-            let window = m["episodes"]["window"].as_u64().unwrap_or(0);
-            if last_print.elapsed() > Duration::from_secs(5) {
-                last_print = Instant::now();
+        Ok(n)
+    }
+
+    /// Reaps exited processes; schedules restarts of the ones that failed.
+    fn reap(&mut self) -> Result<()> {
+        let sup = self.cfg.supervision.clone();
+        let mut any_dead = false;
+        let now = Instant::now();
+        for slot in std::iter::once(&mut self.learner).chain(self.actors.iter_mut()) {
+            let Some(child) = slot.child.as_mut() else { continue };
+            let Ok(Some(exit)) = child.try_wait() else { continue };
+            slot.child = None;
+            any_dead = true;
+            if slot.retiring {
+                continue;
+            }
+            // Anything else is a failure: the orchestrator is the only one who says stop.
+            if slot.started.elapsed().as_secs_f64() >= sup.stable_after_s {
+                slot.in_a_row = 0;
+            }
+            slot.in_a_row += 1;
+            slot.failures.push_back(now);
+            while slot.failures.front().is_some_and(|t| now.duration_since(*t).as_secs_f64() > sup.window_s) {
+                slot.failures.pop_front();
+            }
+            if slot.failures.len() as u32 > sup.max_restarts {
+                slot.given_up = true;
                 eprintln!(
-                    "update {updates:>5}  samples {samples:>10}  {:>8.0} samples/s  success {:>5.1}%  return {:>8.2}  episodes {}",
+                    "sitecrew train: the {} exited ({exit}) {} times within {} s — giving up on it",
+                    slot.name(),
+                    slot.failures.len(),
+                    sup.window_s
+                );
+                continue;
+            }
+            let backoff = if slot.in_a_row <= 1 {
+                sup.backoff_initial_ms
+            } else {
+                (sup.backoff_initial_ms.max(50) << (slot.in_a_row - 2).min(16)).min(sup.backoff_max_ms)
+            };
+            slot.restart_at = Some(now + Duration::from_millis(backoff));
+            slot.down_since.get_or_insert(now);
+            tracing::warn!(process = %slot.name(), %exit, backoff_ms = backoff, "exited; restarting");
+        }
+        self.actors.retain(|a| !(a.retiring && a.child.is_none()));
+        if any_dead {
+            // A killed process leaves its iceoryx2 node behind; remove it so its ports free
+            // their slots and peers stop waiting on it.
+            let _ = cleanup(&self.run_id);
+        }
+        if self.learner.given_up {
+            bail!("the learner kept failing — see {}", self.run_dir.join("learner.log").display());
+        }
+        if self.live_actors() == 0 {
+            bail!("every actor kept failing — see the actor logs in {}", self.run_dir.display());
+        }
+        Ok(())
+    }
+
+    /// Starts the processes whose restart time has come.
+    fn restart_due(&mut self) -> Result<()> {
+        let now = Instant::now();
+        if self.learner.restart_at.is_some_and(|t| now >= t) {
+            self.learner.restart_at = None;
+            let ckpt = latest_checkpoint(&self.run_dir);
+            self.learner.child = Some(self.spawn_learner(ckpt.as_deref())?);
+            self.learner.incarnation += 1;
+            self.learner.restarts += 1;
+            self.restarts += 1;
+            self.learner.started = now;
+            eprintln!(
+                "sitecrew train: restarted the learner{}",
+                ckpt.map(|p| format!(" from {}", p.display())).unwrap_or_else(|| " from scratch".into())
+            );
+        }
+        for i in 0..self.actors.len() {
+            if self.actors[i].restart_at.is_some_and(|t| now >= t) {
+                let Role::Actor(id) = self.actors[i].role else { continue };
+                let incarnation = self.actors[i].incarnation + 1;
+                let child = self.spawn_actor(id, incarnation)?;
+                let slot = &mut self.actors[i];
+                slot.restart_at = None;
+                slot.child = Some(child);
+                slot.incarnation = incarnation;
+                slot.restarts += 1;
+                slot.started = now;
+                self.restarts += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// Folds waiting heartbeats into the slots.
+    fn heartbeats(&mut self, buf: &mut Vec<Heartbeat>) -> Result<()> {
+        buf.clear();
+        self.status.drain_into(buf)?;
+        for b in buf.iter() {
+            let slot = match b.role {
+                status::ROLE_LEARNER => &mut self.learner,
+                _ => match self.actors.iter_mut().find(|a| a.role == Role::Actor(b.id)) {
+                    Some(s) => s,
+                    None => continue,
+                },
+            };
+            if b.role == status::ROLE_LEARNER && b.pid == slot.pid().unwrap_or(0) {
+                self.max_version = self.max_version.max(b.policy_version);
+            }
+            // A heartbeat of a process we no longer run (an older incarnation) is ignored.
+            if Some(b.pid) != slot.pid() {
+                continue;
+            }
+            let recovered = b.role == status::ROLE_LEARNER || b.state == status::STATE_RUNNING;
+            if recovered && let Some(t) = slot.down_since.take() {
+                self.recoveries.push(t.elapsed().as_secs_f64());
+            }
+            // The learner's incarnation is the orchestrator's count.
+            slot.beat = Some(Heartbeat { incarnation: slot.incarnation, ..*b });
+            slot.beat_at = Some(Instant::now());
+        }
+        Ok(())
+    }
+
+    /// Answers `sitecrew scale` / `swap`.
+    fn serve_requests(&mut self) -> Result<()> {
+        let Some(mut server) = self.requests.take() else { return Ok(()) };
+        let served = server.serve(|kind, req| self.handle_request(kind, req));
+        self.requests = Some(server);
+        served?;
+        Ok(())
+    }
+
+    fn handle_request(&mut self, kind: RequestKind, req: &Request) -> Reply {
+        match kind {
+            RequestKind::Scale => match self.scale_to(req.value as usize) {
+                Ok(n) => {
+                    eprintln!("sitecrew train: scaled to {n} actors");
+                    Reply::done(n as u64, &format!("scaling to {n} actors"))
+                }
+                Err(e) => Reply::refused(&format!("{e:#}")),
+            },
+            RequestKind::Swap => {
+                let path = req.text();
+                match self.learner_requests.call(req, Duration::from_secs(10)) {
+                    Ok(r) => {
+                        if r.is_ok() {
+                            eprintln!("sitecrew train: swapped in {path} as policy version {}", r.value);
+                        }
+                        r
+                    }
+                    Err(e) => Reply::refused(&format!("the learner did not answer: {e}")),
+                }
+            }
+        }
+    }
+
+    fn status_json(&self, state: &str, last: Option<&Value>) -> Value {
+        json!({
+            "run": self.run_id,
+            "run_dir": self.run_dir.display().to_string(),
+            "state": state,
+            "supervisor_pid": std::process::id(),
+            "started_unix_ms": self.started_unix_ms,
+            "updated_unix_ms": status::unix_ns() / 1_000_000,
+            "elapsed_s": self.start.elapsed().as_secs_f64(),
+            "scenario": self.cfg.scenario,
+            "target_actors": self.target_actors,
+            "learner": self.learner.json(),
+            "actors": self.actors.iter().map(Slot::json).collect::<Vec<_>>(),
+            "restarts": self.restarts,
+            "recovery_s_max": self.recoveries.iter().copied().fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x)))),
+            "last_metrics": last.map(|m| json!({
+                "update": m["update"], "samples": m["samples"], "samples_per_s": m["samples_per_s"],
+                "lag_mean": m["lag_mean"], "lag_max": m["lag_max"], "episodes": m["episodes"], "chunks": m["chunks"],
+            })),
+        })
+    }
+
+    fn write_status(&self, state: &str, last: Option<&Value>) {
+        let text = serde_json::to_string_pretty(&self.status_json(state, last)).unwrap_or_default();
+        if let Err(e) = write_atomic(&self.run_dir.join("status.json"), text.as_bytes()) {
+            tracing::warn!(error = %e, "could not write status.json");
+        }
+    }
+
+    /// Supervises until a budget is reached or `stop` is set; then stops everything.
+    fn run(&mut self, stop: &AtomicBool) -> Result<Value> {
+        let metrics_path = self.run_dir.join("metrics.jsonl");
+        // A resumed run's metrics continue the old file: follow only what this session adds.
+        let skip = std::fs::metadata(&metrics_path).map(|m| m.len()).unwrap_or(0);
+        let mut reader: Option<BufReader<std::fs::File>> = None;
+        let mut last: Option<Value> = None;
+        let mut beats = Vec::new();
+        let mut last_status = Instant::now() - Duration::from_secs(1);
+        let mut last_line = Instant::now();
+        let budget = self.cfg.budget.clone();
+        let bar = progress_bar(&budget);
+        let outcome: Result<&'static str> = loop {
+            if stop.load(Ordering::SeqCst) {
+                break Ok("interrupted");
+            }
+            if let Err(e) = self.reap().and_then(|_| self.restart_due()) {
+                break Err(e);
+            }
+            self.heartbeats(&mut beats)?;
+            self.serve_requests()?;
+            if reader.is_none()
+                && let Ok(mut f) = std::fs::File::open(&metrics_path)
+            {
+                use std::io::Seek;
+                let _ = f.seek(std::io::SeekFrom::Start(skip));
+                reader = Some(BufReader::new(f));
+            }
+            if let Some(r) = reader.as_mut() {
+                let mut line = String::new();
+                while r.read_line(&mut line).unwrap_or(0) > 0 {
+                    if !line.ends_with('\n') {
+                        // A line the learner is still writing: read it whole next time.
+                        let _ = r.seek_relative(-(line.len() as i64));
+                        break;
+                    }
+                    if let Ok(v) = serde_json::from_str::<Value>(&line)
+                        && v.get("update").is_some()
+                    {
+                        last = Some(v);
+                    }
+                    line.clear();
+                }
+            }
+            if last_status.elapsed() >= Duration::from_millis(250) {
+                last_status = Instant::now();
+                self.write_status("running", last.as_ref());
+            }
+            if let Some(m) = &last {
+                let updates = m["update"].as_u64().unwrap_or(0);
+                let samples = m["samples"].as_u64().unwrap_or(0);
+                let success = m["episodes"]["success_rate"].as_f64().unwrap_or(0.0);
+                let window = m["episodes"]["window"].as_u64().unwrap_or(0);
+                let msg = format!(
+                    "update {updates}  v{}  {:.0} samples/s  success {:.1}%  return {:.2}  actors {}",
+                    m["policy_version"].as_u64().unwrap_or(updates),
                     m["samples_per_s"].as_f64().unwrap_or(0.0),
                     100.0 * success,
                     m["episodes"]["mean_return"].as_f64().unwrap_or(0.0),
-                    m["episodes"]["episodes"].as_u64().unwrap_or(0),
+                    self.live_actors(),
                 );
+                if bar.is_hidden() {
+                    if last_line.elapsed() > Duration::from_secs(10) {
+                        last_line = Instant::now();
+                        eprintln!("{msg}");
+                    }
+                } else {
+                    bar.set_message(msg);
+                    bar.set_position(match (&budget.updates, &budget.samples) {
+                        (Some(_), _) => updates,
+                        (None, Some(_)) => samples,
+                        _ => self.start.elapsed().as_secs(),
+                    });
+                }
+                if budget.updates.is_some_and(|u| updates >= u) {
+                    break Ok("update budget reached");
+                }
+                if budget.samples.is_some_and(|s| samples >= s) {
+                    break Ok("sample budget reached");
+                }
+                if budget.target_success.is_some_and(|t| window >= 100 && success >= t) {
+                    break Ok("target success reached");
+                }
+                let logic = m["episodes"]["logic_max_rate"].as_f64().unwrap_or(0.0);
+                if budget.target_logic.is_some_and(|t| window >= 100 && logic >= t) {
+                    break Ok("target logic reached");
+                }
             }
-            if args.updates.is_some_and(|u| updates >= u) {
-                break Ok("update budget reached");
+            if budget.minutes.is_some_and(|m| self.start.elapsed().as_secs_f64() >= m * 60.0) {
+                break Ok("time budget reached");
             }
-            if args.samples.is_some_and(|s| samples >= s) {
-                break Ok("sample budget reached");
+            if !bar.is_hidden() && budget.updates.is_none() && budget.samples.is_none() {
+                bar.set_position(self.start.elapsed().as_secs());
             }
-            if args.target_success.is_some_and(|t| window >= 100 && success >= t) {
-                break Ok("target success reached");
-            }
-            let logic = m["episodes"]["logic_max_rate"].as_f64().unwrap_or(0.0);
-            if args.target_logic.is_some_and(|t| window >= 100 && logic >= t) {
-                break Ok("target logic reached");
-            }
-        }
-        if args.minutes.is_some_and(|m| start.elapsed().as_secs_f64() >= m * 60.0) {
-            break Ok("time budget reached");
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    // Stop the actors first (each finishes and sends its chunk), then the learner, which takes
-    // in what they sent last before it exits.
-    let (actors, learner): (Vec<&mut Proc>, Vec<&mut Proc>) = procs.iter_mut().partition(|p| p.name != "learner");
-    stop_all(&mut control, actors, ALL_ACTORS);
-    stop_all(&mut control, learner, LEARNER);
-    let why = outcome?;
-    let summary = last.map(|m| {
-        json!({
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        bar.finish_and_clear();
+        self.write_status("stopping", last.as_ref());
+        // Stop the actors first (each finishes and sends its chunk), then the learner, which takes
+        // in what they sent last before it exits.
+        self.stop_all(ALL_ACTORS);
+        self.stop_all(LEARNER);
+        self.write_status("stopped", last.as_ref());
+        let why = outcome?;
+        let summary = json!({
             "why": why,
-            "run": run_id,
-            "run_dir": run_dir.display().to_string(),
-            "updates": m["update"],
-            "samples": m["samples"],
-            "elapsed_s": start.elapsed().as_secs_f64(),
-            "episodes": m["episodes"],
-            "chunks": m["chunks"],
-        })
-    });
-    Ok(summary.unwrap_or_else(|| json!({ "why": why, "run": run_id, "updates": 0 })))
+            "run": self.run_id,
+            "run_dir": self.run_dir.display().to_string(),
+            "updates": last.as_ref().map(|m| m["update"].clone()).unwrap_or(json!(0)),
+            "samples": last.as_ref().map(|m| m["samples"].clone()).unwrap_or(json!(0)),
+            "elapsed_s": self.start.elapsed().as_secs_f64(),
+            "episodes": last.as_ref().map(|m| m["episodes"].clone()),
+            "chunks": last.as_ref().map(|m| m["chunks"].clone()),
+            "restarts": self.restarts,
+            "recovery_s_max": self.recoveries.iter().copied().fold(0.0, f64::max),
+        });
+        Ok(summary)
+    }
+
+    /// Sends `Stop` to `target` and waits up to 20 s for its processes to exit; kills what is
+    /// left.
+    fn stop_all(&mut self, target: u32) {
+        let _ = self.control.send(Ctl::Stop, target);
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let slots: Vec<&mut Slot> =
+            if target == LEARNER { vec![&mut self.learner] } else { self.actors.iter_mut().collect() };
+        for slot in slots {
+            slot.restart_at = None;
+            let name = slot.name();
+            let Some(child) = slot.child.as_mut() else { continue };
+            loop {
+                match child.try_wait() {
+                    Ok(Some(_)) => break,
+                    Ok(None) if Instant::now() < deadline => {
+                        let _ = self.control.update_connections();
+                        std::thread::sleep(Duration::from_millis(20));
+                    }
+                    _ => {
+                        eprintln!("warning: the {name} did not stop in time; killing it");
+                        let _ = child.kill();
+                        let _ = child.wait();
+                        break;
+                    }
+                }
+            }
+            slot.child = None;
+        }
+    }
+}
+
+fn progress_bar(budget: &crate::config::Budget) -> ProgressBar {
+    let (len, unit) = match (budget.updates, budget.samples, budget.minutes) {
+        (Some(u), _, _) => (u, "updates"),
+        (None, Some(s), _) => (s, "samples"),
+        (None, None, Some(m)) => ((m * 60.0) as u64, "s"),
+        _ => (0, ""),
+    };
+    let bar = ProgressBar::new(len);
+    let template = format!("{{spinner}} [{{elapsed_precise}}] {{bar:30}} {{pos}}/{{len}} {unit}  {{msg}}");
+    if let Ok(style) = ProgressStyle::with_template(&template) {
+        bar.set_style(style);
+    }
+    bar.enable_steady_tick(Duration::from_millis(200));
+    bar
+}
+
+fn spawn(name: &str, args: &[String], log: &Path) -> Result<Child> {
+    let exe = std::env::current_exe().context("cannot find the sitecrew executable")?;
+    // Appended: a restarted process writes below its predecessor.
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("cannot open {}", log.display()))?;
+    let mut cmd = Command::new(exe);
+    cmd.args(args).stdin(Stdio::null()).stdout(file.try_clone()?).stderr(file).process_group(0);
+    // SAFETY: `prctl` is async-signal-safe; the closure allocates nothing.
+    unsafe {
+        cmd.pre_exec(|| {
+            // Die with the orchestrator, so a SIGKILLed `sitecrew train` leaves no process behind.
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn().with_context(|| format!("cannot start the {name}"))
+}
+
+/// The newest checkpoint of a run directory, if any.
+fn latest_checkpoint(dir: &Path) -> Option<PathBuf> {
+    ["latest.safetensors", "latest.bin"].iter().map(|n| dir.join(n)).find(|p| p.is_file())
 }

@@ -1,4 +1,5 @@
 //! Helpers shared by the process tests: run `sitecrew train` and read what it left behind.
+#![allow(dead_code)] // each test binary uses a part of these helpers
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -50,4 +51,70 @@ pub fn leftovers(run: &str) -> Vec<PathBuf> {
         }
     }
     found
+}
+
+/// Starts `sitecrew train` with `args` in the background (stdout piped, for its summary line).
+pub fn spawn_train(args: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_sitecrew"))
+        .arg("train")
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("sitecrew runs")
+}
+
+/// Runs `sitecrew` with `args`: (success, stdout, stderr).
+pub fn sitecrew(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_sitecrew")).args(args).output().expect("sitecrew runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// `sitecrew status --run DIR --json`, or `None` while the run has written no status yet.
+pub fn status(dir: &Path) -> Option<Value> {
+    let (ok, out, _) = sitecrew(&["status", "--run", dir.to_str().unwrap(), "--json"]);
+    if !ok {
+        return None;
+    }
+    serde_json::from_str(out.trim()).ok()
+}
+
+/// Polls the run's status until `pred` holds; panics with the last status after `timeout_s`.
+pub fn wait_status(dir: &Path, timeout_s: f64, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+    let start = std::time::Instant::now();
+    let mut last = None;
+    while start.elapsed().as_secs_f64() < timeout_s {
+        if let Some(s) = status(dir) {
+            if pred(&s) {
+                return s;
+            }
+            last = Some(s);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    panic!("timed out after {timeout_s} s waiting for {what}; last status: {last:?}");
+}
+
+/// Sends SIGTERM to a `sitecrew train` child and returns its summary line.
+pub fn terminate(mut child: std::process::Child) -> Value {
+    use std::io::Read;
+    // SAFETY: sending a signal to our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let status = child.wait().expect("train exits");
+    let mut out = String::new();
+    let mut err = String::new();
+    child.stdout.take().unwrap().read_to_string(&mut out).unwrap();
+    child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+    assert!(status.success(), "train failed after SIGTERM:\n{err}");
+    let line = out.lines().rev().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no summary:\n{out}\n{err}"));
+    serde_json::from_str(line).expect("the summary is JSON")
+}
+
+/// Live actors in a status object whose state is "running".
+pub fn running_actors(s: &Value) -> usize {
+    s["actors"].as_array().map_or(0, |a| a.iter().filter(|a| a["state"] == "running").count())
 }

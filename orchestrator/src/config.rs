@@ -1,0 +1,208 @@
+//! The training config of `sitecrew train`: a TOML file (`--config`), overridden by flags, printed
+//! whole by `--print-config` and saved as `config.toml` in the run directory.
+//!
+//! Precedence: built-in defaults < `--config FILE` < command-line flags. Unknown keys are refused,
+//! and every error names the key (`actors`, `budget.minutes`, `ppo.lr`, …) and the file.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+use sitecrew_learner::ppo::PpoConfig;
+
+/// Most actor processes a run takes (the shared-memory services are sized for it, with room for
+/// the dead slots of restarted actors until iceoryx2 reclaims them).
+pub const MAX_ACTORS: usize = 32;
+
+/// The whole effective training config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Embedded scenario name or path to a scenario TOML file.
+    pub scenario: String,
+    /// Actor processes at the start (`sitecrew scale` changes it while training runs).
+    pub actors: usize,
+    /// Environments per actor.
+    pub envs_per_actor: usize,
+    /// Steps per rollout chunk (T).
+    pub steps_per_chunk: usize,
+    /// Robot-steps per PPO update (the paper's T^th).
+    pub samples_per_update: usize,
+    /// Hidden units of the policy and critic.
+    pub hidden: u32,
+    /// Seed of everything.
+    pub seed: u64,
+    /// Checkpoint every this many updates.
+    pub checkpoint_every: u64,
+    /// When to stop.
+    pub budget: Budget,
+    /// Restarts of crashed processes.
+    pub supervision: Supervision,
+    /// PPO hyperparameters (the learner's `PpoConfig`).
+    pub ppo: PpoConfig,
+}
+
+/// When to stop; the first budget reached ends the run. With none given, 15 minutes.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Budget {
+    /// PPO updates.
+    pub updates: Option<u64>,
+    /// Robot-steps consumed by the learner.
+    pub samples: Option<u64>,
+    /// Minutes of wall time.
+    pub minutes: Option<f64>,
+    /// Success rate over the last 100 training episodes.
+    pub target_success: Option<f64>,
+    /// Share of the last 100 episodes whose team r_logic return is at its maximum.
+    pub target_logic: Option<f64>,
+}
+
+/// How crashed processes are restarted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Supervision {
+    /// Restarts of one process within `window_s` after which the run gives up on it (an actor is
+    /// left out, the learner ends the run).
+    pub max_restarts: u32,
+    /// The window of `max_restarts`, seconds.
+    pub window_s: f64,
+    /// Delay before the first restart, milliseconds; doubled for each failure in a row.
+    pub backoff_initial_ms: u64,
+    /// Longest delay between restarts, milliseconds.
+    pub backoff_max_ms: u64,
+    /// A process that has run this long is healthy again: its next failure restarts at once.
+    pub stable_after_s: f64,
+}
+
+impl Default for Supervision {
+    fn default() -> Self {
+        Self { max_restarts: 30, window_s: 60.0, backoff_initial_ms: 0, backoff_max_ms: 5000, stable_after_s: 10.0 }
+    }
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            scenario: "default".into(),
+            actors: 2,
+            envs_per_actor: 32,
+            steps_per_chunk: 32,
+            samples_per_update: 6144,
+            hidden: 64,
+            seed: 0,
+            checkpoint_every: 10,
+            budget: Budget::default(),
+            supervision: Supervision::default(),
+            ppo: PpoConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a config file; an unknown key, a wrong type or a bad value is an error naming the
+    /// key and the file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let cfg: TrainConfig = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        cfg.validate().with_context(|| format!("in {}", path.display()))?;
+        Ok(cfg)
+    }
+
+    /// The config as a TOML file (what `--print-config` prints; a valid `--config`).
+    pub fn to_toml(&self) -> Result<String> {
+        let body = toml::to_string_pretty(self).context("cannot write the config as TOML")?;
+        Ok(format!("# sitecrew training config (`sitecrew train --config FILE`); flags override these values.\n{body}"))
+    }
+
+    /// Refuses values that cannot work, naming the key.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("actors", self.actors),
+            ("envs_per_actor", self.envs_per_actor),
+            ("steps_per_chunk", self.steps_per_chunk),
+            ("samples_per_update", self.samples_per_update),
+            ("hidden", self.hidden as usize),
+        ];
+        for (key, v) in positive {
+            if v == 0 {
+                bail!("config `{key}`: must be at least 1");
+            }
+        }
+        if self.actors > MAX_ACTORS {
+            bail!("config `actors`: at most {MAX_ACTORS}, got {}", self.actors);
+        }
+        let b = &self.budget;
+        if let Some(m) = b.minutes
+            && !(m.is_finite() && m > 0.0)
+        {
+            bail!("config `budget.minutes`: must be a positive number, got {m}");
+        }
+        for (key, v) in [("budget.target_success", b.target_success), ("budget.target_logic", b.target_logic)] {
+            if let Some(v) = v
+                && !(0.0..=1.0).contains(&v)
+            {
+                bail!("config `{key}`: must be within 0..=1, got {v}");
+            }
+        }
+        let s = &self.supervision;
+        if !(s.window_s.is_finite() && s.window_s > 0.0) {
+            bail!("config `supervision.window_s`: must be a positive number, got {}", s.window_s);
+        }
+        if !(s.stable_after_s.is_finite() && s.stable_after_s >= 0.0) {
+            bail!("config `supervision.stable_after_s`: must be a number ≥ 0, got {}", s.stable_after_s);
+        }
+        self.ppo
+            .validate()
+            .map_err(|e| anyhow::anyhow!("config `ppo.{}", e.to_string().trim_start_matches("config `")))?;
+        Ok(())
+    }
+
+    /// Whether no budget is set (then the run gets 15 minutes).
+    pub fn has_budget(&self) -> bool {
+        let b = &self.budget;
+        b.updates.is_some()
+            || b.samples.is_some()
+            || b.minutes.is_some()
+            || b.target_success.is_some()
+            || b.target_logic.is_some()
+    }
+}
+
+/// Writes `text` to `path` atomically (a temporary file beside it, then a rename).
+pub fn write_atomic(path: &Path, text: &[u8]) -> Result<()> {
+    let tmp: PathBuf = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
+    std::fs::write(&tmp, text)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn printed_config_reads_back() {
+        let mut cfg = TrainConfig::default();
+        cfg.budget.updates = Some(7);
+        cfg.ppo.lr = 1e-3;
+        let text = cfg.to_toml().unwrap();
+        let back: TrainConfig = toml::from_str(&text).unwrap();
+        assert_eq!(back, cfg);
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let e = toml::from_str::<TrainConfig>("actorz = 3").unwrap_err().to_string();
+        assert!(e.contains("actorz"), "{e}");
+        let e = toml::from_str::<TrainConfig>("[ppo]\nlrr = 3").unwrap_err().to_string();
+        assert!(e.contains("lrr"), "{e}");
+        let cfg: TrainConfig = toml::from_str("actors = 0").unwrap();
+        assert!(cfg.validate().unwrap_err().to_string().contains("`actors`"));
+        let cfg: TrainConfig = toml::from_str("[budget]\nminutes = -1").unwrap();
+        assert!(cfg.validate().unwrap_err().to_string().contains("budget.minutes"));
+        let cfg: TrainConfig = toml::from_str("[ppo]\nlr = -1").unwrap();
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("ppo.lr"), "{e}");
+    }
+}

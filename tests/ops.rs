@@ -1,0 +1,101 @@
+//! Operations on a running training, with real processes: `status` shows the learner and every
+//! actor, `scale` adds and removes actors while the learner goes on, bad requests are refused
+//! with a reason, and SIGTERM stops the whole run cleanly. Plus the training config file.
+
+mod common;
+
+#[test]
+fn status_and_scale_while_training() {
+    let dir = common::run_dir("ops");
+    let d = dir.to_str().unwrap();
+    let child = common::spawn_train(&[
+        "--scenario",
+        "paper-simplified",
+        "--actors",
+        "2",
+        "--envs-per-actor",
+        "8",
+        "--minutes",
+        "3",
+        "--run-dir",
+        d,
+    ]);
+    let s = common::wait_status(&dir, 60.0, "two running actors and an update", |s| {
+        common::running_actors(s) == 2 && s["learner"]["policy_version"].as_u64().unwrap_or(0) >= 1
+    });
+    assert_eq!(s["live"], true);
+    assert!(s["learner"]["pid"].as_u64().unwrap() > 0, "{s}");
+    for a in s["actors"].as_array().unwrap() {
+        for key in ["id", "pid", "incarnation", "policy_version", "samples_per_s"] {
+            assert!(a[key].is_number(), "actor {key} missing: {a}");
+        }
+    }
+    let (ok, out, err) = common::sitecrew(&["status", "--run", d]);
+    assert!(ok && out.contains("learner") && out.contains("actor"), "{out}{err}");
+
+    // Scale up: a third actor joins and acts on the current policy.
+    let (ok, _, err) = common::sitecrew(&["scale", "--run", d, "--actors", "3"]);
+    assert!(ok, "{err}");
+    let s = common::wait_status(&dir, 30.0, "three running actors", |s| common::running_actors(s) == 3);
+    let v0 = s["learner"]["policy_version"].as_u64().unwrap();
+    // Scale down to one: the learner never stops (its version keeps rising).
+    let (ok, _, err) = common::sitecrew(&["scale", "--run", d, "--actors", "1"]);
+    assert!(ok, "{err}");
+    let s = common::wait_status(&dir, 30.0, "one actor left, learner going on", |s| {
+        s["actors"].as_array().unwrap().len() == 1 && s["learner"]["policy_version"].as_u64().unwrap() > v0 + 2
+    });
+    assert_eq!(s["learner"]["incarnation"], 0, "the learner was restarted: {s}");
+    assert_eq!(s["restarts"], 0, "{s}");
+    // Refused, with the reason.
+    let (ok, _, err) = common::sitecrew(&["scale", "--run", d, "--actors", "0"]);
+    assert!(!ok && err.contains("1..="), "{err}");
+
+    let summary = common::terminate(child);
+    assert_eq!(summary["why"], "interrupted", "{summary}");
+    let c = &summary["chunks"];
+    assert_eq!((c["duplicates"].as_u64(), c["missing"].as_u64()), (Some(0), Some(0)), "{c}");
+    assert!(common::leftovers(summary["run"].as_str().unwrap()).is_empty());
+    let s = common::status(&dir).unwrap();
+    assert_eq!(s["live"], false, "{s}");
+    let (ok, _, err) = common::sitecrew(&["scale", "--run", d, "--actors", "2"]);
+    assert!(!ok && err.contains("not running"), "{err}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn print_config_is_a_valid_config_and_bad_files_name_the_key() {
+    let dir = common::run_dir("config");
+    std::fs::create_dir_all(&dir).unwrap();
+    let (ok, printed, err) = common::sitecrew(&["train", "--print-config", "--actors", "3", "--updates", "5"]);
+    assert!(ok, "{err}");
+    assert!(
+        printed.contains("actors = 3") && printed.contains("[ppo]") && printed.contains("updates = 5"),
+        "{printed}"
+    );
+    let file = dir.join("train.toml");
+    std::fs::write(&file, &printed).unwrap();
+    let (ok, again, err) = common::sitecrew(&["train", "--config", file.to_str().unwrap(), "--print-config"]);
+    assert!(ok, "{err}");
+    assert_eq!(again, printed);
+    // A flag overrides the file.
+    let (_, over, _) =
+        common::sitecrew(&["train", "--config", file.to_str().unwrap(), "--actors", "4", "--print-config"]);
+    assert!(over.contains("actors = 4"), "{over}");
+
+    let cases = [
+        ("actors = [", "train.toml"),
+        ("actorz = 2", "actorz"),
+        ("[ppo]\nlearning_rate = 0.1", "learning_rate"),
+        ("[ppo]\nlr = -1.0", "ppo.lr"),
+        ("[budget]\nminutes = 0", "budget.minutes"),
+        ("actors = \"two\"", "actors"),
+    ];
+    for (text, needle) in cases {
+        std::fs::write(&file, text).unwrap();
+        let (ok, _, err) = common::sitecrew(&["train", "--config", file.to_str().unwrap(), "--print-config"]);
+        assert!(!ok && err.contains(needle) && !err.contains("panicked"), "{text:?}: {err}");
+    }
+    let (ok, _, err) = common::sitecrew(&["train", "--config", "/nonexistent/x.toml"]);
+    assert!(!ok && err.contains("/nonexistent/x.toml"), "{err}");
+    std::fs::remove_dir_all(dir).ok();
+}
