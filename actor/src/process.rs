@@ -228,7 +228,7 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
     let weights_sub = WeightsSubscriber::new(&ctx, model)?;
     let episodes = EpisodePublisher::new(&ctx)?;
     let control = ControlSubscriber::new(&ctx)?;
-    let mut beat = Beat::new(&ctx, args)?;
+    let mut beat = Beat::new(&ctx, args, (e_n * d.n_robots) as u64)?;
     beat.send(status::STATE_STARTING, 0, &ActorReport::default())?;
     rollouts.wait_for_subscribers(1, timeout)?;
     let Some(mut weights) = first_weights(&weights_sub, &control, args.actor_id, timeout)? else {
@@ -384,7 +384,7 @@ struct Beat {
 }
 
 impl Beat {
-    fn new(ctx: &IpcContext, args: &ActorArgs) -> Result<Self, ActorError> {
+    fn new(ctx: &IpcContext, args: &ActorArgs, robots_per_step: u64) -> Result<Self, ActorError> {
         let template = status::Heartbeat {
             role: status::ROLE_ACTOR,
             id: args.actor_id,
@@ -392,8 +392,6 @@ impl Beat {
             pid: std::process::id(),
             ..Default::default()
         };
-        let robots = Scenario::load(&args.scenario).map(|s| s.robots.len()).unwrap_or(1);
-        let robots_per_step = (args.envs * robots) as u64;
         Ok(Self { publisher: StatusPublisher::new(ctx)?, template, robots_per_step, since: (Instant::now(), 0) })
     }
 

@@ -531,7 +531,8 @@ impl Supervisor {
             if slot.retiring {
                 continue;
             }
-            // Anything else is a failure: the orchestrator is the only one who says stop.
+            // Anything else is a failure: the orchestrator is the only one who says stop. Failures
+            // in a row (before it ever ran) back off; one after it ran restarts at once.
             if slot.started.elapsed().as_secs_f64() >= sup.stable_after_s {
                 slot.in_a_row = 0;
             }
@@ -627,8 +628,12 @@ impl Supervisor {
                 continue;
             }
             let recovered = b.role == status::ROLE_LEARNER || b.state == status::STATE_RUNNING;
-            if recovered && let Some(t) = slot.down_since.take() {
-                self.recoveries.push(t.elapsed().as_secs_f64());
+            if recovered {
+                // It works: a later failure is no crash loop, so it restarts without backoff.
+                slot.in_a_row = 0;
+                if let Some(t) = slot.down_since.take() {
+                    self.recoveries.push(t.elapsed().as_secs_f64());
+                }
             }
             // The learner's incarnation is the orchestrator's count.
             slot.beat = Some(Heartbeat { incarnation: slot.incarnation, ..*b });

@@ -1,0 +1,97 @@
+//! Chaos, with real processes on two cores: while `paper-simplified` trains, a random actor is
+//! SIGKILLed every 2 s for 30 s. The supervisor restarts each within 1 s (as a new incarnation),
+//! the learner never waits more than 1 s for its chunks, no torn or duplicated chunk is accepted,
+//! and the policy ends as good as in a run with the same budget and no kills (tolerance below).
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+/// Budget of both runs.
+const MINUTES: &str = "0.6";
+/// The chaos run's share of episodes that follow the schedule may be this much below the quiet
+/// run's: the killed actors' episodes restart and a third of collection time is lost.
+const TOLERANCE: f64 = 0.15;
+
+fn logic_rate(summary: &serde_json::Value) -> f64 {
+    summary["episodes"]["logic_max_rate"].as_f64().unwrap_or(0.0)
+}
+
+#[test]
+fn killing_actors_costs_nothing() {
+    // The quiet run.
+    let quiet_dir = common::run_dir("quiet");
+    let quiet = common::train(&[
+        "--scenario",
+        "paper-simplified",
+        "--actors",
+        "2",
+        "--minutes",
+        MINUTES,
+        "--run-dir",
+        quiet_dir.to_str().unwrap(),
+    ]);
+
+    let dir = common::run_dir("chaos");
+    let d = dir.to_str().unwrap();
+    let child =
+        common::spawn_train(&["--scenario", "paper-simplified", "--actors", "2", "--minutes", MINUTES, "--run-dir", d]);
+    common::wait_status(&dir, 60.0, "two running actors", |s| common::running_actors(s) == 2);
+    let mut rng = 0x2545_F491_4F6C_DD1Du64;
+    let mut kills = 0;
+    let mut worst_back = 0.0f64;
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(30) {
+        let t0 = Instant::now();
+        let s = common::status(&dir).expect("status");
+        let running: Vec<&serde_json::Value> =
+            s["actors"].as_array().unwrap().iter().filter(|a| a["state"] == "running").collect();
+        if !running.is_empty() {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            let a = running[(rng % running.len() as u64) as usize];
+            let (id, inc, pid) = (a["id"].clone(), a["incarnation"].as_u64().unwrap(), a["pid"].as_u64().unwrap());
+            // SAFETY: a signal to a process of this test's run.
+            unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+            let killed = Instant::now();
+            kills += 1;
+            // Back: the same actor id, a newer incarnation, acting.
+            common::wait_status(&dir, 5.0, "the killed actor back", |s| {
+                s["actors"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|a| a["id"] == id && a["incarnation"].as_u64().unwrap() > inc && a["state"] == "running")
+            });
+            worst_back = worst_back.max(killed.elapsed().as_secs_f64());
+        }
+        std::thread::sleep(Duration::from_secs(2).saturating_sub(t0.elapsed()));
+    }
+    let s = common::wait_status(&dir, 60.0, "the run to end", |s| s["state"] != "running");
+    let summary = common::terminate(child);
+    let _ = s;
+
+    assert!(kills >= 12, "only {kills} kills");
+    // Measured from outside, with the status file's 250 ms refresh and a status call's latency.
+    assert!(worst_back < 1.5, "an actor took {worst_back:.2} s to come back (seen from outside)");
+    // Measured by the supervisor: exit seen → first heartbeat of the new incarnation acting.
+    let recovery = summary["recovery_s_max"].as_f64().unwrap();
+    assert!(recovery < 1.0, "an actor took {recovery:.2} s to come back: {summary}");
+    assert!(summary["restarts"].as_u64().unwrap() >= kills, "{summary}");
+    let metrics = common::json_lines(&dir.join("metrics.jsonl"));
+    let stall = metrics.iter().filter_map(|m| m["gather_s"].as_f64()).fold(0.0, f64::max);
+    assert!(stall < 1.0, "the learner waited {stall:.2} s for chunks");
+    let c = &summary["chunks"];
+    assert_eq!(c["duplicates"], 0, "{c}");
+    assert_eq!(c["rejected"], 0, "{c}");
+    assert!(c["incarnations"].as_u64().unwrap() >= kills, "{c}");
+    let (q, x) = (logic_rate(&quiet), logic_rate(&summary));
+    eprintln!(
+        "quiet {q:.2} vs chaos {x:.2} after {kills} kills, worst back {worst_back:.2} s, recovery {recovery:.2} s, stall {stall:.2} s"
+    );
+    assert!(x >= q - TOLERANCE, "with kills {x:.2}, without {q:.2}");
+    assert!(common::leftovers(summary["run"].as_str().unwrap()).is_empty());
+    std::fs::remove_dir_all(dir).ok();
+    std::fs::remove_dir_all(quiet_dir).ok();
+}
