@@ -84,6 +84,12 @@ pub struct LearnerArgs {
     /// Reward terms.
     #[arg(long, default_value_t = 8)]
     pub terms: u32,
+    /// Names of the reward terms, for `episodes.jsonl` (comma-separated; `term<k>` when absent).
+    #[arg(long, value_delimiter = ',')]
+    pub term_names: Vec<String>,
+    /// Roles of the robots, for `episodes.jsonl` (comma-separated; left out when absent).
+    #[arg(long, value_delimiter = ',')]
+    pub roles: Vec<String>,
 }
 
 /// Chunk accounting by `(actor id, incarnation, sequence number)`.
@@ -208,6 +214,8 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         .open(&metrics_path)
         .map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
 
+    let mut episode_log = EpisodeLog::open(args)?;
+
     let ctx = IpcContext::new(&args.run).map_err(ipc)?;
     let mut ppo = Ppo::new(model, config.clone(), args.seed)?;
     let mut weights = WeightsPublisher::new(&ctx, model).map_err(ipc)?;
@@ -266,7 +274,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
                 continue;
             }
             weights.update_connections().map_err(ipc)?;
-            drain_episodes(&episodes, &mut stat_buf, &mut window)?;
+            drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log)?;
             let chunk = match rollouts.receive() {
                 Ok(Some(c)) => c,
                 Ok(None) => {
@@ -309,7 +317,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         if !lags.is_empty() {
             last_lag = (lags.iter().sum::<u64>() / lags.len() as u64, *lags.iter().max().unwrap_or(&0));
         }
-        drain_episodes(&episodes, &mut stat_buf, &mut window)?;
+        drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log)?;
         let elapsed = start.elapsed().as_secs_f64();
         let line = json!({
             "update": ppo.version(),
@@ -327,6 +335,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         });
         writeln!(metrics, "{line}")
             .map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
+        episode_log.flush()?;
         if args.checkpoint_every > 0 && ppo.version().is_multiple_of(args.checkpoint_every) {
             checkpoint(&ppo, &args.run_dir)?;
         }
@@ -349,6 +358,8 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         }
     }
     checkpoint(&ppo, &args.run_dir)?;
+    drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log)?;
+    episode_log.flush()?;
     let line = json!({ "final": true, "policy_version": ppo.version(), "chunks": acct.json() });
     writeln!(metrics, "{line}").map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
     tracing::info!(version = ppo.version(), "learner stopped");
@@ -368,13 +379,102 @@ fn drain_episodes(
     sub: &EpisodeSubscriber,
     buf: &mut Vec<EpisodeStat>,
     window: &mut EpisodeWindow,
+    log: &mut EpisodeLog,
 ) -> Result<(), LearnerError> {
     buf.clear();
     sub.drain_into(buf).map_err(ipc)?;
     for s in buf.drain(..) {
+        log.append(&s)?;
         window.push(s);
     }
     Ok(())
+}
+
+/// Contact kinds in the order of [`EpisodeStat::collisions`] (the env's `COLLISION_KINDS`).
+pub const COLLISION_KINDS: [&str; 4] = ["robot", "wall", "obstacle", "moving"];
+
+/// `episodes.jsonl` in the run directory: one JSON line per finished episode as it reached the
+/// learner, buffered and flushed once per update (and at stop).
+struct EpisodeLog {
+    path: PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+    term_names: Vec<String>,
+    roles: Vec<String>,
+}
+
+impl EpisodeLog {
+    fn open(args: &LearnerArgs) -> Result<Self, LearnerError> {
+        let path = args.run_dir.join("episodes.jsonl");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| LearnerError::Io { path: path.clone(), message: e.to_string() })?;
+        Ok(Self {
+            path,
+            out: std::io::BufWriter::with_capacity(1 << 16, file),
+            term_names: args.term_names.clone(),
+            roles: args.roles.clone(),
+        })
+    }
+
+    /// The line of one episode: who ran it, how it ended, and each robot's return per term.
+    fn line(&self, s: &EpisodeStat) -> serde_json::Value {
+        let end_reason = match s.end_reason {
+            sitecrew_ipc_schema::stats::END_DONE => "done",
+            sitecrew_ipc_schema::stats::END_COLLISION => "collision",
+            sitecrew_ipc_schema::stats::END_TIMEOUT => "timeout",
+            _ => "running",
+        };
+        let collisions: serde_json::Map<String, serde_json::Value> =
+            COLLISION_KINDS.iter().zip(s.collisions).map(|(k, n)| (k.to_string(), json!(n))).collect();
+        let robots: Vec<serde_json::Value> = (0..s.n_robots as usize)
+            .map(|i| {
+                let returns: serde_json::Map<String, serde_json::Value> = (0..s.n_terms as usize)
+                    .map(|k| {
+                        let name = self.term_names.get(k).cloned().unwrap_or_else(|| format!("term{k}"));
+                        (name, json!(s.robot_return(i, k)))
+                    })
+                    .collect();
+                match self.roles.get(i) {
+                    Some(role) => json!({ "robot": i, "role": role, "returns": returns }),
+                    None => json!({ "robot": i, "returns": returns }),
+                }
+            })
+            .collect();
+        json!({
+            "actor": s.actor_id,
+            "incarnation": s.incarnation,
+            "env": s.env,
+            "episode": s.episode,
+            "policy_version": s.policy_version,
+            "success": s.success != 0,
+            "end_reason": end_reason,
+            "steps": s.steps,
+            "duration_s": s.duration_s,
+            "makespan_s": s.makespan_s,
+            "distance_m": s.distance_m,
+            "distance_ratio": s.distance_ratio,
+            "idle_fraction": s.idle_fraction,
+            "tasks_done": s.tasks_done,
+            "tasks_total": s.tasks_total,
+            "collisions": collisions,
+            "logic_violations": s.logic_violations(),
+            "wrong_order": s.wrong_order,
+            "no_task": s.no_task,
+            "team_return": s.team_return,
+            "robots": robots,
+        })
+    }
+
+    fn append(&mut self, s: &EpisodeStat) -> Result<(), LearnerError> {
+        let line = self.line(s);
+        writeln!(self.out, "{line}").map_err(|e| LearnerError::Io { path: self.path.clone(), message: e.to_string() })
+    }
+
+    fn flush(&mut self) -> Result<(), LearnerError> {
+        self.out.flush().map_err(|e| LearnerError::Io { path: self.path.clone(), message: e.to_string() })
+    }
 }
 
 /// Writes `checkpoint-<version>.bin` (everything needed to resume) and `latest.bin` beside it.

@@ -257,6 +257,13 @@ fn supervise(
     if let Some(p) = &args.ppo_config {
         learner_args.extend(["--ppo-config".into(), p.display().to_string()]);
     }
+    // Labels of episodes.jsonl: the env's reward term names and, unless roles switch, the roles.
+    learner_args.extend(["--term-names".into(), sitecrew_env::TERM_NAMES.join(",")]);
+    let scenario = Scenario::load(&args.scenario)?;
+    if !scenario.roles.switching {
+        let roles: Vec<&str> = scenario.robots.iter().map(|r| r.role.name()).collect();
+        learner_args.extend(["--roles".into(), roles.join(",")]);
+    }
     let mut procs = vec![spawn("learner", &learner_args, &run_dir.join("learner.log"))?];
     for i in 0..args.actors {
         let a = vec![
