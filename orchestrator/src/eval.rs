@@ -1,7 +1,13 @@
 //! `sitecrew eval`: run policies on fixed seeds and report success, makespan, distance, idle time,
 //! collisions, logic violations and returns, as a table or as one JSON object per policy.
+//!
+//! With `--checkpoint`, the learned policy runs beside the baselines on the same seeds, and every
+//! policy's makespan and distance are compared with the oracle's seed by seed
+//! ([`add_oracle_ratios`]).
 
-use anyhow::{Result, bail};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use serde_json::{Map, Value, json};
 use sitecrew_env::metrics::COLLISION_KINDS;
@@ -12,15 +18,17 @@ use sitecrew_env::{EpisodeMetrics, Scenario, TERM_NAMES};
 #[derive(Args)]
 pub struct EvalArgs {
     /// Policy to evaluate: random, greedy or oracle; repeat it, or give `all`, for several
-    /// (default: oracle, or none when --checkpoint is given).
+    /// (default: oracle, or all of them when --checkpoint is given).
     #[arg(long)]
     policy: Vec<String>,
-    /// A training checkpoint (`runs/<run>/latest.bin`): evaluate the learned policy too.
+    /// A training checkpoint (`runs/<run>/latest.bin`): evaluate the learned policy beside the
+    /// baselines (the oracle always runs with it: the ratios refer to it).
     #[arg(long)]
-    checkpoint: Option<std::path::PathBuf>,
-    /// Embedded scenario name or path to a scenario TOML file.
-    #[arg(long, default_value = "default")]
-    scenario: String,
+    checkpoint: Option<PathBuf>,
+    /// Embedded scenario name or path to a scenario TOML file (default: the checkpoint's run's
+    /// scenario, from the `config.json` beside it, else `default`).
+    #[arg(long)]
+    scenario: Option<String>,
     /// Number of episodes; episode k uses seed `seed + k`.
     #[arg(long, default_value_t = 100)]
     episodes: u64,
@@ -34,15 +42,15 @@ pub struct EvalArgs {
 
 /// Runs `sitecrew eval`.
 pub fn run(args: EvalArgs) -> Result<()> {
-    let scenario = Scenario::load(&args.scenario)?;
+    let scenario = Scenario::load(&scenario_arg(args.scenario.as_deref(), args.checkpoint.as_deref())?)?;
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
     let mut names: Vec<String> = Vec::new();
-    let requested = if args.policy.is_empty() && args.checkpoint.is_none() {
-        vec!["oracle".to_string()]
-    } else {
-        args.policy.clone()
+    let requested = match (args.policy.is_empty(), &args.checkpoint) {
+        (true, None) => vec!["oracle".to_string()],
+        (true, Some(_)) => vec!["all".to_string()],
+        (false, _) => args.policy.clone(),
     };
     for p in &requested {
         for name in p.split(',') {
@@ -53,7 +61,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
             }
         }
     }
+    if args.checkpoint.is_some() && !names.iter().any(|n| n == "oracle") {
+        names.push("oracle".to_string());
+    }
+    let mut seen = std::collections::HashSet::new();
+    names.retain(|n| seen.insert(n.clone()));
     let mut rows = Vec::new();
+    let mut runs: Vec<Vec<EpisodeMetrics>> = Vec::new();
     if let Some(path) = &args.checkpoint {
         let ckpt = std::sync::Arc::new(crate::learned::Checkpoint::load(path)?);
         ckpt.check_fits(&scenario)?;
@@ -64,12 +78,20 @@ pub fn run(args: EvalArgs) -> Result<()> {
         row["checkpoint"] = serde_json::json!(path.display().to_string());
         row["policy_version"] = serde_json::json!(ckpt.version);
         rows.push(row);
+        runs.push(episodes);
     }
     for name in &names {
         let episodes = policy::run_episodes(&scenario, args.seed..args.seed + args.episodes, &|seed| {
             policy::baseline(name, seed).expect("name checked above")
         })?;
         rows.push(summarize(name, &scenario, &episodes));
+        runs.push(episodes);
+    }
+    if let Some(k) = rows.iter().position(|r| r["policy"] == "oracle") {
+        let oracle = runs[k].clone();
+        for (row, eps) in rows.iter_mut().zip(&runs) {
+            add_oracle_ratios(row, eps, &oracle);
+        }
     }
     if args.json {
         for row in &rows {
@@ -79,6 +101,43 @@ pub fn run(args: EvalArgs) -> Result<()> {
         print_table(&scenario.name, args.episodes, &rows);
     }
     Ok(())
+}
+
+/// The scenario to evaluate a checkpoint on: `--scenario` when given, else the scenario its run was
+/// trained on (`scenario_arg` in the `config.json` beside the checkpoint), else `default`.
+pub fn scenario_arg(given: Option<&str>, checkpoint: Option<&Path>) -> Result<String> {
+    if let Some(s) = given {
+        return Ok(s.to_string());
+    }
+    let Some(ckpt) = checkpoint else { return Ok("default".to_string()) };
+    let config = ckpt.parent().unwrap_or(Path::new(".")).join("config.json");
+    if !config.exists() {
+        return Ok("default".to_string());
+    }
+    let text = std::fs::read_to_string(&config).with_context(|| format!("cannot read {}", config.display()))?;
+    let v: Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not a run configuration", config.display()))?;
+    let Some(s) = v.get("scenario_arg").and_then(Value::as_str) else {
+        bail!("{}: no string `scenario_arg` (give --scenario)", config.display());
+    };
+    eprintln!("scenario `{s}` (from {}; --scenario overrides it)", config.display());
+    Ok(s.to_string())
+}
+
+/// Adds `makespan_ratio_to_oracle` and `distance_ratio_to_oracle` to a policy's summary: the mean
+/// over the seeds where both it and the oracle succeeded of its makespan (metres driven) over the
+/// oracle's on the same seed, `null` when there is no such seed; and `ratio_to_oracle_episodes`,
+/// the number of those seeds.
+pub fn add_oracle_ratios(row: &mut Value, eps: &[EpisodeMetrics], oracle: &[EpisodeMetrics]) {
+    let both: Vec<(&EpisodeMetrics, &EpisodeMetrics)> =
+        eps.iter().zip(oracle).filter(|(m, o)| m.success() && o.success()).collect();
+    let ratio = |f: &dyn Fn(&EpisodeMetrics) -> f32| -> Value {
+        let rs: Vec<f64> = both.iter().filter(|(_, o)| f(o) > 0.0).map(|(m, o)| f(m) as f64 / f(o) as f64).collect();
+        if rs.is_empty() { Value::Null } else { json!(mean(rs.into_iter())) }
+    };
+    row["makespan_ratio_to_oracle"] = ratio(&|m| m.makespan_s);
+    row["distance_ratio_to_oracle"] = ratio(&|m| m.distance_m);
+    row["ratio_to_oracle_episodes"] = json!(both.len());
 }
 
 fn mean(xs: impl Iterator<Item = f64>) -> f64 {
@@ -130,13 +189,27 @@ pub fn summarize(policy: &str, scenario: &Scenario, eps: &[EpisodeMetrics]) -> V
 
 fn print_table(scenario: &str, episodes: u64, rows: &[Value]) {
     println!("scenario {scenario}, {episodes} episodes");
-    println!(
-        "{:<8} {:>8} {:>9} {:>10} {:>10} {:>7} {:>6} {:>10} {:>9}",
-        "policy", "success", "collided", "makespan", "distance", "ratio", "idle", "violations", "return"
+    let with_ratios = rows.iter().any(|r| r.get("makespan_ratio_to_oracle").is_some());
+    let ratio = |v: &Value| v.as_f64().map_or("—".to_string(), |x| format!("{x:.2}"));
+    print!(
+        "{:<8} {:>8} {:>9} {:>10} {:>10} {:>7} {:>6} {:>10} {:>9} {:>11}",
+        "policy",
+        "success",
+        "collided",
+        "makespan",
+        "distance",
+        "d/short",
+        "idle",
+        "violations",
+        "return",
+        "col r/w/o/m"
     );
+    println!("{}", if with_ratios { format!(" {:>9} {:>9}", "mk/oracle", "d/oracle") } else { String::new() });
     for r in rows {
-        println!(
-            "{:<8} {:>7.1}% {:>8.1}% {:>9.1}s {:>9.1}m {:>7.2} {:>5.0}% {:>10} {:>9.2}",
+        let kinds: Vec<String> =
+            COLLISION_KINDS.iter().map(|k| r["collisions"][k].as_u64().unwrap_or(0).to_string()).collect();
+        print!(
+            "{:<8} {:>7.1}% {:>8.1}% {:>9.1}s {:>9.1}m {:>7.2} {:>5.0}% {:>10} {:>9.2} {:>11}",
             r["policy"].as_str().unwrap_or(""),
             100.0 * r["success_rate"].as_f64().unwrap_or(0.0),
             100.0 * r["collision_rate"].as_f64().unwrap_or(0.0),
@@ -146,6 +219,59 @@ fn print_table(scenario: &str, episodes: u64, rows: &[Value]) {
             100.0 * r["idle_fraction"].as_f64().unwrap_or(0.0),
             r["logic_violations"].as_u64().unwrap_or(0),
             r["mean_return"].as_f64().unwrap_or(0.0),
+            kinds.join("/"),
         );
+        if with_ratios {
+            print!(" {:>9} {:>9}", ratio(&r["makespan_ratio_to_oracle"]), ratio(&r["distance_ratio_to_oracle"]));
+        }
+        println!();
+    }
+    if with_ratios {
+        println!("mk/oracle, d/oracle: makespan and distance over the oracle's, on the seeds both succeeded");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sitecrew_env::EndReason;
+
+    fn ep(end: EndReason, makespan_s: f32, distance_m: f32) -> EpisodeMetrics {
+        EpisodeMetrics { end, makespan_s, distance_m, ..EpisodeMetrics::default() }
+    }
+
+    #[test]
+    fn ratios_pair_the_seeds_both_policies_solved() {
+        let oracle =
+            [ep(EndReason::Done, 10.0, 4.0), ep(EndReason::Done, 20.0, 8.0), ep(EndReason::Timeout, 120.0, 9.0)];
+        // Seed 0: 1.5× and 2×; seed 1 failed here, seed 2 failed for the oracle: neither counts.
+        let mine = [ep(EndReason::Done, 15.0, 8.0), ep(EndReason::Collision, 5.0, 1.0), ep(EndReason::Done, 30.0, 3.0)];
+        let mut row = json!({});
+        add_oracle_ratios(&mut row, &mine, &oracle);
+        assert_eq!(row["makespan_ratio_to_oracle"], 1.5);
+        assert_eq!(row["distance_ratio_to_oracle"], 2.0);
+        assert_eq!(row["ratio_to_oracle_episodes"], 1);
+        add_oracle_ratios(&mut row, &oracle, &oracle);
+        assert_eq!(row["makespan_ratio_to_oracle"], 1.0);
+        assert_eq!(row["ratio_to_oracle_episodes"], 2);
+        let failed = [ep(EndReason::Timeout, 120.0, 1.0); 3];
+        add_oracle_ratios(&mut row, &failed, &oracle);
+        assert!(row["makespan_ratio_to_oracle"].is_null() && row["distance_ratio_to_oracle"].is_null());
+        assert_eq!(row["ratio_to_oracle_episodes"], 0);
+    }
+
+    #[test]
+    fn the_scenario_of_a_checkpoint_comes_from_its_run() {
+        let dir = std::env::temp_dir().join(format!("sitecrew-eval-scenario-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ckpt = dir.join("latest.bin");
+        assert_eq!(scenario_arg(None, Some(&ckpt)).unwrap(), "default");
+        assert_eq!(scenario_arg(Some("site-large"), Some(&ckpt)).unwrap(), "site-large");
+        std::fs::write(dir.join("config.json"), r#"{"scenario_arg": "paper-simplified"}"#).unwrap();
+        assert_eq!(scenario_arg(None, Some(&ckpt)).unwrap(), "paper-simplified");
+        std::fs::write(dir.join("config.json"), "{").unwrap();
+        let err = format!("{:#}", scenario_arg(None, Some(&ckpt)).unwrap_err());
+        assert!(err.contains("config.json"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

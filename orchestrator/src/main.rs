@@ -1,8 +1,8 @@
 //! # sitecrew
 //!
 //! The command users run: it trains (`train` starts one learner and N actor processes that talk
-//! over iceoryx2 shared memory), lists scenarios, evaluates the non-learning baselines, renders an
-//! episode as SVG and benchmarks. The actor and learner processes are this same binary started
+//! over iceoryx2 shared memory), lists scenarios, evaluates the baselines and learned checkpoints,
+//! renders an episode as SVG, plots a run's training curves and benchmarks. The actor and learner processes are this same binary started
 //! with the hidden `actor` and `learner` subcommands.
 //!
 //! It receives command-line arguments and scenario files, and produces tables or JSON on stdout
@@ -11,6 +11,7 @@
 mod bench;
 mod eval;
 mod learned;
+mod plot;
 mod render;
 mod train;
 
@@ -30,10 +31,12 @@ struct Cli {
 enum Command {
     /// List the embedded scenarios.
     Scenarios,
-    /// Evaluate a baseline policy on fixed seeds.
+    /// Evaluate baselines, or a training checkpoint beside them, on fixed seeds.
     Eval(eval::EvalArgs),
-    /// Run one episode and draw it as an SVG picture.
+    /// Run one episode (of a baseline or a checkpoint) and draw it as an SVG picture.
     Render(render::RenderArgs),
+    /// Draw a training run's curves and the paper's Fig. 3 from its run directory.
+    Plot(plot::PlotArgs),
     /// Measure throughput.
     Bench {
         #[command(subcommand)]
@@ -78,6 +81,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Eval(args) => eval::run(args),
         Command::Render(args) => render::run(args),
+        Command::Plot(args) => plot::run(args),
         Command::Bench { what } => bench::run(what),
         Command::Train(args) => train::run(args),
         Command::Actor(args) => {

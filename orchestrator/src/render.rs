@@ -1,4 +1,6 @@
-//! `sitecrew render`: one episode of a policy drawn as an SVG picture.
+//! `sitecrew render`: one episode of a policy — a baseline, or the learned policy of a training
+//! checkpoint — drawn as an SVG picture, optionally animated (SMIL: the robots and moving
+//! obstacles drive their recorded poses in a loop, in any browser, no script).
 //!
 //! [`render_svg`] draws a recorded [`Trace`] over its site, one layer after the other: the metre
 //! grid, the three areas, the walls, static obstacles, moving obstacles (loop and path), the wall
@@ -8,7 +10,10 @@
 
 use std::path::Path;
 
-use anyhow::{Context, Result, anyhow};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
@@ -16,39 +21,66 @@ use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use sitecrew_env::config::Rect;
 use sitecrew_env::physics::WALL_THICKNESS;
-use sitecrew_env::policy::{self, BASELINES};
+use sitecrew_env::policy::{self, BASELINES, Policy};
 use sitecrew_env::schedule::{Schedule, TaskKind};
 use sitecrew_env::{EndReason, EpisodeMetrics, Role, Scenario, Site, Trace, TraceEvent, TraceKind, VecEnv};
 
 /// Arguments of `sitecrew render`.
 #[derive(Args)]
 pub struct RenderArgs {
-    /// Policy: random, greedy or oracle.
-    #[arg(long, default_value = "oracle")]
-    policy: String,
-    /// Embedded scenario name or path to a scenario TOML file.
-    #[arg(long, default_value = "default")]
-    scenario: String,
+    /// Policy: random, greedy or oracle (default: oracle, unless --checkpoint is given).
+    #[arg(long, conflicts_with = "checkpoint")]
+    policy: Option<String>,
+    /// A training checkpoint (`runs/<run>/latest.bin`): draw an episode of its learned policy
+    /// (deterministic: the most likely task choice and the mean drive command).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Embedded scenario name or path to a scenario TOML file (default: the checkpoint's run's
+    /// scenario, from the `config.json` beside it, else `default`).
+    #[arg(long)]
+    scenario: Option<String>,
     /// Seed of the episode.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Output SVG file.
     #[arg(long, default_value = "episode.svg")]
-    out: std::path::PathBuf,
+    out: PathBuf,
+    /// Animate the robots and moving obstacles along their recorded poses (SMIL, looped).
+    #[arg(long)]
+    animate: bool,
+    /// Playback speed of the animation: simulated seconds per second.
+    #[arg(long, default_value_t = 4.0)]
+    speed: f32,
 }
 
 /// Runs `sitecrew render`.
 pub fn run(args: RenderArgs) -> Result<()> {
-    let scenario = Scenario::load(&args.scenario)?;
+    if !(args.speed.is_finite() && args.speed > 0.0) {
+        bail!("--speed must be a positive number, got {}", args.speed);
+    }
+    let scenario = Scenario::load(&crate::eval::scenario_arg(args.scenario.as_deref(), args.checkpoint.as_deref())?)?;
     let name = scenario.name.clone();
+    let (mut policy, who): (Box<dyn Policy>, String) = match &args.checkpoint {
+        Some(path) => {
+            let ckpt = crate::learned::Checkpoint::load(path)?;
+            ckpt.check_fits(&scenario)?;
+            let who = format!("learned v{}", ckpt.version);
+            (Box::new(crate::learned::LearnedPolicy::new(std::sync::Arc::new(ckpt))), who)
+        }
+        None => {
+            let name = args.policy.as_deref().unwrap_or("oracle");
+            let p = policy::baseline(name, args.seed)
+                .ok_or_else(|| anyhow!("unknown policy `{name}`: expected one of {}", BASELINES.join(", ")))?;
+            (p, format!("policy {name}"))
+        }
+    };
     let mut env = VecEnv::new(scenario, 1, args.seed)?;
     env.enable_trace();
-    let mut policy = policy::baseline(&args.policy, args.seed)
-        .ok_or_else(|| anyhow!("unknown policy `{}`: expected one of {}", args.policy, BASELINES.join(", ")))?;
     let metrics = policy::run_env(&mut env, policy.as_mut());
     let trace = env.trace().filter(|t| t.complete).context("the episode ended without a complete trace")?;
-    let title = format!("{name} · policy {} · seed {}", args.policy, args.seed);
-    render_svg(env.site(), trace, &metrics, &title, &args.out)?;
+    let title = format!("{name} · {who} · seed {}", args.seed);
+    let speed = args.animate.then_some(args.speed);
+    render_svg(env.site(), trace, &metrics, &title, speed, &args.out)?;
     println!("wrote {}: {}", args.out.display(), outcome(&metrics));
     Ok(())
 }
@@ -56,13 +88,30 @@ pub fn run(args: RenderArgs) -> Result<()> {
 /// Draws one recorded episode of `site` as an SVG picture at `path`.
 ///
 /// `title` heads the picture (say, scenario, policy and seed); the episode's result from
-/// `metrics` (success, makespan, collisions) follows it on the same line.
-pub fn render_svg(site: &Site, trace: &Trace, metrics: &EpisodeMetrics, title: &str, path: &Path) -> Result<()> {
+/// `metrics` (success, makespan, collisions) follows it on the same line. With `speed`
+/// (simulated seconds per second of playback), the robots and moving obstacles are animated
+/// along their recorded poses in a loop.
+pub fn render_svg(
+    site: &Site,
+    trace: &Trace,
+    metrics: &EpisodeMetrics,
+    title: &str,
+    speed: Option<f32>,
+    path: &Path,
+) -> Result<()> {
     let layout = Layout::new(&site.scenario);
-    let root = SVGBackend::new(path, layout.size).into_drawing_area();
-    draw_all(&root, &layout, site, trace, metrics, title)
-        .and_then(|()| root.present())
-        .with_context(|| format!("could not write the picture {}", path.display()))
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, layout.size).into_drawing_area();
+        draw_all(&root, &layout, site, trace, metrics, title)
+            .and_then(|()| root.present())
+            .map_err(|e| anyhow!("could not draw the picture {}: {e}", path.display()))?;
+    }
+    if let Some(speed) = speed {
+        let end = svg.rfind("</svg>").context("the drawn picture has no closing </svg>")?;
+        svg.insert_str(end, &animation(&layout, site, trace, speed));
+    }
+    std::fs::write(path, svg).with_context(|| format!("could not write the picture {}", path.display()))
 }
 
 /// One line about how an episode went.
@@ -681,6 +730,88 @@ fn draw_title(area: &Area<'_>, site: &Site, trace: &Trace, m: &EpisodeMetrics, t
     text(area, &sub, (LEFT, 44), font(14.0, MUTED, HPos::Left, VPos::Center))
 }
 
+// ---------------------------------------------------------------------------------------------
+// Animation
+
+/// SMIL elements that drive a robot marker (role colour, heading tick) along each robot's poses
+/// and each moving obstacle along its own, one frame per control step, `speed` simulated seconds
+/// per second, looped; and a progress bar under the title.
+fn animation(lay: &Layout, site: &Site, trace: &Trace, speed: f32) -> String {
+    let sc = &site.scenario;
+    let frames = trace.poses.len().max(2);
+    let dur = ((frames - 1) as f32 * sc.dt / speed).max(0.1);
+    let mut out = String::from("\n<g id=\"animation\">\n");
+    // `values` of a translate (pixels) and a rotate (degrees, y down, unwrapped so that no turn
+    // goes the long way round).
+    let motion = |poses: &mut dyn Iterator<Item = (f32, f32, f32)>| {
+        let (mut moves, mut turns) = (String::new(), String::new());
+        let mut last: Option<f32> = None;
+        for (x, y, heading) in poses {
+            let (px, py) = lay.px(x, y);
+            let mut deg = -heading.to_degrees();
+            if let Some(prev) = last {
+                deg = prev + (deg - prev + 180.0).rem_euclid(360.0) - 180.0;
+            }
+            last = Some(deg);
+            let _ = write!(moves, "{px},{py};");
+            let _ = write!(turns, "{deg:.1};");
+        }
+        moves.pop();
+        turns.pop();
+        // Where a viewer without SMIL shows the marker: the last pose (where the picture ends).
+        let base =
+            format!("translate({}) rotate({:.1})", moves.rsplit(';').next().unwrap_or("0,0"), last.unwrap_or(0.0));
+        let anim = |kind: &str, values: &str, additive: &str| {
+            format!(
+                "<animateTransform attributeName=\"transform\" type=\"{kind}\" dur=\"{dur:.3}s\" \
+                 repeatCount=\"indefinite\" calcMode=\"linear\" values=\"{values}\"{additive}/>"
+            )
+        };
+        let anims = format!("{}{}", anim("translate", &moves, ""), anim("rotate", &turns, " additive=\"sum\""));
+        (base, anims)
+    };
+    for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
+        let mut poses = trace.movers.iter().filter_map(|p| p.get(m).copied());
+        let shape = match (mo.size, mo.radius) {
+            (Some([w, h]), _) => {
+                let (w, h) = (lay.len(w), lay.len(h));
+                format!("<rect x=\"{}\" y=\"{}\" width=\"{w}\" height=\"{h}\"", -w / 2, -h / 2)
+            }
+            (_, r) => format!("<circle r=\"{}\"", lay.len(r.unwrap_or(sc.robot.radius))),
+        };
+        let (base, anims) = motion(&mut poses);
+        let _ = writeln!(
+            out,
+            "<g transform=\"{base}\">{anims}{shape} fill=\"#787878\" fill-opacity=\"0.85\" stroke=\"#464646\"/></g>"
+        );
+    }
+    let r = lay.len(sc.robot.radius);
+    let tip = lay.len(1.5 * sc.robot.radius);
+    for i in 0..sc.robots.len() {
+        let role = trace.roles.get(i).copied().unwrap_or(sc.robots[i].role);
+        let RGBColor(cr, cg, cb) = role_color(role);
+        let mut poses = trace.poses.iter().filter_map(|p| p.get(i).copied());
+        let (base, anims) = motion(&mut poses);
+        let _ = writeln!(
+            out,
+            "<g transform=\"{base}\">{anims}<circle r=\"{r}\" fill=\"rgb({cr},{cg},{cb})\" fill-opacity=\"0.85\" stroke=\"#282828\" \
+             stroke-width=\"2\"/><line x1=\"0\" y1=\"0\" x2=\"{tip}\" y2=\"0\" stroke=\"#282828\" \
+             stroke-width=\"3\"/></g>"
+        );
+    }
+    let (x0, x1) = (LEFT, lay.legend_x - 24);
+    let _ = writeln!(
+        out,
+        "<rect x=\"{x0}\" y=\"54\" width=\"{}\" height=\"3\" fill=\"#e4e4e4\"/>\
+         <rect x=\"{x0}\" y=\"54\" width=\"0\" height=\"3\" fill=\"#6e6e6e\">\
+         <animate attributeName=\"width\" dur=\"{dur:.3}s\" repeatCount=\"indefinite\" values=\"0;{}\"/></rect>",
+        x1 - x0,
+        x1 - x0
+    );
+    out.push_str("</g>\n");
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -702,7 +833,7 @@ mod tests {
             let trace = env.trace().unwrap();
             assert!(trace.complete);
             let path = dir.join(format!("{scenario}.svg"));
-            render_svg(env.site(), trace, &m, &format!("{scenario} test"), &path).unwrap();
+            render_svg(env.site(), trace, &m, &format!("{scenario} test"), None, &path).unwrap();
             let svg = std::fs::read_to_string(&path).unwrap();
             assert!(svg.starts_with("<svg"), "{scenario}: not an SVG");
             for needle in ["material area", "execution area", "monitor area", "bricklayer", "collision", "R0"] {
@@ -718,7 +849,7 @@ mod tests {
     fn render_svg_names_the_path_it_cannot_write() {
         let (env, m) = episode("default", "oracle", 1);
         let path = std::env::temp_dir().join("sitecrew-no-such-dir-for-render").join("x.svg");
-        let err = render_svg(env.site(), env.trace().unwrap(), &m, "t", &path).unwrap_err();
+        let err = render_svg(env.site(), env.trace().unwrap(), &m, "t", None, &path).unwrap_err();
         assert!(format!("{err:#}").contains(&path.display().to_string()), "{err:#}");
     }
 }

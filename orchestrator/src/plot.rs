@@ -1,0 +1,536 @@
+//! `sitecrew plot`: pictures of a training run from its run directory.
+//!
+//! * `training.svg`: against the update number, the last 100 episodes' mean return and success
+//!   rate, the PPO policy and value losses, entropy, approximate KL, explained variance and the
+//!   learner's samples/s — from `metrics.jsonl`.
+//! * `fig3-logic-idle.svg`: the paper's Fig. 3 — each robot's cumulative r_logic and r_idle of
+//!   every finished episode (its episode return of that term) against the episode count, raw and
+//!   as a moving mean — from `episodes.jsonl`.
+//!
+//! Both files are JSON lines appended by the learner. A last line without its newline is a line
+//! still being written (or cut by a kill) and is skipped; any other line that is not what the
+//! learner writes is refused with the file and line named, and nothing is drawn.
+
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow, bail};
+use clap::{Args, ValueEnum};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use serde_json::Value;
+
+/// Arguments of `sitecrew plot`.
+#[derive(Args)]
+pub struct PlotArgs {
+    /// Run directory of `sitecrew train` (holds metrics.jsonl and episodes.jsonl).
+    #[arg(long)]
+    run: PathBuf,
+    /// Picture format. Only SVG is built in (see `--help` of png).
+    #[arg(long, value_enum, default_value_t = Format::Svg)]
+    format: Format,
+    /// Output directory (default: RUN/plots).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// Picture formats of `sitecrew plot`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    /// Scalable vector graphics (any browser; GitHub shows them in READMEs).
+    Svg,
+    /// Not built in: plotters draws text into bitmaps only through font-kit (system fontconfig
+    /// and FreeType) or a font file shipped with the program. Convert the SVGs instead.
+    Png,
+}
+
+/// Names of the files `sitecrew plot` writes.
+pub const TRAINING_FILE: &str = "training.svg";
+/// See [`TRAINING_FILE`].
+pub const FIG3_FILE: &str = "fig3-logic-idle.svg";
+
+/// Runs `sitecrew plot`.
+pub fn run(args: PlotArgs) -> Result<()> {
+    if args.format == Format::Png {
+        bail!(
+            "--format png is not built in: plotters' bitmap backend draws text only through font-kit, which \
+             links the system's fontconfig and FreeType, or a font file shipped with the program; use \
+             --format svg (the default) and convert, e.g. `rsvg-convert -o training.png training.svg`"
+        );
+    }
+    let run = &args.run;
+    if !run.is_dir() {
+        bail!("{} is not a directory (give the run directory of `sitecrew train` with --run)", run.display());
+    }
+    let title = run_title(run)?;
+    let (panels, updates) = read_metrics(&run.join("metrics.jsonl"))?;
+    let episodes = read_episodes(&run.join("episodes.jsonl"))?;
+    let out = args.out.clone().unwrap_or_else(|| run.join("plots"));
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let path = out.join(TRAINING_FILE);
+    draw_training(&panels, &title, &path)?;
+    println!("wrote {} ({updates} updates)", path.display());
+    if episodes.is_empty() {
+        eprintln!("no finished episode in {} yet: {FIG3_FILE} not drawn", run.join("episodes.jsonl").display());
+    } else {
+        let path = out.join(FIG3_FILE);
+        draw_fig3(&episodes, &title, &path)?;
+        println!("wrote {} ({} episodes)", path.display(), episodes.first().map_or(0, |r| r.logic.len()));
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reading
+
+/// `<run dir name> · <scenario>` from the run's `config.json` (just the name without one).
+fn run_title(run: &Path) -> Result<String> {
+    let name = run.file_name().map_or_else(|| run.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let path = run.join("config.json");
+    if !path.exists() {
+        return Ok(name);
+    }
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let v: Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    Ok(match v.get("scenario").and_then(Value::as_str) {
+        Some(s) => format!("{name} · {s}"),
+        None => name,
+    })
+}
+
+/// The JSON objects of a JSON-lines file with their line numbers (from 1). A last line without
+/// its newline is skipped (still being written); blank lines are skipped.
+fn read_jsonl(path: &Path) -> Result<Vec<(usize, Value)>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            bail!("{}: not found (is this the run directory of `sitecrew train`?)", path.display())
+        }
+        Err(e) => return Err(anyhow!("cannot read {}: {e}", path.display())),
+    };
+    let complete = if text.ends_with('\n') { text.len() } else { text.rfind('\n').map_or(0, |i| i + 1) };
+    if complete < text.len() {
+        let n = text[..complete].lines().count() + 1;
+        tracing::warn!(file = %path.display(), line = n, "skipping an unfinished last line");
+    }
+    let mut out = Vec::new();
+    for (i, line) in text[..complete].lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let v: Value =
+            serde_json::from_str(line).map_err(|e| anyhow!("{}:{}: not a JSON line: {e}", path.display(), i + 1))?;
+        if !v.is_object() {
+            bail!("{}:{}: not a JSON object", path.display(), i + 1);
+        }
+        out.push((i + 1, v));
+    }
+    Ok(out)
+}
+
+/// The value at `keys` (`stats.policy_loss`): `None` when missing or null (NaN is written as
+/// null), an error naming the file, line and key when it is not a number.
+fn number(v: &Value, keys: &str, path: &Path, line: usize) -> Result<Option<f64>> {
+    let mut at = v;
+    for k in keys.split('.') {
+        match at {
+            Value::Object(m) => match m.get(k) {
+                Some(x) => at = x,
+                None => return Ok(None),
+            },
+            Value::Array(a) => match k.parse::<usize>().ok().and_then(|i| a.get(i)) {
+                Some(x) => at = x,
+                None => return Ok(None),
+            },
+            _ => return Ok(None),
+        }
+    }
+    match at {
+        Value::Null => Ok(None),
+        Value::Number(n) => Ok(n.as_f64()),
+        other => bail!("{}:{line}: `{keys}` is not a number: {other}", path.display()),
+    }
+}
+
+/// One training curve: a name and its points (x, y).
+struct Series {
+    name: &'static str,
+    points: Vec<(f64, f64)>,
+}
+
+/// A panel of training curves.
+struct Panel {
+    title: &'static str,
+    series: Vec<Series>,
+}
+
+/// What the training curves show: panel title, then each series' name and key in a metrics line.
+/// Keys under `episodes.` describe the last 100 episodes and exist only once one has finished.
+const PANELS: [(&str, &[(&str, &str)]); 8] = [
+    ("mean return (last 100 episodes)", &[("mean return", "episodes.mean_return")]),
+    (
+        "success (last 100 episodes)",
+        &[("success rate", "episodes.success_rate"), ("r_logic at maximum", "episodes.logic_max_rate")],
+    ),
+    ("policy loss", &[("policy loss", "stats.policy_loss")]),
+    ("value loss", &[("value loss", "stats.value_loss")]),
+    ("entropy", &[("entropy", "stats.entropy")]),
+    ("approx KL", &[("approx KL", "stats.approx_kl")]),
+    ("explained variance", &[("explained variance", "stats.explained_variance")]),
+    ("learner samples/s", &[("samples/s", "samples_per_s")]),
+];
+
+/// The update lines of `metrics.jsonl` as training panels (the final line is skipped), and how
+/// many there were.
+fn read_metrics(path: &Path) -> Result<(Vec<Panel>, usize)> {
+    let lines = read_jsonl(path)?;
+    let mut panels: Vec<Panel> = PANELS
+        .iter()
+        .map(|(title, series)| Panel {
+            title,
+            series: series.iter().map(|(name, _)| Series { name, points: Vec::new() }).collect(),
+        })
+        .collect();
+    let mut updates = 0;
+    for (n, v) in &lines {
+        if v.get("final").and_then(Value::as_bool) == Some(true) {
+            continue;
+        }
+        let update = v
+            .get("update")
+            .and_then(Value::as_u64)
+            .ok_or_else(|| anyhow!("{}:{n}: no `update` number: not a metrics line of the learner", path.display()))?;
+        updates += 1;
+        // The episode window is empty until the first episode finishes: its means are no data.
+        let have_episodes = number(v, "episodes.window", path, *n)?.unwrap_or(0.0) > 0.0;
+        for (panel, (_, keys)) in panels.iter_mut().zip(PANELS) {
+            for (series, (_, key)) in panel.series.iter_mut().zip(keys.iter()) {
+                if key.starts_with("episodes.") && !have_episodes {
+                    continue;
+                }
+                if let Some(y) = number(v, key, path, *n)?.filter(|y| y.is_finite()) {
+                    series.points.push((update as f64, y));
+                }
+            }
+        }
+    }
+    if updates == 0 {
+        bail!("{}: no update line yet (the run has not finished its first PPO update)", path.display());
+    }
+    Ok((panels, updates))
+}
+
+/// One robot's returns of r_logic and r_idle, per episode in arrival order.
+struct RobotCurves {
+    label: String,
+    logic: Vec<(f64, f64)>,
+    idle: Vec<(f64, f64)>,
+}
+
+/// The robots' r_logic and r_idle returns from `episodes.jsonl`.
+fn read_episodes(path: &Path) -> Result<Vec<RobotCurves>> {
+    let lines = read_jsonl(path)?;
+    let mut robots: Vec<RobotCurves> = Vec::new();
+    for (k, (n, v)) in lines.iter().enumerate() {
+        let list = v
+            .get("robots")
+            .and_then(Value::as_array)
+            .ok_or_else(|| anyhow!("{}:{n}: no `robots` list: not an episode line of the learner", path.display()))?;
+        for (i, r) in list.iter().enumerate() {
+            let get = |term: &str| -> Result<f64> {
+                number(r, &format!("returns.{term}"), path, *n)?
+                    .ok_or_else(|| anyhow!("{}:{n}: no number `robots.{i}.returns.{term}`", path.display()))
+            };
+            let (logic, idle) = (get("logic")?, get("idle")?);
+            if robots.len() <= i {
+                let label = match r.get("role").and_then(Value::as_str) {
+                    Some(role) => format!("R{i} {role}"),
+                    None => format!("R{i}"),
+                };
+                robots.push(RobotCurves { label, logic: Vec::new(), idle: Vec::new() });
+            }
+            let x = (k + 1) as f64;
+            robots[i].logic.push((x, logic));
+            robots[i].idle.push((x, idle));
+        }
+    }
+    Ok(robots)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Drawing
+
+type Area<'a> = DrawingArea<SVGBackend<'a>, Shift>;
+
+const INK: RGBColor = RGBColor(40, 40, 40);
+/// Line colours, one per series or robot (the first three are the roles' colours in `render`).
+const COLORS: [RGBColor; 8] = [
+    RGBColor(150, 75, 25),
+    RGBColor(128, 50, 160),
+    RGBColor(0, 135, 135),
+    RGBColor(50, 110, 220),
+    RGBColor(225, 120, 0),
+    RGBColor(40, 160, 70),
+    RGBColor(200, 30, 60),
+    RGBColor(110, 110, 110),
+];
+
+/// `c` three quarters of the way to white (for raw values under their moving mean).
+fn faint(RGBColor(r, g, b): RGBColor) -> RGBColor {
+    let f = |c: u8| (c as f64 * 0.25 + 255.0 * 0.75).round() as u8;
+    RGBColor(f(r), f(g), f(b))
+}
+
+/// The range of `values` with a margin (and some width when they are all equal).
+fn padded(values: impl Iterator<Item = f64>) -> Range<f64> {
+    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if !lo.is_finite() {
+        return 0.0..1.0;
+    }
+    let pad = if hi > lo { 0.05 * (hi - lo) } else { (0.1 * lo.abs()).max(1e-3) };
+    lo - pad..hi + pad
+}
+
+/// One line of a panel.
+struct Line<'a> {
+    /// Legend text (none for an unnamed line).
+    name: String,
+    color: RGBColor,
+    /// Stroke width; 0 draws the points as dots instead.
+    width: u32,
+    points: &'a [(f64, f64)],
+}
+
+/// At most `max` of `points`, evenly spaced, the last one kept (an SVG line of 10 000 episodes
+/// shows no more than one of 2 000).
+fn thin(points: &[(f64, f64)], max: usize) -> Vec<(f64, f64)> {
+    if points.len() <= max {
+        return points.to_vec();
+    }
+    let step = points.len().div_ceil(max);
+    let mut out: Vec<(f64, f64)> = points.iter().step_by(step).copied().collect();
+    if out.last() != points.last() {
+        out.extend(points.last());
+    }
+    out
+}
+
+/// A panel titled `title`: `lines` against `x_label`, y over `y_range` (default: the data's),
+/// with a legend of the named lines inside the plot when `legend`.
+fn chart(
+    area: &Area<'_>,
+    title: &str,
+    x_label: &str,
+    lines: &[Line<'_>],
+    y_range: Option<Range<f64>>,
+    legend: bool,
+) -> Result<(), DrawingAreaErrorKind<std::io::Error>> {
+    let xs = padded(lines.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
+    let ys = y_range.unwrap_or_else(|| padded(lines.iter().flat_map(|s| s.points.iter().map(|p| p.1))));
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 17).into_font().color(&INK))
+        .margin(10)
+        .x_label_area_size(34)
+        .y_label_area_size(62)
+        .build_cartesian_2d(xs, ys)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .light_line_style(RGBColor(242, 242, 242))
+        .bold_line_style(RGBColor(215, 215, 215))
+        .label_style(("sans-serif", 12))
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| short(*y))
+        .draw()?;
+    if lines.iter().all(|s| s.points.is_empty()) {
+        let (w, h) = area.dim_in_pixel();
+        area.draw(&Text::new("no data yet", (w as i32 / 2 - 30, h as i32 / 2), ("sans-serif", 14)))?;
+        return Ok(());
+    }
+    for line in lines {
+        let points = thin(line.points, 2000);
+        if line.width == 0 {
+            chart.draw_series(points.iter().map(|&p| Circle::new(p, 1, line.color.filled())))?;
+            continue;
+        }
+        if points.len() <= 30 {
+            chart.draw_series(points.iter().map(|&p| Circle::new(p, 2, line.color.filled())))?;
+        }
+        let drawn = chart.draw_series(LineSeries::new(points, line.color.stroke_width(line.width)))?;
+        if !line.name.is_empty() {
+            let c = line.color;
+            drawn
+                .label(line.name.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+        }
+    }
+    if legend {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(200, 200, 200))
+            .label_font(("sans-serif", 12))
+            .position(SeriesLabelPosition::LowerRight)
+            .draw()?;
+    }
+    Ok(())
+}
+
+/// A tick label: few digits, scientific for very small or large magnitudes.
+fn short(y: f64) -> String {
+    let a = y.abs();
+    if a != 0.0 && !(1e-3..1e5).contains(&a) {
+        format!("{y:.1e}")
+    } else {
+        format!("{y:.3}").trim_end_matches('0').trim_end_matches('.').to_string()
+    }
+}
+
+/// The training curves, 2 × 4 panels.
+fn draw_training(panels: &[Panel], title: &str, path: &Path) -> Result<()> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (1600, 760)).into_drawing_area();
+        let draw = || -> Result<(), DrawingAreaErrorKind<std::io::Error>> {
+            root.fill(&WHITE)?;
+            let root =
+                root.titled(&format!("training curves · {title}"), ("sans-serif", 22).into_font().color(&INK))?;
+            for (area, panel) in root.split_evenly((2, 4)).iter().zip(panels) {
+                let lines: Vec<Line<'_>> = panel
+                    .series
+                    .iter()
+                    .enumerate()
+                    .map(|(k, s)| Line {
+                        name: s.name.to_string(),
+                        color: COLORS[3 + k % 5],
+                        // Wider first, so a second series on top of it leaves it visible.
+                        width: if k == 0 && panel.series.len() > 1 { 4 } else { 2 },
+                        points: &s.points,
+                    })
+                    .collect();
+                // Rates on their whole scale.
+                let rates = panel.series.iter().all(|s| s.name.contains("rate") || s.name.contains("maximum"));
+                chart(area, panel.title, "update", &lines, rates.then_some(-0.03..1.03), lines.len() > 1)?;
+            }
+            root.present()
+        };
+        draw().map_err(|e| anyhow!("could not draw {}: {e}", path.display()))?;
+    }
+    std::fs::write(path, svg).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Trailing moving mean over `w` points.
+fn moving_mean(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
+    let mut sum = 0.0;
+    points
+        .iter()
+        .enumerate()
+        .map(|(k, &(x, y))| {
+            sum += y;
+            if k >= w {
+                sum -= points[k - w].1;
+            }
+            (x, sum / (k + 1).min(w) as f64)
+        })
+        .collect()
+}
+
+/// The paper's Fig. 3: r_logic and r_idle per robot against episodes, side by side, under one
+/// legend of the robots.
+fn draw_fig3(robots: &[RobotCurves], title: &str, path: &Path) -> Result<()> {
+    let n = robots.first().map_or(0, |r| r.logic.len());
+    let w = (n / 25).clamp(1, 200);
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (1400, 600)).into_drawing_area();
+        let draw = || -> Result<(), DrawingAreaErrorKind<std::io::Error>> {
+            root.fill(&WHITE)?;
+            let head = format!("Fig. 3 · cumulative reward of each robot per episode · {title}");
+            let root = root.titled(&head, ("sans-serif", 22).into_font().color(&INK))?;
+            let (key, panels) = root.split_vertically(34);
+            let mut x = 70;
+            for (i, r) in robots.iter().enumerate() {
+                let c = COLORS[i % COLORS.len()];
+                key.draw(&PathElement::new(vec![(x, 14), (x + 24, 14)], c.stroke_width(3)))?;
+                key.draw(&Text::new(r.label.clone(), (x + 30, 6), ("sans-serif", 15).into_font().color(&INK)))?;
+                x += 60 + 9 * r.label.len() as i32;
+            }
+            let note = if w > 1 {
+                format!("dots: each episode; lines: mean of the last {w}; {n} episodes in arrival order")
+            } else {
+                format!("{n} episodes in arrival order")
+            };
+            key.draw(&Text::new(note, (x + 20, 6), ("sans-serif", 14).into_font().color(&RGBColor(110, 110, 110))))?;
+            let areas = panels.split_evenly((1, 2));
+            let pick: [(&str, fn(&RobotCurves) -> &[(f64, f64)]); 2] =
+                [("r_logic", |r| r.logic.as_slice()), ("r_idle", |r| r.idle.as_slice())];
+            for (area, (name, pick)) in areas.iter().zip(pick) {
+                let smooth: Vec<Vec<(f64, f64)>> = robots.iter().map(|r| moving_mean(pick(r), w)).collect();
+                let mut lines: Vec<Line<'_>> = Vec::new();
+                for (i, r) in robots.iter().enumerate() {
+                    let color = COLORS[i % COLORS.len()];
+                    if w > 1 {
+                        lines.push(Line { name: String::new(), color: faint(color), width: 0, points: pick(r) });
+                    }
+                    lines.push(Line { name: r.label.clone(), color, width: 2, points: &smooth[i] });
+                }
+                // Bold lines over every faint one.
+                lines.sort_by_key(|l| l.width);
+                chart(area, &format!("{name} return of each robot"), "episode", &lines, None, false)?;
+            }
+            root.present()
+        };
+        draw().map_err(|e| anyhow!("could not draw {}: {e}", path.display()))?;
+    }
+    std::fs::write(path, svg).with_context(|| format!("cannot write {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn moving_mean_trails_over_its_window() {
+        let pts: Vec<(f64, f64)> = [1.0, 3.0, 5.0, 7.0].iter().enumerate().map(|(i, &y)| (i as f64, y)).collect();
+        let m: Vec<f64> = moving_mean(&pts, 2).into_iter().map(|p| p.1).collect();
+        assert_eq!(m, [1.0, 2.0, 4.0, 6.0]);
+        assert_eq!(moving_mean(&pts, 1), pts);
+    }
+
+    #[test]
+    fn thin_keeps_the_ends_and_at_most_about_max() {
+        let pts: Vec<(f64, f64)> = (0..10_001).map(|i| (i as f64, 0.0)).collect();
+        let t = thin(&pts, 2000);
+        assert!(t.len() <= 2001, "{}", t.len());
+        assert_eq!((t[0], *t.last().unwrap()), (pts[0], pts[10_000]));
+        assert_eq!(thin(&pts[..5], 2000).len(), 5);
+    }
+
+    #[test]
+    fn ranges_have_room_even_for_one_value() {
+        let r = padded([2.0].into_iter());
+        assert!(r.start < 2.0 && r.end > 2.0);
+        assert_eq!(padded(std::iter::empty()), 0.0..1.0);
+        let r = padded([0.0, 10.0].into_iter());
+        assert!((r.start + 0.5).abs() < 1e-9 && (r.end - 10.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn an_unfinished_last_line_is_skipped_and_a_bad_one_named() {
+        let dir = std::env::temp_dir().join(format!("sitecrew-plot-jsonl-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("x.jsonl");
+        std::fs::write(&path, "{\"a\":1}\n\n{\"a\":2}\n{\"a\":").unwrap();
+        let lines = read_jsonl(&path).unwrap();
+        assert_eq!(lines.iter().map(|l| l.0).collect::<Vec<_>>(), [1, 3]);
+        std::fs::write(&path, "{\"a\":1}\n[1]\n").unwrap();
+        let err = read_jsonl(&path).unwrap_err().to_string();
+        assert!(err.contains("x.jsonl:2") && err.contains("not a JSON object"), "{err}");
+        let v = serde_json::json!({"s": {"x": 1.5, "n": null, "t": "no"}});
+        assert_eq!(number(&v, "s.x", &path, 1).unwrap(), Some(1.5));
+        assert_eq!(number(&v, "s.n", &path, 1).unwrap(), None);
+        assert_eq!(number(&v, "s.missing", &path, 1).unwrap(), None);
+        assert!(number(&v, "s.t", &path, 7).unwrap_err().to_string().contains("x.jsonl:7: `s.t`"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
