@@ -137,7 +137,7 @@ fn a_short_run_is_plotted_rendered_and_evaluated() {
     for r in &rows {
         assert_eq!(r["scenario"], "paper-simplified", "{r}");
         assert_eq!(r["episodes"], 6, "{r}");
-        let missing: Vec<&String> = keys(&base).iter().filter(|k| r.get(k.as_str()).is_none()).collect();
+        let missing: Vec<String> = keys(&base).into_iter().filter(|k| r.get(k.as_str()).is_none()).collect();
         assert!(missing.is_empty(), "{}: keys of `eval --policy` missing: {missing:?}", r["policy"]);
         for k in ["makespan_ratio_to_oracle", "distance_ratio_to_oracle"] {
             assert!(r[k].is_number() || (r[k].is_null() && r["ratio_to_oracle_episodes"] == 0), "{k}: {r}");

@@ -254,7 +254,7 @@ mod tests {
         add_oracle_ratios(&mut row, &oracle, &oracle);
         assert_eq!(row["makespan_ratio_to_oracle"], 1.0);
         assert_eq!(row["ratio_to_oracle_episodes"], 2);
-        let failed = [ep(EndReason::Timeout, 120.0, 1.0); 3];
+        let failed: Vec<EpisodeMetrics> = (0..3).map(|_| ep(EndReason::Timeout, 120.0, 1.0)).collect();
         add_oracle_ratios(&mut row, &failed, &oracle);
         assert!(row["makespan_ratio_to_oracle"].is_null() && row["distance_ratio_to_oracle"].is_null());
         assert_eq!(row["ratio_to_oracle_episodes"], 0);

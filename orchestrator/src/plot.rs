@@ -435,6 +435,9 @@ fn moving_mean(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// Which of a robot's curves a panel shows.
+type Pick = fn(&RobotCurves) -> &[(f64, f64)];
+
 /// The paper's Fig. 3: r_logic and r_idle per robot against episodes, side by side, under one
 /// legend of the robots.
 fn draw_fig3(robots: &[RobotCurves], title: &str, path: &Path) -> Result<()> {
@@ -462,8 +465,7 @@ fn draw_fig3(robots: &[RobotCurves], title: &str, path: &Path) -> Result<()> {
             };
             key.draw(&Text::new(note, (x + 20, 6), ("sans-serif", 14).into_font().color(&RGBColor(110, 110, 110))))?;
             let areas = panels.split_evenly((1, 2));
-            let pick: [(&str, fn(&RobotCurves) -> &[(f64, f64)]); 2] =
-                [("r_logic", |r| r.logic.as_slice()), ("r_idle", |r| r.idle.as_slice())];
+            let pick: [(&str, Pick); 2] = [("r_logic", |r| r.logic.as_slice()), ("r_idle", |r| r.idle.as_slice())];
             for (area, (name, pick)) in areas.iter().zip(pick) {
                 let smooth: Vec<Vec<(f64, f64)>> = robots.iter().map(|r| moving_mean(pick(r), w)).collect();
                 let mut lines: Vec<Line<'_>> = Vec::new();
