@@ -275,12 +275,6 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(110, 110, 110),
 ];
 
-/// `c` three quarters of the way to white (for raw values under their moving mean).
-fn faint(RGBColor(r, g, b): RGBColor) -> RGBColor {
-    let f = |c: u8| (c as f64 * 0.25 + 255.0 * 0.75).round() as u8;
-    RGBColor(f(r), f(g), f(b))
-}
-
 /// The range of `values` with a margin (and some width when they are all equal).
 fn padded(values: impl Iterator<Item = f64>) -> Range<f64> {
     let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
@@ -296,9 +290,15 @@ struct Line<'a> {
     /// Legend text (none for an unnamed line).
     name: String,
     color: RGBColor,
-    /// Stroke width; 0 draws the points as dots instead.
     width: u32,
     points: &'a [(f64, f64)],
+}
+
+/// A translucent band between two curves of the same x.
+struct Band {
+    color: RGBColor,
+    lower: Vec<(f64, f64)>,
+    upper: Vec<(f64, f64)>,
 }
 
 /// At most `max` of `points`, evenly spaced, the last one kept (an SVG line of 10 000 episodes
@@ -315,18 +315,26 @@ fn thin(points: &[(f64, f64)], max: usize) -> Vec<(f64, f64)> {
     out
 }
 
-/// A panel titled `title`: `lines` against `x_label`, y over `y_range` (default: the data's),
-/// with a legend of the named lines inside the plot when `legend`.
+/// Points drawn per curve at most: more than a panel has pixels across.
+const MAX_POINTS: usize = 1000;
+
+/// A panel titled `title`: `bands` under `lines` against `x_label`, y over `y_range` (default:
+/// the data's), with a legend of the named lines inside the plot when `legend`.
 fn chart(
     area: &Area<'_>,
     title: &str,
     x_label: &str,
     lines: &[Line<'_>],
+    bands: &[Band],
     y_range: Option<Range<f64>>,
     legend: bool,
 ) -> Result<(), DrawingAreaErrorKind<std::io::Error>> {
-    let xs = padded(lines.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
-    let ys = y_range.unwrap_or_else(|| padded(lines.iter().flat_map(|s| s.points.iter().map(|p| p.1))));
+    let all = || {
+        let band = bands.iter().flat_map(|b| b.lower.iter().chain(&b.upper));
+        lines.iter().flat_map(|s| s.points.iter()).chain(band).copied()
+    };
+    let xs = padded(all().map(|p| p.0));
+    let ys = y_range.unwrap_or_else(|| padded(all().map(|p| p.1)));
     let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 17).into_font().color(&INK))
         .margin(10)
@@ -347,12 +355,13 @@ fn chart(
         area.draw(&Text::new("no data yet", (w as i32 / 2 - 30, h as i32 / 2), ("sans-serif", 14)))?;
         return Ok(());
     }
+    for band in bands {
+        let mut outline = thin(&band.lower, MAX_POINTS);
+        outline.extend(thin(&band.upper, MAX_POINTS).into_iter().rev());
+        chart.draw_series(std::iter::once(Polygon::new(outline, band.color.mix(0.13).filled())))?;
+    }
     for line in lines {
-        let points = thin(line.points, 2000);
-        if line.width == 0 {
-            chart.draw_series(points.iter().map(|&p| Circle::new(p, 1, line.color.filled())))?;
-            continue;
-        }
+        let points = thin(line.points, MAX_POINTS);
         if points.len() <= 30 {
             chart.draw_series(points.iter().map(|&p| Circle::new(p, 2, line.color.filled())))?;
         }
@@ -410,7 +419,7 @@ fn draw_training(panels: &[Panel], title: &str, path: &Path) -> Result<()> {
                     .collect();
                 // Rates on their whole scale.
                 let rates = panel.series.iter().all(|s| s.name.contains("rate") || s.name.contains("maximum"));
-                chart(area, panel.title, "update", &lines, rates.then_some(-0.03..1.03), lines.len() > 1)?;
+                chart(area, panel.title, "update", &lines, &[], rates.then_some(-0.03..1.03), lines.len() > 1)?;
             }
             root.present()
         };
@@ -438,6 +447,21 @@ fn moving_mean(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
 /// Which of a robot's curves a panel shows.
 type Pick = fn(&RobotCurves) -> &[(f64, f64)];
 
+/// The `lo` and `hi` quantiles of the last `w` points at each point.
+fn moving_band(points: &[(f64, f64)], w: usize, lo: f64, hi: f64) -> (Vec<(f64, f64)>, Vec<(f64, f64)>) {
+    let mut window: Vec<f64> = Vec::with_capacity(w);
+    let (mut lower, mut upper) = (Vec::with_capacity(points.len()), Vec::with_capacity(points.len()));
+    for (k, &(x, _)) in points.iter().enumerate() {
+        window.clear();
+        window.extend(points[(k + 1).saturating_sub(w)..=k].iter().map(|p| p.1));
+        window.sort_by(f64::total_cmp);
+        let at = |q: f64| window[((window.len() - 1) as f64 * q).round() as usize];
+        lower.push((x, at(lo)));
+        upper.push((x, at(hi)));
+    }
+    (lower, upper)
+}
+
 /// The paper's Fig. 3: r_logic and r_idle per robot against episodes, side by side, under one
 /// legend of the robots.
 fn draw_fig3(robots: &[RobotCurves], title: &str, path: &Path) -> Result<()> {
@@ -459,7 +483,10 @@ fn draw_fig3(robots: &[RobotCurves], title: &str, path: &Path) -> Result<()> {
                 x += 60 + 9 * r.label.len() as i32;
             }
             let note = if w > 1 {
-                format!("dots: each episode; lines: mean of the last {w}; {n} episodes in arrival order")
+                format!(
+                    "lines: mean of the last {w} episodes, bands: their middle half; {n} episodes in \
+                     arrival order"
+                )
             } else {
                 format!("{n} episodes in arrival order")
             };
@@ -468,17 +495,25 @@ fn draw_fig3(robots: &[RobotCurves], title: &str, path: &Path) -> Result<()> {
             let pick: [(&str, Pick); 2] = [("r_logic", |r| r.logic.as_slice()), ("r_idle", |r| r.idle.as_slice())];
             for (area, (name, pick)) in areas.iter().zip(pick) {
                 let smooth: Vec<Vec<(f64, f64)>> = robots.iter().map(|r| moving_mean(pick(r), w)).collect();
-                let mut lines: Vec<Line<'_>> = Vec::new();
-                for (i, r) in robots.iter().enumerate() {
-                    let color = COLORS[i % COLORS.len()];
-                    if w > 1 {
-                        lines.push(Line { name: String::new(), color: faint(color), width: 0, points: pick(r) });
-                    }
-                    lines.push(Line { name: r.label.clone(), color, width: 2, points: &smooth[i] });
-                }
-                // Bold lines over every faint one.
-                lines.sort_by_key(|l| l.width);
-                chart(area, &format!("{name} return of each robot"), "episode", &lines, None, false)?;
+                let color = |i: usize| COLORS[i % COLORS.len()];
+                let lines: Vec<Line<'_>> = robots
+                    .iter()
+                    .enumerate()
+                    .map(|(i, r)| Line { name: r.label.clone(), color: color(i), width: 2, points: &smooth[i] })
+                    .collect();
+                let bands: Vec<Band> = if w > 1 {
+                    robots
+                        .iter()
+                        .enumerate()
+                        .map(|(i, r)| {
+                            let (lower, upper) = moving_band(pick(r), w, 0.25, 0.75);
+                            Band { color: color(i), lower, upper }
+                        })
+                        .collect()
+                } else {
+                    Vec::new()
+                };
+                chart(area, &format!("{name} return of each robot"), "episode", &lines, &bands, None, false)?;
             }
             root.present()
         };
@@ -497,6 +532,16 @@ mod tests {
         let m: Vec<f64> = moving_mean(&pts, 2).into_iter().map(|p| p.1).collect();
         assert_eq!(m, [1.0, 2.0, 4.0, 6.0]);
         assert_eq!(moving_mean(&pts, 1), pts);
+    }
+
+    #[test]
+    fn moving_band_takes_quantiles_of_the_window() {
+        let pts: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, i as f64)).collect();
+        let (lo, hi) = moving_band(&pts, 5, 0.0, 1.0);
+        assert_eq!((lo[9].1, hi[9].1), (5.0, 9.0));
+        assert_eq!((lo[0].1, hi[0].1), (0.0, 0.0));
+        let (lo, hi) = moving_band(&pts, 5, 0.25, 0.75);
+        assert_eq!((lo[9].1, hi[9].1), (6.0, 8.0));
     }
 
     #[test]
