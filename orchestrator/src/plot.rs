@@ -26,7 +26,7 @@ pub struct PlotArgs {
     /// Run directory of `sitecrew train` (holds metrics.jsonl and episodes.jsonl).
     #[arg(long)]
     run: PathBuf,
-    /// Picture format. Only SVG is built in (see `--help` of png).
+    /// Picture format (only SVG is built in: see png).
     #[arg(long, value_enum, default_value_t = Format::Svg)]
     format: Format,
     /// Output directory (default: RUN/plots).
