@@ -447,8 +447,11 @@ fn moving_mean(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
 /// Which of a robot's curves a panel shows.
 type Pick = fn(&RobotCurves) -> &[(f64, f64)];
 
+/// Points of a curve, `(x, y)`.
+type Points = Vec<(f64, f64)>;
+
 /// The `lo` and `hi` quantiles of the last `w` points at each point.
-fn moving_band(points: &[(f64, f64)], w: usize, lo: f64, hi: f64) -> (Vec<(f64, f64)>, Vec<(f64, f64)>) {
+fn moving_band(points: &[(f64, f64)], w: usize, lo: f64, hi: f64) -> (Points, Points) {
     let mut window: Vec<f64> = Vec::with_capacity(w);
     let (mut lower, mut upper) = (Vec::with_capacity(points.len()), Vec::with_capacity(points.len()));
     for (k, &(x, _)) in points.iter().enumerate() {
