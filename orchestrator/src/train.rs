@@ -198,6 +198,7 @@ pub fn train(args: TrainArgs) -> Result<Value> {
             "run": run_id,
             "pid": std::process::id(),
             "scenario": scenario.name,
+            "scenario_arg": cfg.scenario,
             "model": { "obs": model.obs, "state": model.state, "hidden": model.hidden,
                        "choices": model.choices, "drive": model.drive },
             "resumed_from": resume_from.as_ref().map(|p| p.display().to_string()),
@@ -342,6 +343,9 @@ struct Supervisor {
     model: ModelDims,
     rdims: RolloutDims,
     inject_nan_every: Option<u64>,
+    /// Learner flags that label `episodes.jsonl`: the reward term names and, unless roles switch,
+    /// the robots' roles.
+    learner_labels: Vec<String>,
     /// The orchestrator's node (its ports live as long as it).
     _ctx: IpcContext,
     control: ControlPublisher,
@@ -380,6 +384,12 @@ impl Supervisor {
         let status = StatusSubscriber::new(&ctx)?;
         let requests = RequestServer::new(&ctx, Channel::Requests)?;
         let learner_requests = RequestClient::new(&ctx, Channel::LearnerRequests)?;
+        let mut labels = vec!["--term-names".to_string(), sitecrew_env::TERM_NAMES.join(",")];
+        let scenario = Scenario::load(&cfg.scenario)?;
+        if !scenario.roles.switching {
+            let roles: Vec<&str> = scenario.robots.iter().map(|r| r.role.name()).collect();
+            labels.extend(["--roles".to_string(), roles.join(",")]);
+        }
         let mut me = Supervisor {
             cfg: cfg.clone(),
             run_id: run_id.to_string(),
@@ -387,6 +397,7 @@ impl Supervisor {
             model,
             rdims,
             inject_nan_every: args.inject_nan_every,
+            learner_labels: labels,
             _ctx: ctx,
             control,
             status,
@@ -440,6 +451,7 @@ impl Supervisor {
         for (k, v) in nums {
             a.extend([k.to_string(), v]);
         }
+        a.extend(self.learner_labels.iter().cloned());
         if let Some(p) = resume {
             a.extend(["--resume".into(), p.display().to_string()]);
             a.extend(["--min-version".into(), s(&self.max_version)]);
