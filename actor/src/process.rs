@@ -65,6 +65,9 @@ pub struct ActorArgs {
     /// reject and count it, and training go on).
     #[arg(long, hide = true)]
     pub inject_nan_every: Option<u64>,
+    /// Test only: announce this IPC schema version instead of ours (the peers must refuse).
+    #[arg(long, hide = true)]
+    pub schema_version: Option<u32>,
 }
 
 /// What went wrong in an actor.
@@ -223,7 +226,10 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
     let (o, si, c, dr) = (d.obs, model.state as usize, d.choices, d.drive);
     let timeout = Duration::from_secs_f64(args.connect_timeout_s.max(0.1));
 
-    let ctx = IpcContext::new(&args.run)?;
+    let mut ctx = IpcContext::new(&args.run)?;
+    if let Some(v) = args.schema_version {
+        ctx = ctx.with_schema_version(v);
+    }
     let mut rollouts = RolloutPublisher::new(&ctx, rdims, args.actor_id, args.incarnation)?;
     let weights_sub = WeightsSubscriber::new(&ctx, model)?;
     let episodes = EpisodePublisher::new(&ctx)?;
