@@ -1,0 +1,53 @@
+//! Crashes of the whole run: a SIGKILLed `sitecrew train` takes its processes with it (they die
+//! with their parent) and leaves only shared-memory files, which the next `sitecrew train` on the
+//! machine removes.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+fn alive(pid: u64) -> bool {
+    // SAFETY: signal 0 only asks whether the process exists.
+    unsafe { libc::kill(pid as i32, 0) == 0 }
+}
+
+#[test]
+fn a_killed_orchestrator_leaves_nothing_the_next_start_does_not_remove() {
+    let dir = common::run_dir("sigkill");
+    let mut child = common::spawn_train(&[
+        "--scenario",
+        "paper-simplified",
+        "--actors",
+        "2",
+        "--minutes",
+        "2",
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    let s = common::wait_status(&dir, 60.0, "two running actors", |s| common::running_actors(s) == 2);
+    let run = s["run"].as_str().unwrap().to_string();
+    let mut pids: Vec<u64> = s["actors"].as_array().unwrap().iter().map(|a| a["pid"].as_u64().unwrap()).collect();
+    pids.push(s["learner"]["pid"].as_u64().unwrap());
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let start = Instant::now();
+    while pids.iter().any(|&p| alive(p)) && start.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(pids.iter().all(|&p| !alive(p)), "processes outlived their orchestrator: {pids:?}");
+    assert!(!common::leftovers(&run).is_empty(), "expected the killed run's files to be left");
+
+    // The next start on the machine removes them.
+    let next = common::run_dir("sigkill-next");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
+        .args(["train", "--scenario", "paper-simplified", "--actors", "1", "--envs-per-actor", "4", "--updates", "1"])
+        .args(["--run-dir", next.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("removed the shared memory of dead runs") && err.contains(&run), "{err}");
+    assert!(common::leftovers(&run).is_empty(), "{:?}", common::leftovers(&run));
+    std::fs::remove_dir_all(dir).ok();
+    std::fs::remove_dir_all(next).ok();
+}
