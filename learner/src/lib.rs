@@ -8,16 +8,19 @@
 //! the behaviour policy, the reward, termination/truncation flags and the policy version that acted.
 //! It **produces** new weights (the flat `[f32]` of a weights message, in
 //! [`sitecrew_ipc_schema::ModelDims::tensors`] order, via [`model::Policy::to_flat`]), per-update
-//! statistics ([`ppo::UpdateStats`]) and resumable checkpoints ([`ppo::Ppo::state_bytes`]).
+//! statistics ([`ppo::UpdateStats`]) and resumable checkpoints ([`checkpoint`]: one safetensors
+//! file with the weights, Adam's moments, the version, the counters and the config).
 //!
 //! * [`model`]: the shared actor (task logits + drive mean + `log_std`), the centralized critic,
 //!   their MAPPO initialisation and the flat weight layout.
 //! * [`ppo`]: GAE, value normalization, the clipped PPO update with a global-norm gradient clip,
-//!   bounded policy lag, checkpoints, and the update benchmark.
-//!
-//! The process around it (shared-memory rollouts in, weights out, checkpoints on disk) arrives with
-//! the actor–learner issue.
+//!   bounded policy lag, exact resume, and the update benchmark.
+//! * [`checkpoint`]: the checkpoint file (safetensors), its validation, and finding the latest
+//!   checkpoint of a run directory.
+//! * [`process`]: the learner process (rollouts from shared memory, weights back, metrics,
+//!   checkpoints, `--resume`).
 
+pub mod checkpoint;
 pub mod model;
 pub mod ppo;
 pub mod process;
@@ -73,9 +76,17 @@ pub enum LearnerError {
     /// The module does not match the weights layout.
     #[error("layout mismatch: {0}")]
     Layout(String),
-    /// A checkpoint that cannot be read.
+    /// A learner state that cannot be restored.
     #[error("learner state: {0}")]
     State(String),
+    /// A checkpoint file that cannot be used (file and offending key or tensor named).
+    #[error("checkpoint {}: {what}", path.display())]
+    Checkpoint {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong, naming the metadata key or tensor.
+        what: String,
+    },
     /// An error reported by burn (reading tensor data, records).
     #[error("burn: {0}")]
     Backend(String),

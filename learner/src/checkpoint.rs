@@ -1,0 +1,575 @@
+//! Checkpoints: one [safetensors](https://github.com/huggingface/safetensors) file per save,
+//! holding everything a learner needs to continue exactly where it stopped.
+//!
+//! **Tensors** (all `F32`, little-endian, shaped as in [`ModelDims::tensors`]):
+//! * the policy and critic, under their layout names (`actor.l1.weight`, …, `critic.value.bias`;
+//!   vectors are `[1, n]` as in the layout), so the file opens in any safetensors reader;
+//! * Adam's first and second moments of each, `adam.moment_1.<name>` and `adam.moment_2.<name>`
+//!   (zeros for a tensor Adam has not stepped yet).
+//!
+//! **`__metadata__`** (string → string, numbers in Rust's round-trip notation, structured values
+//! as JSON): `format` (`sitecrew-checkpoint`), `format_version`, `schema_version` (the bus's),
+//! `dims.obs|state|hidden|choices|drive`, `layout_hash`, `policy_version`, `adam.beta_1`,
+//! `adam.beta_2`, `adam.steps` (JSON: steps per tensor), `value_norm.beta|running_mean|
+//! running_mean_sq|debias`, `rng.scheme` and `rng.seed` (the minibatch shuffles, see
+//! [`crate::ppo::RNG_SCHEME`]), `counters` (JSON [`Counters`]: updates, samples, chunk accounting,
+//! the sequence numbers seen per actor), `ppo_config` (JSON [`PpoConfig`]) and `writer`.
+//!
+//! **Reading validates everything** before anything is used ([`read`]): the header, the format
+//! and its version, every metadata key (no key missing, none unknown), the layout hash, every
+//! tensor's presence, dtype and shape, no unknown tensor, finite values everywhere and
+//! non-negative second moments. An error names the file and the offending key or tensor; a
+//! truncated or corrupt file never loads in part.
+//!
+//! **Writing is atomic** ([`write`], [`save_in`]): the bytes go to a temporary file beside the
+//! target, are synced, and renamed over it, so a reader sees the old file or the new one. Every
+//! encoded file is decoded again before it is written and must give back exactly what was saved.
+//!
+//! **Files of a run directory**: `checkpoint-NNNNNN.safetensors` (NNNNNN = policy version) and
+//! `latest.safetensors`, the newest, both written by [`save_in`]; [`latest_in`] finds the one to
+//! resume from and [`read_meta`] tells its version and counters.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::TensorView;
+use safetensors::{Dtype, SafeTensors};
+use serde::{Deserialize, Serialize};
+use sitecrew_ipc_schema::{ModelDims, TENSOR_NAMES};
+
+use crate::LearnerError;
+use crate::ppo::{ADAM_BETA_1, ADAM_BETA_2, AdamState, PpoConfig, RNG_SCHEME, ValueNorm};
+use crate::process::Accounting;
+
+/// The `format` metadata value.
+pub const FORMAT: &str = "sitecrew-checkpoint";
+/// The `format_version` this build writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+/// The newest checkpoint of a run directory.
+pub const LATEST: &str = "latest.safetensors";
+/// Prefix of the first-moment tensors.
+pub const MOMENT_1: &str = "adam.moment_1";
+/// Prefix of the second-moment tensors.
+pub const MOMENT_2: &str = "adam.moment_2";
+
+/// Every metadata key a checkpoint has, no more.
+const KEYS: [&str; 25] = [
+    "format",
+    "format_version",
+    "schema_version",
+    "dims.obs",
+    "dims.state",
+    "dims.hidden",
+    "dims.choices",
+    "dims.drive",
+    "layout_hash",
+    "policy_version",
+    "adam.beta_1",
+    "adam.beta_2",
+    "adam.steps",
+    "value_norm.beta",
+    "value_norm.running_mean",
+    "value_norm.running_mean_sq",
+    "value_norm.debias",
+    "rng.scheme",
+    "rng.seed",
+    "counters",
+    "ppo_config",
+    "writer",
+    // Informational copies for readers of the file: `n_tensors`, `n_floats`, `layout`.
+    "n_tensors",
+    "n_floats",
+    "layout",
+];
+
+/// The name of the checkpoint of policy version `version`: `checkpoint-NNNNNN.safetensors`.
+pub fn file_name(version: u64) -> String {
+    format!("checkpoint-{version:06}.safetensors")
+}
+
+/// Where one actor (incarnation) stood in its chunk sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SeqEntry {
+    /// Actor id.
+    pub actor: u32,
+    /// Its incarnation last seen.
+    pub incarnation: u32,
+    /// The next sequence number expected from it (≥ 1: one past the last chunk received).
+    pub next: u64,
+}
+
+/// The learner process's counters, saved so that a resumed learner continues them.
+///
+/// Chunk accounting continues from [`Counters::chunks`]. A chunk used before the checkpoint cannot
+/// be counted again: actors never resend a chunk, and [`Counters::seqs`] restores every actor's
+/// place in its sequence, so the resumed learner would see a resent one as a duplicate. Chunks the
+/// old learner received after its last checkpoint are gone with it; the resumed learner counts
+/// them as `missing` (the gap in the sequence) when the actor's next chunk arrives.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Counters {
+    /// PPO updates done (over every life of the learner).
+    pub updates: u64,
+    /// Robot-steps consumed by those updates.
+    pub samples: u64,
+    /// Learner wall time so far, seconds.
+    pub elapsed_s: f64,
+    /// Episodes reported by the actors.
+    pub episodes: u64,
+    /// Chunk accounting when the checkpoint was written.
+    pub chunks: Accounting,
+    /// Chunks received but not yet used when the checkpoint was written (waiting for the next
+    /// update): a learner resumed from it never sees them and counts them as `unused_at_stop`.
+    pub held_chunks: u64,
+    /// Every actor's place in its chunk sequence.
+    pub seqs: Vec<SeqEntry>,
+}
+
+/// What a checkpoint says besides its tensors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Meta {
+    /// [`FORMAT_VERSION`] of the file.
+    pub format_version: u32,
+    /// The shared-memory schema version of the learner that wrote it.
+    pub schema_version: u32,
+    /// Network shapes.
+    pub dims: ModelDims,
+    /// Policy version (updates) the weights belong to.
+    pub policy_version: u64,
+    /// The PPO configuration.
+    pub config: PpoConfig,
+    /// Value-normalization statistics.
+    pub value_norm: ValueNorm,
+    /// Seed of the minibatch shuffles ([`RNG_SCHEME`]).
+    pub rng_seed: u64,
+    /// The learner process's counters.
+    pub counters: Counters,
+}
+
+impl Meta {
+    /// [`ModelDims::layout_hash`] of its dims.
+    pub fn layout_hash(&self) -> u64 {
+        self.dims.layout_hash()
+    }
+}
+
+/// A whole checkpoint in memory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Checkpoint {
+    /// Scalars and counters.
+    pub meta: Meta,
+    /// The weights message (every tensor of [`ModelDims::tensors`], flat, in order).
+    pub weights: Vec<f32>,
+    /// Adam's moments and step counts.
+    pub adam: AdamState,
+}
+
+/// The differences between a checkpoint's dims and the wanted ones, one `"obs: 48 in the
+/// checkpoint, 50 wanted"` per field; empty when they match.
+pub fn dims_mismatches(checkpoint: &ModelDims, wanted: &ModelDims) -> Vec<String> {
+    let pairs = [
+        ("obs", checkpoint.obs, wanted.obs),
+        ("state", checkpoint.state, wanted.state),
+        ("hidden", checkpoint.hidden, wanted.hidden),
+        ("choices", checkpoint.choices, wanted.choices),
+        ("drive", checkpoint.drive, wanted.drive),
+    ];
+    pairs
+        .iter()
+        .filter(|(_, c, w)| c != w)
+        .map(|(name, c, w)| format!("{name}: {c} in the checkpoint, {w} wanted"))
+        .collect()
+}
+
+/// Refuses a checkpoint whose dims differ from `wanted`, naming every differing field.
+pub fn check_dims(path: &Path, meta: &Meta, wanted: &ModelDims) -> Result<(), LearnerError> {
+    let diff = dims_mismatches(&meta.dims, wanted);
+    if diff.is_empty() { Ok(()) } else { Err(fail(path, format!("its networks do not match: {}", diff.join("; ")))) }
+}
+
+fn fail(path: &Path, what: impl Into<String>) -> LearnerError {
+    LearnerError::Checkpoint { path: path.to_path_buf(), what: what.into() }
+}
+
+fn io(path: &Path, e: std::io::Error) -> LearnerError {
+    LearnerError::Io { path: path.to_path_buf(), message: e.to_string() }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Reading
+// ------------------------------------------------------------------------------------------------
+
+/// Reads and validates a checkpoint file (see the module documentation for what is checked).
+pub fn read(path: &Path) -> Result<Checkpoint, LearnerError> {
+    let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
+    decode(&bytes).map_err(|what| fail(path, what))
+}
+
+/// The metadata of a checkpoint file: its version, dims, config and counters. The whole file is
+/// validated as by [`read`] (checkpoints are small), so a `Meta` is never that of a broken file.
+pub fn read_meta(path: &Path) -> Result<Meta, LearnerError> {
+    read(path).map(|c| c.meta)
+}
+
+/// The checkpoints of a run directory, `(policy version, path)` by version (not
+/// `latest.safetensors`).
+pub fn list_in(run_dir: &Path) -> Result<Vec<(u64, PathBuf)>, LearnerError> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(run_dir).map_err(|e| io(run_dir, e))? {
+        let entry = entry.map_err(|e| io(run_dir, e))?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        let version = name
+            .strip_prefix("checkpoint-")
+            .and_then(|r| r.strip_suffix(".safetensors"))
+            .and_then(|v| v.parse::<u64>().ok());
+        if let Some(v) = version {
+            found.push((v, entry.path()));
+        }
+    }
+    found.sort();
+    Ok(found)
+}
+
+/// The checkpoint to resume a run from: `latest.safetensors` if the run directory has one, else
+/// its `checkpoint-NNNNNN.safetensors` of the highest version, else `None`. An unreadable or
+/// missing directory is an error naming it.
+pub fn latest_in(run_dir: &Path) -> Result<Option<PathBuf>, LearnerError> {
+    let list = list_in(run_dir)?;
+    let latest = run_dir.join(LATEST);
+    if latest.is_file() {
+        return Ok(Some(latest));
+    }
+    Ok(list.last().map(|(_, p)| p.clone()))
+}
+
+/// The value of a metadata key.
+fn get<'a>(map: &'a HashMap<String, String>, key: &str) -> Result<&'a str, String> {
+    map.get(key).map(String::as_str).ok_or_else(|| format!("metadata key `{key}` is missing"))
+}
+
+/// A metadata value parsed with [`std::str::FromStr`] (exact for floats written with `{:?}`).
+fn parse<T: std::str::FromStr>(map: &HashMap<String, String>, key: &str) -> Result<T, String> {
+    let v = get(map, key)?;
+    v.trim()
+        .parse::<T>()
+        .map_err(|_| format!("metadata key `{key}`: `{v}` is not a valid {}", std::any::type_name::<T>()))
+}
+
+/// A metadata value holding JSON.
+fn parse_json<T: serde::de::DeserializeOwned>(map: &HashMap<String, String>, key: &str) -> Result<T, String> {
+    serde_json::from_str(get(map, key)?).map_err(|e| format!("metadata key `{key}`: {e}"))
+}
+
+/// A finite f64 metadata value.
+fn parse_finite(map: &HashMap<String, String>, key: &str) -> Result<f64, String> {
+    let x: f64 = parse(map, key)?;
+    if x.is_finite() { Ok(x) } else { Err(format!("metadata key `{key}` is not finite: {x}")) }
+}
+
+/// Says whether the bytes are cut short, before the safetensors crate says it less plainly.
+fn truncation(bytes: &[u8]) -> Option<String> {
+    let len = bytes.len();
+    let Some(head) = bytes.first_chunk::<8>() else {
+        return Some(format!("truncated: {len} bytes, not even the 8-byte header length"));
+    };
+    let n = u64::from_le_bytes(*head);
+    if n > 100_000_000 {
+        return Some(format!("corrupt header: its length field says {n} bytes"));
+    }
+    let have = (len - 8) as u64;
+    if n > have {
+        return Some(format!("truncated: the header announces {n} bytes, only {have} follow"));
+    }
+    // The header is all there: find where the last tensor ends.
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n as usize]).ok()?;
+    let end = header
+        .as_object()?
+        .iter()
+        .filter(|(k, _)| *k != "__metadata__")
+        .filter_map(|(_, v)| v.get("data_offsets")?.get(1)?.as_u64())
+        .max()?;
+    let data = have - n;
+    (end > data).then(|| format!("truncated: its tensors need {end} bytes of data, the file has {data}"))
+}
+
+/// Decodes and validates a checkpoint; the error says what is wrong (without the file name).
+fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
+    if let Some(why) = truncation(bytes) {
+        return Err(why);
+    }
+    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| format!("corrupt safetensors header: {e}"))?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| format!("corrupt safetensors file: {e}"))?;
+    let map = header.metadata().as_ref().ok_or("no `__metadata__`: not a sitecrew checkpoint")?;
+
+    // Format first, so a foreign file gets the plainest message.
+    let format = get(map, "format")?;
+    if format != FORMAT {
+        return Err(format!("metadata key `format` is `{format}`, not `{FORMAT}`: not a sitecrew checkpoint"));
+    }
+    let format_version: u32 = parse(map, "format_version")?;
+    if format_version != FORMAT_VERSION {
+        return Err(format!("format version {format_version}; this build reads version {FORMAT_VERSION}"));
+    }
+    if let Some(key) = map.keys().find(|k| !KEYS.contains(&k.as_str())) {
+        return Err(format!("unknown metadata key `{key}`"));
+    }
+    let schema_version: u32 = parse(map, "schema_version")?;
+
+    // Dims and the layout hash.
+    let mut d = [0u32; 5];
+    for (v, key) in d.iter_mut().zip(["dims.obs", "dims.state", "dims.hidden", "dims.choices", "dims.drive"]) {
+        *v = parse(map, key)?;
+        if *v == 0 || *v > 1 << 20 {
+            return Err(format!("metadata key `{key}` = {v} is out of range"));
+        }
+    }
+    let dims = ModelDims { obs: d[0], state: d[1], hidden: d[2], choices: d[3], drive: d[4] };
+    let hash: u64 = parse(map, "layout_hash")?;
+    if hash != dims.layout_hash() {
+        return Err(format!("metadata key `layout_hash` = {hash} does not match the dims' {}", dims.layout_hash()));
+    }
+    let policy_version: u64 = parse(map, "policy_version")?;
+
+    // PPO config, value norm, RNG.
+    let config: PpoConfig = parse_json(map, "ppo_config")?;
+    config.validate().map_err(|e| format!("metadata key `ppo_config`: {e}"))?;
+    let value_norm = ValueNorm {
+        beta: parse_finite(map, "value_norm.beta")?,
+        running_mean: parse_finite(map, "value_norm.running_mean")?,
+        running_mean_sq: parse_finite(map, "value_norm.running_mean_sq")?,
+        debias: parse_finite(map, "value_norm.debias")?,
+    };
+    if value_norm.beta != config.value_norm_beta {
+        return Err(format!(
+            "metadata key `value_norm.beta` = {:?} differs from ppo_config.value_norm_beta = {:?}",
+            value_norm.beta, config.value_norm_beta
+        ));
+    }
+    if !(0.0..=1.0).contains(&value_norm.debias) || value_norm.running_mean_sq < 0.0 {
+        return Err("metadata keys `value_norm.*`: debias outside [0, 1] or a negative mean square".into());
+    }
+    let scheme = get(map, "rng.scheme")?;
+    if scheme != RNG_SCHEME {
+        return Err(format!("metadata key `rng.scheme` is `{scheme}`; this build shuffles with `{RNG_SCHEME}`"));
+    }
+    let rng_seed: u64 = parse(map, "rng.seed")?;
+
+    // Adam.
+    for (key, want) in [("adam.beta_1", ADAM_BETA_1), ("adam.beta_2", ADAM_BETA_2)] {
+        let got: f32 = parse(map, key)?;
+        if got != want {
+            return Err(format!("metadata key `{key}` = {got}; this build's Adam uses {want}"));
+        }
+    }
+    let steps_map: BTreeMap<String, u64> = parse_json(map, "adam.steps")?;
+    let mut steps = Vec::with_capacity(TENSOR_NAMES.len());
+    for name in TENSOR_NAMES {
+        steps.push(*steps_map.get(name).ok_or_else(|| format!("metadata key `adam.steps` has no entry `{name}`"))?);
+    }
+    if let Some(extra) = steps_map.keys().find(|k| !TENSOR_NAMES.contains(&k.as_str())) {
+        return Err(format!("metadata key `adam.steps` has an unknown entry `{extra}`"));
+    }
+
+    // Counters.
+    let counters: Counters = parse_json(map, "counters")?;
+    if !counters.elapsed_s.is_finite() || counters.elapsed_s < 0.0 {
+        return Err("metadata key `counters`: `elapsed_s` is not a finite non-negative number".into());
+    }
+    if let Some(s) = counters.seqs.iter().find(|s| s.next == 0) {
+        return Err(format!("metadata key `counters`: actor {} has next sequence number 0", s.actor));
+    }
+
+    // Tensors: exactly the expected ones, F32, layout shapes, finite.
+    let specs = dims.tensors();
+    let n = dims.total_len();
+    let mut expected: Vec<String> = Vec::with_capacity(3 * specs.len());
+    for prefix in ["", MOMENT_1, MOMENT_2] {
+        for spec in &specs {
+            expected.push(if prefix.is_empty() { spec.name.to_string() } else { format!("{prefix}.{}", spec.name) });
+        }
+    }
+    if let Some(extra) = st.names().into_iter().find(|name| !expected.iter().any(|e| e == name)) {
+        return Err(format!("unknown tensor `{extra}`"));
+    }
+    let mut flat = [vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]];
+    for (k, name) in expected.iter().enumerate() {
+        let (which, spec) = (k / specs.len(), specs[k % specs.len()]);
+        let view = st.tensor(name).map_err(|_| format!("tensor `{name}` is missing"))?;
+        if view.dtype() != Dtype::F32 {
+            return Err(format!("tensor `{name}` has dtype {:?}, expected F32", view.dtype()));
+        }
+        if view.shape() != spec.shape {
+            return Err(format!(
+                "tensor `{name}` has shape {:?}, expected {:?} (dims obs {}, state {}, hidden {}, choices {}, drive {})",
+                view.shape(),
+                spec.shape,
+                dims.obs,
+                dims.state,
+                dims.hidden,
+                dims.choices,
+                dims.drive
+            ));
+        }
+        let dst = &mut flat[which][spec.range()];
+        for (i, (x, b)) in dst.iter_mut().zip(view.data().chunks_exact(4)).enumerate() {
+            *x = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            if !x.is_finite() {
+                return Err(format!("tensor `{name}` element {i} is {x}"));
+            }
+            if which == 2 && *x < 0.0 {
+                return Err(format!("tensor `{name}` element {i} is negative ({x}): not a second moment"));
+            }
+        }
+        if which > 0 && steps[k % specs.len()] == 0 && dst.iter().any(|&x| x != 0.0) {
+            return Err(format!("tensor `{name}` is not zero although `adam.steps` says 0 for it"));
+        }
+    }
+    let [weights, moment_1, moment_2] = flat;
+    Ok(Checkpoint {
+        meta: Meta { format_version, schema_version, dims, policy_version, config, value_norm, rng_seed, counters },
+        weights,
+        adam: AdamState { moment_1, moment_2, steps },
+    })
+}
+
+// ------------------------------------------------------------------------------------------------
+// Writing
+// ------------------------------------------------------------------------------------------------
+
+/// The metadata map of a checkpoint.
+fn metadata(ck: &Checkpoint) -> Result<HashMap<String, String>, String> {
+    let m = &ck.meta;
+    let steps: BTreeMap<&str, u64> = TENSOR_NAMES.iter().copied().zip(ck.adam.steps.iter().copied()).collect();
+    let layout: Vec<String> = m.dims.tensors().iter().map(|t| format!("{}{:?}", t.name, t.shape)).collect();
+    let vn = &m.value_norm;
+    let entries: Vec<(&str, String)> = vec![
+        ("format", FORMAT.into()),
+        ("format_version", FORMAT_VERSION.to_string()),
+        ("schema_version", m.schema_version.to_string()),
+        ("dims.obs", m.dims.obs.to_string()),
+        ("dims.state", m.dims.state.to_string()),
+        ("dims.hidden", m.dims.hidden.to_string()),
+        ("dims.choices", m.dims.choices.to_string()),
+        ("dims.drive", m.dims.drive.to_string()),
+        ("layout_hash", m.dims.layout_hash().to_string()),
+        ("policy_version", m.policy_version.to_string()),
+        ("adam.beta_1", format!("{ADAM_BETA_1:?}")),
+        ("adam.beta_2", format!("{ADAM_BETA_2:?}")),
+        ("adam.steps", to_json("adam.steps", &steps)?),
+        ("value_norm.beta", format!("{:?}", vn.beta)),
+        ("value_norm.running_mean", format!("{:?}", vn.running_mean)),
+        ("value_norm.running_mean_sq", format!("{:?}", vn.running_mean_sq)),
+        ("value_norm.debias", format!("{:?}", vn.debias)),
+        ("rng.scheme", RNG_SCHEME.into()),
+        ("rng.seed", m.rng_seed.to_string()),
+        ("counters", to_json("counters", &m.counters)?),
+        ("ppo_config", to_json("ppo_config", &m.config)?),
+        ("writer", format!("sitecrew-learner {}", env!("CARGO_PKG_VERSION"))),
+        ("n_tensors", (3 * TENSOR_NAMES.len()).to_string()),
+        ("n_floats", m.dims.total_len().to_string()),
+        ("layout", layout.join(" ")),
+    ];
+    Ok(entries.into_iter().map(|(k, v)| (k.to_string(), v)).collect())
+}
+
+/// A metadata value that is a structure, as JSON.
+fn to_json<T: Serialize>(key: &str, v: &T) -> Result<String, String> {
+    serde_json::to_string(v).map_err(|e| format!("metadata key `{key}`: {e}"))
+}
+
+/// Whether two float slices are bitwise equal.
+fn same_bits(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// The bytes of a checkpoint file. They are decoded again here and must give back `ck` exactly
+/// (so every file written can be read, and read as it was meant): non-finite weights or moments,
+/// or lengths that do not fit the dims, are refused.
+pub fn encode(ck: &Checkpoint) -> Result<Vec<u8>, LearnerError> {
+    let here = Path::new("(being written)");
+    let n = ck.meta.dims.total_len();
+    for (what, len) in
+        [("weights", ck.weights.len()), (MOMENT_1, ck.adam.moment_1.len()), (MOMENT_2, ck.adam.moment_2.len())]
+    {
+        if len != n {
+            return Err(fail(here, format!("{what} has {len} floats, the dims need {n}")));
+        }
+    }
+    if ck.adam.steps.len() != TENSOR_NAMES.len() {
+        return Err(fail(
+            here,
+            format!("adam.steps has {} entries, expected {}", ck.adam.steps.len(), TENSOR_NAMES.len()),
+        ));
+    }
+    let specs = ck.meta.dims.tensors();
+    let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(3 * specs.len());
+    for (prefix, src) in [("", &ck.weights), (MOMENT_1, &ck.adam.moment_1), (MOMENT_2, &ck.adam.moment_2)] {
+        for spec in &specs {
+            let name = if prefix.is_empty() { spec.name.to_string() } else { format!("{prefix}.{}", spec.name) };
+            let bytes: Vec<u8> = src[spec.range()].iter().flat_map(|x| x.to_le_bytes()).collect();
+            buffers.push((name, spec.shape.to_vec(), bytes));
+        }
+    }
+    let mut views = Vec::with_capacity(buffers.len());
+    for (name, shape, bytes) in &buffers {
+        let view = TensorView::new(Dtype::F32, shape.clone(), bytes).map_err(|e| fail(here, format!("{name}: {e}")))?;
+        views.push((name.as_str(), view));
+    }
+    let meta = metadata(ck).map_err(|e| fail(here, e))?;
+    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| fail(here, e.to_string()))?;
+    let back = decode(&bytes).map_err(|e| fail(here, format!("would not read back: {e}")))?;
+    let exact = back.meta == ck.meta
+        && same_bits(&back.weights, &ck.weights)
+        && back.adam.bitwise_eq(&ck.adam)
+        && back.meta.value_norm.running_mean.to_bits() == ck.meta.value_norm.running_mean.to_bits()
+        && back.meta.value_norm.running_mean_sq.to_bits() == ck.meta.value_norm.running_mean_sq.to_bits()
+        && back.meta.value_norm.debias.to_bits() == ck.meta.value_norm.debias.to_bits();
+    if !exact {
+        return Err(fail(here, "would not read back exactly (a value does not survive its text form)"));
+    }
+    Ok(bytes)
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, synced, renamed over it.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), LearnerError> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let result = std::fs::File::create(&tmp)
+        .and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all()))
+        .and_then(|_| std::fs::rename(&tmp, path));
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(io(path, e));
+    }
+    // Make the rename itself durable where the platform allows it.
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// Writes a checkpoint file atomically (see [`encode`]).
+pub fn write(path: &Path, ck: &Checkpoint) -> Result<(), LearnerError> {
+    let bytes = encode(ck).map_err(|e| match e {
+        LearnerError::Checkpoint { what, .. } => fail(path, what),
+        other => other,
+    })?;
+    write_atomic(path, &bytes)
+}
+
+/// Writes `checkpoint-NNNNNN.safetensors` (NNNNNN = its policy version) and `latest.safetensors`
+/// in `run_dir`, each atomically; returns the first one's path.
+pub fn save_in(run_dir: &Path, ck: &Checkpoint) -> Result<PathBuf, LearnerError> {
+    let path = run_dir.join(file_name(ck.meta.policy_version));
+    let bytes = encode(ck).map_err(|e| match e {
+        LearnerError::Checkpoint { what, .. } => fail(&path, what),
+        other => other,
+    })?;
+    write_atomic(&path, &bytes)?;
+    write_atomic(&run_dir.join(LATEST), &bytes)?;
+    Ok(path)
+}
