@@ -170,3 +170,88 @@ fn bench_train_reports_frames_per_second() {
     assert!(v["frames_per_s"].as_f64().unwrap() > 100.0, "{v}");
     assert_eq!(v["chunks"]["missing"], 0, "{v}");
 }
+
+/// A checkpoint the learner API writes for `scenario`'s networks (fresh weights, no update).
+fn fresh_checkpoint(scenario: &str, path: &std::path::Path) {
+    let s = sitecrew_env::Scenario::load(scenario).unwrap();
+    let (dims, _) = sitecrew_actor::process::dims_for(&s, 1, 1, 64).unwrap();
+    let ppo = sitecrew_learner::ppo::Ppo::new(dims, Default::default(), 7).unwrap();
+    let ckpt = ppo.to_checkpoint(Default::default()).unwrap();
+    sitecrew_learner::checkpoint::write(path, &ckpt).unwrap();
+}
+
+/// The safetensors header of `bytes` as JSON, and where the data starts.
+fn st_header(bytes: &[u8]) -> (Value, usize) {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    (serde_json::from_slice(&bytes[8..8 + n]).unwrap(), 8 + n)
+}
+
+/// `bytes` with its header replaced by `header` (padded to 8 bytes, as the format wants).
+fn with_header(bytes: &[u8], header: &Value) -> Vec<u8> {
+    let (_, data) = st_header(bytes);
+    let mut h = serde_json::to_vec(header).unwrap();
+    h.resize(h.len().next_multiple_of(8), b' ');
+    let mut out = (h.len() as u64).to_le_bytes().to_vec();
+    out.extend(h);
+    out.extend_from_slice(&bytes[data..]);
+    out
+}
+
+/// `sitecrew eval --checkpoint` on broken checkpoints: each refused with an error naming the
+/// file and what is wrong, never a panic; a good one evaluates as the learned policy.
+#[test]
+fn eval_refuses_bad_checkpoints_clearly() {
+    let dir = temp_dir("ckpt");
+    let good = dir.join("good.safetensors");
+    fresh_checkpoint("default", &good);
+    let out = ok(&["eval", "--checkpoint", good.to_str().unwrap(), "--episodes", "1", "--json"]);
+    let v: Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
+    assert_eq!((v["policy"].as_str(), v["policy_version"].as_u64()), (Some("learned"), Some(0)), "{v}");
+
+    let bytes = std::fs::read(&good).unwrap();
+    let (header, data) = st_header(&bytes);
+    let offsets = |name: &str| {
+        let o = &header[name]["data_offsets"];
+        (o[0].as_u64().unwrap() as usize, o[1].as_u64().unwrap() as usize)
+    };
+    let mut cases: Vec<(&str, Vec<u8>, Vec<&str>)> = Vec::new();
+    cases.push(("truncated", bytes[..bytes.len() * 2 / 3].to_vec(), vec!["truncated"]));
+    let mut corrupt = bytes.clone();
+    corrupt[8..16].copy_from_slice(b"garbage!");
+    cases.push(("corrupt-header", corrupt, vec!["header"]));
+    let mut shape = header.clone();
+    shape["actor.l1.weight"]["shape"] = serde_json::json!([64, header["actor.l1.weight"]["shape"][0]]);
+    cases.push(("wrong-shape", with_header(&bytes, &shape), vec!["`actor.l1.weight`", "shape"]));
+    let mut nan = bytes.clone();
+    let (start, _) = offsets("adam.moment_1.critic.l2.weight");
+    nan[data + start + 8..data + start + 12].copy_from_slice(&f32::NAN.to_le_bytes());
+    cases.push(("nan", nan, vec!["`adam.moment_1.critic.l2.weight`", "element 2 is NaN"]));
+    let mut version = header.clone();
+    version["__metadata__"]["format_version"] = Value::from("9");
+    cases.push(("future-format", with_header(&bytes, &version), vec!["format version 9"]));
+    for (name, contents, needles) in cases {
+        let path = dir.join(format!("{name}.safetensors"));
+        std::fs::write(&path, contents).unwrap();
+        let out = sitecrew(&["eval", "--checkpoint", path.to_str().unwrap(), "--episodes", "1"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{name} was accepted");
+        assert!(!err.contains("panicked"), "{name}: panicked: {err}");
+        assert!(err.contains(&format!("{name}.safetensors")), "{name}: the file is not named: {err}");
+        for needle in needles {
+            assert!(err.contains(needle), "{name}: `{needle}` not in: {err}");
+        }
+    }
+    // Networks for another scenario: refused with both shapes named.
+    let out = sitecrew(&[
+        "eval",
+        "--checkpoint",
+        good.to_str().unwrap(),
+        "--scenario",
+        "paper-simplified",
+        "--episodes",
+        "1",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("do not fit") && err.contains("paper-simplified"), "{err}");
+    std::fs::remove_dir_all(dir).ok();
+}

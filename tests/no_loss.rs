@@ -50,7 +50,10 @@ fn every_chunk_sent_is_received_once_and_accounted() {
     assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
 
     // The run's checkpoint evaluates as the learned policy, with the keys of `eval --policy`.
-    let ckpt = dir.join("latest.bin");
+    let ckpt = dir.join("latest.safetensors");
+    let meta = sitecrew_learner::checkpoint::read_meta(&ckpt).expect("the run's checkpoint reads back");
+    assert_eq!(meta.counters.chunks.received, get("received"), "the final checkpoint holds the final accounting");
+    assert!(meta.policy_version >= 25 && meta.counters.updates == meta.policy_version, "{:?}", meta.counters);
     let eval = |args: &[&str]| {
         std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew")).arg("eval").args(args).output().unwrap()
     };
@@ -66,10 +69,11 @@ fn every_chunk_sent_is_received_once_and_accounted() {
     let out = eval(&["--checkpoint", ckpt.to_str().unwrap(), "--scenario", "paper-simplified", "--episodes", "1"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("do not fit"));
     let bytes = std::fs::read(&ckpt).unwrap();
-    let cut = dir.join("cut.bin");
+    let cut = dir.join("cut.safetensors");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let out = eval(&["--checkpoint", cut.to_str().unwrap(), "--episodes", "1"]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("cut.bin") && !err.contains("panicked"), "{err}");
+    assert!(!out.status.success() && err.contains("cut.safetensors") && err.contains("truncated"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
     std::fs::remove_dir_all(dir).ok();
 }

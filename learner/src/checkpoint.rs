@@ -100,7 +100,9 @@ pub struct SeqEntry {
     pub next: u64,
 }
 
-/// The learner process's counters, saved so that a resumed learner continues them.
+/// The learner process's counters, saved so that a resumed learner continues them. All integers:
+/// they travel as JSON, whose float parsing (serde_json's default) is not guaranteed to give back
+/// the same `f64`.
 ///
 /// Chunk accounting continues from [`Counters::chunks`]. A chunk used before the checkpoint cannot
 /// be counted again: actors never resend a chunk, and [`Counters::seqs`] restores every actor's
@@ -114,8 +116,8 @@ pub struct Counters {
     pub updates: u64,
     /// Robot-steps consumed by those updates.
     pub samples: u64,
-    /// Learner wall time so far, seconds.
-    pub elapsed_s: f64,
+    /// Learner wall time so far, milliseconds.
+    pub elapsed_ms: u64,
     /// Episodes reported by the actors.
     pub episodes: u64,
     /// Chunk accounting when the checkpoint was written.
@@ -125,6 +127,16 @@ pub struct Counters {
     pub held_chunks: u64,
     /// Every actor's place in its chunk sequence.
     pub seqs: Vec<SeqEntry>,
+}
+
+impl Counters {
+    /// The incarnation to give actor `actor` when it is started anew for a run resumed from these
+    /// counters: one past the last one seen (0 for an actor never seen). An actor process started
+    /// with an incarnation the learner already saw would restart its sequence numbers at 0, and
+    /// the resumed learner would take its chunks for duplicates.
+    pub fn next_incarnation(&self, actor: u32) -> u32 {
+        self.seqs.iter().find(|s| s.actor == actor).map_or(0, |s| s.incarnation.saturating_add(1))
+    }
 }
 
 /// What a checkpoint says besides its tensors.
@@ -375,9 +387,6 @@ fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
 
     // Counters.
     let counters: Counters = parse_json(map, "counters")?;
-    if !counters.elapsed_s.is_finite() || counters.elapsed_s < 0.0 {
-        return Err("metadata key `counters`: `elapsed_s` is not a finite non-negative number".into());
-    }
     if let Some(s) = counters.seqs.iter().find(|s| s.next == 0) {
         return Err(format!("metadata key `counters`: actor {} has next sequence number 0", s.actor));
     }
@@ -521,14 +530,22 @@ pub fn encode(ck: &Checkpoint) -> Result<Vec<u8>, LearnerError> {
     let meta = metadata(ck).map_err(|e| fail(here, e))?;
     let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| fail(here, e.to_string()))?;
     let back = decode(&bytes).map_err(|e| fail(here, format!("would not read back: {e}")))?;
-    let exact = back.meta == ck.meta
-        && same_bits(&back.weights, &ck.weights)
-        && back.adam.bitwise_eq(&ck.adam)
-        && back.meta.value_norm.running_mean.to_bits() == ck.meta.value_norm.running_mean.to_bits()
-        && back.meta.value_norm.running_mean_sq.to_bits() == ck.meta.value_norm.running_mean_sq.to_bits()
-        && back.meta.value_norm.debias.to_bits() == ck.meta.value_norm.debias.to_bits();
-    if !exact {
-        return Err(fail(here, "would not read back exactly (a value does not survive its text form)"));
+    let (a, b) = (&back.meta, &ck.meta);
+    let vn = |v: &ValueNorm| [v.beta, v.running_mean, v.running_mean_sq, v.debias].map(f64::to_bits);
+    let parts = [
+        ("ppo_config", a.config == b.config),
+        ("counters", a.counters == b.counters),
+        ("value_norm", vn(&a.value_norm) == vn(&b.value_norm)),
+        (
+            "scalars",
+            (a.dims, a.policy_version, a.rng_seed, a.schema_version)
+                == (b.dims, b.policy_version, b.rng_seed, b.schema_version),
+        ),
+        ("weights", same_bits(&back.weights, &ck.weights)),
+        ("adam", back.adam.bitwise_eq(&ck.adam)),
+    ];
+    if let Some((what, _)) = parts.iter().find(|(_, same)| !same) {
+        return Err(fail(here, format!("`{what}` would not read back exactly from its text form")));
     }
     Ok(bytes)
 }

@@ -7,6 +7,19 @@
 //! duplicated or missing, and the metrics line reports them, so "sent = received = used" can be
 //! checked from outside.
 //!
+//! **Resume** (`--resume FILE`, see [`crate::checkpoint`]): the learner starts from a checkpoint
+//! instead of fresh weights — its dims must equal the arguments' (every mismatch is named), and a
+//! `--ppo-config` given as well must equal the checkpoint's. It publishes the checkpoint's weights
+//! under the checkpoint's version first, continues the version sequence, the sample and chunk
+//! counters and every actor's place in its chunk sequence, and appends to `metrics.jsonl`. No
+//! chunk is counted twice: actors never resend one, and a resent one would be a duplicate of the
+//! restored sequence. Chunks the previous learner received after its last checkpoint are lost with
+//! it and show up as `missing`; chunks it held unused at the checkpoint, as `unused_at_stop`; steps
+//! acted with weights it published after the checkpoint (versions the resumed learner has not
+//! reached) are dropped and counted as `ahead`. Actor processes started anew for a resumed run
+//! must get a new incarnation ([`crate::checkpoint::Counters::next_incarnation`]): one that reuses
+//! a seen incarnation restarts its sequence at 0 and its chunks would count as duplicates.
+//!
 //! **Policy lag.** A chunk whose oldest step was acted by weights more than `max_lag` versions
 //! behind the current ones is dropped (and counted); the lag of the used ones is reported.
 //!
@@ -15,12 +28,13 @@
 //! copy as the paper does: the learner's critic is the newest, and with value normalization the
 //! values must be denormalized with the current statistics anyway.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use clap::Args;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 use sitecrew_ipc_schema::{
     ChunkHeader, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, IpcError, ModelDims,
@@ -28,6 +42,7 @@ use sitecrew_ipc_schema::{
 };
 
 use crate::LearnerError;
+use crate::checkpoint::{self, Counters, SeqEntry};
 use crate::ppo::{Batch, Ppo, PpoConfig};
 
 use sitecrew_ipc_schema::control::LEARNER as LEARNER_TARGET;
@@ -84,10 +99,16 @@ pub struct LearnerArgs {
     /// Reward terms.
     #[arg(long, default_value_t = 8)]
     pub terms: u32,
+    /// Start from this checkpoint (a `.safetensors` file the learner wrote) instead of fresh
+    /// weights: version, Adam state, value normalization, RNG and counters continue from it.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
 }
 
-/// Chunk accounting by `(actor id, incarnation, sequence number)`.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+/// Chunk accounting by `(actor id, incarnation, sequence number)`. Saved in checkpoints (a field
+/// missing from an older checkpoint reads as 0).
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Accounting {
     /// Chunks received with a valid header.
     pub received: u64,
@@ -105,12 +126,15 @@ pub struct Accounting {
     pub incarnations: u64,
     /// Chunks received after the stop command, or gathered for an update that never ran.
     pub unused_at_stop: u64,
+    /// Chunks acted (in part) by a policy version the learner has not reached — weights a
+    /// previous learner published after its last checkpoint: dropped.
+    pub ahead: u64,
 }
 
 impl Accounting {
     /// Counts a received chunk by its `(actor, incarnation, seq)`; false for a duplicate, which
     /// must not be used.
-    fn observe(&mut self, seqs: &mut SeqTracker, header: &ChunkHeader) -> bool {
+    fn observe(&mut self, seqs: &mut Seqs, header: &ChunkHeader) -> bool {
         match seqs.observe(header) {
             SeqCheck::InOrder => {}
             SeqCheck::NewIncarnation => self.incarnations += 1,
@@ -128,8 +152,45 @@ impl Accounting {
         json!({
             "received": self.received, "used": self.used, "dropped_lag": self.dropped_lag,
             "rejected": self.rejected, "duplicates": self.duplicates, "missing": self.missing,
-            "incarnations": self.incarnations, "unused_at_stop": self.unused_at_stop,
+            "incarnations": self.incarnations, "unused_at_stop": self.unused_at_stop, "ahead": self.ahead,
         })
+    }
+}
+
+/// A [`SeqTracker`] whose state can be saved in a checkpoint and restored from it.
+#[derive(Debug, Default)]
+struct Seqs {
+    tracker: SeqTracker,
+    /// What the tracker holds: actor → (incarnation, next seq).
+    next: BTreeMap<u32, (u32, u64)>,
+}
+
+impl Seqs {
+    fn observe(&mut self, header: &ChunkHeader) -> SeqCheck {
+        let check = self.tracker.observe(header);
+        if !matches!(check, SeqCheck::Duplicate { .. }) {
+            self.next.insert(header.actor_id, (header.incarnation, header.seq + 1));
+        }
+        check
+    }
+
+    fn entries(&self) -> Vec<SeqEntry> {
+        self.next.iter().map(|(&actor, &(incarnation, next))| SeqEntry { actor, incarnation, next }).collect()
+    }
+
+    /// A tracker that expects `next` from each actor incarnation of `entries`.
+    fn restore(entries: &[SeqEntry]) -> Self {
+        let mut seqs = Self::default();
+        for e in entries {
+            let last = ChunkHeader {
+                actor_id: e.actor,
+                incarnation: e.incarnation,
+                seq: e.next.saturating_sub(1),
+                ..ChunkHeader::default()
+            };
+            seqs.observe(&last);
+        }
+        seqs
     }
 }
 
@@ -189,16 +250,20 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         drive: args.drive,
         terms: args.terms,
     };
-    let config = match &args.ppo_config {
+    let file_config = match &args.ppo_config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .map_err(|e| LearnerError::Io { path: path.clone(), message: e.to_string() })?;
-            toml::from_str::<PpoConfig>(&text)
-                .map_err(|e| LearnerError::Io { path: path.clone(), message: e.to_string() })?
+            let config = toml::from_str::<PpoConfig>(&text)
+                .map_err(|e| LearnerError::Io { path: path.clone(), message: e.to_string() })?;
+            config.validate()?;
+            Some(config)
         }
-        None => PpoConfig::default(),
+        None => None,
     };
-    config.validate()?;
+    // Fresh, or from a checkpoint (validated before anything else is opened).
+    let (mut ppo, restored) = start(args, model, file_config)?;
+    let config = ppo.config.clone();
     std::fs::create_dir_all(&args.run_dir)
         .map_err(|e| LearnerError::Io { path: args.run_dir.clone(), message: e.to_string() })?;
     let metrics_path = args.run_dir.join("metrics.jsonl");
@@ -209,7 +274,6 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         .map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
 
     let ctx = IpcContext::new(&args.run).map_err(ipc)?;
-    let mut ppo = Ppo::new(model, config.clone(), args.seed)?;
     let mut weights = WeightsPublisher::new(&ctx, model).map_err(ipc)?;
     weights.publish(ppo.version(), &ppo.weights()).map_err(ipc)?;
     let rollouts = RolloutSubscriber::new(&ctx, rdims, args.buffer).map_err(ipc)?;
@@ -217,9 +281,10 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     let control = ControlSubscriber::new(&ctx).map_err(ipc)?;
     let per_chunk = (args.steps * args.envs * args.robots) as usize;
     let chunks_per_update = args.samples_per_update.div_ceil(per_chunk).max(1);
-    let mut acct = Accounting::default();
-    let mut seqs = SeqTracker::new();
-    let mut window = EpisodeWindow { recent: VecDeque::with_capacity(EpisodeWindow::LEN), total: 0 };
+    let mut acct = restored.chunks;
+    acct.unused_at_stop += restored.held_chunks;
+    let mut seqs = Seqs::restore(&restored.seqs);
+    let mut window = EpisodeWindow { recent: VecDeque::with_capacity(EpisodeWindow::LEN), total: restored.episodes };
     // The batch under construction: each accepted chunk is copied into its column block at once,
     // releasing its shared memory.
     let mut batch = empty_batch(&rdims, chunks_per_update);
@@ -227,7 +292,8 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     let mut deferred: Vec<RolloutChunk> = Vec::new();
     let mut stat_buf = Vec::new();
     let start = Instant::now();
-    let mut samples_total: u64 = 0;
+    let elapsed_before = restored.elapsed_ms as f64 / 1e3;
+    let mut samples_total = restored.samples;
     let mut last_lag = (0u64, 0u64);
     tracing::info!(run = %args.run, chunks_per_update, "learner ready");
     'outer: loop {
@@ -254,6 +320,15 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             if let Some(k) = held.iter().position(|c| relax || taken.get(&key(c)).copied().unwrap_or(0) < quota) {
                 let chunk = held.remove(k);
                 force_relax = false;
+                if chunk.header().policy_version_max > ppo.version() {
+                    acct.ahead += 1;
+                    tracing::warn!(
+                        actor = chunk.header().actor_id,
+                        seq = chunk.header().seq,
+                        "dropped a chunk acted by a version this learner has not reached"
+                    );
+                    continue;
+                }
                 let lag = ppo.version().saturating_sub(chunk.header().policy_version_min);
                 if lag > config.max_lag {
                     acct.dropped_lag += 1;
@@ -310,7 +385,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             last_lag = (lags.iter().sum::<u64>() / lags.len() as u64, *lags.iter().max().unwrap_or(&0));
         }
         drain_episodes(&episodes, &mut stat_buf, &mut window)?;
-        let elapsed = start.elapsed().as_secs_f64();
+        let elapsed = elapsed_before + start.elapsed().as_secs_f64();
         let line = json!({
             "update": ppo.version(),
             "policy_version": ppo.version(),
@@ -328,7 +403,8 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         writeln!(metrics, "{line}")
             .map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
         if args.checkpoint_every > 0 && ppo.version().is_multiple_of(args.checkpoint_every) {
-            checkpoint(&ppo, &args.run_dir)?;
+            let counters = counters(&ppo, samples_total, elapsed, window.total, acct, deferred.len(), &seqs);
+            checkpoint::save_in(&args.run_dir, &ppo.to_checkpoint(counters)?)?;
         }
     }
     // The actors have stopped (the orchestrator stops them first): account for what they sent
@@ -348,7 +424,9 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             Err(_) => acct.rejected += 1,
         }
     }
-    checkpoint(&ppo, &args.run_dir)?;
+    let elapsed = elapsed_before + start.elapsed().as_secs_f64();
+    let counters = counters(&ppo, samples_total, elapsed, window.total, acct, 0, &seqs);
+    checkpoint::save_in(&args.run_dir, &ppo.to_checkpoint(counters)?)?;
     let line = json!({ "final": true, "policy_version": ppo.version(), "chunks": acct.json() });
     writeln!(metrics, "{line}").map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
     tracing::info!(version = ppo.version(), "learner stopped");
@@ -377,17 +455,75 @@ fn drain_episodes(
     Ok(())
 }
 
-/// Writes `checkpoint-<version>.bin` (everything needed to resume) and `latest.bin` beside it.
-fn checkpoint(ppo: &Ppo, dir: &std::path::Path) -> Result<(), LearnerError> {
-    let bytes = ppo.state_bytes()?;
-    for name in [format!("checkpoint-{:06}.bin", ppo.version()), "latest.bin".to_string()] {
-        let path = dir.join(&name);
-        let tmp = dir.join(format!("{name}.tmp"));
-        std::fs::write(&tmp, &bytes)
-            .and_then(|_| std::fs::rename(&tmp, &path))
-            .map_err(|e| LearnerError::Io { path: path.clone(), message: e.to_string() })?;
+/// A fresh learner, or the one `--resume` names, checked against the arguments; with the
+/// counters to continue.
+fn start(
+    args: &LearnerArgs,
+    model: ModelDims,
+    file_config: Option<PpoConfig>,
+) -> Result<(Ppo, Counters), LearnerError> {
+    let Some(path) = &args.resume else {
+        return Ok((Ppo::new(model, file_config.unwrap_or_default(), args.seed)?, Counters::default()));
+    };
+    let ckpt = checkpoint::read(path)?;
+    checkpoint::check_dims(path, &ckpt.meta, &model)?;
+    if let Some(config) = &file_config
+        && *config != ckpt.meta.config
+    {
+        let keys = config_differences(config, &ckpt.meta.config);
+        return Err(LearnerError::Checkpoint {
+            path: path.clone(),
+            what: format!(
+                "--ppo-config differs from the checkpoint's PPO config in {}: an exact resume continues with the \
+                 checkpoint's",
+                keys.join(", ")
+            ),
+        });
     }
-    Ok(())
+    if args.seed != ckpt.meta.rng_seed {
+        tracing::info!(
+            seed = args.seed,
+            checkpoint_seed = ckpt.meta.rng_seed,
+            "--seed ignored: the checkpoint's continues"
+        );
+    }
+    let ppo = Ppo::from_checkpoint(&ckpt)?;
+    tracing::info!(checkpoint = %path.display(), version = ppo.version(), "resuming");
+    Ok((ppo, ckpt.meta.counters))
+}
+
+/// The keys whose values differ between two configs.
+fn config_differences(a: &PpoConfig, b: &PpoConfig) -> Vec<String> {
+    let (a, b) = (serde_json::to_value(a).unwrap_or_default(), serde_json::to_value(b).unwrap_or_default());
+    match (a.as_object(), b.as_object()) {
+        (Some(a), Some(b)) => a
+            .iter()
+            .filter(|(k, v)| b.get(*k) != Some(v))
+            .map(|(k, v)| format!("`{k}` ({v} given, {} in the checkpoint)", b[k]))
+            .collect(),
+        _ => vec!["(unknown)".into()],
+    }
+}
+
+/// The counters a checkpoint saves.
+fn counters(
+    ppo: &Ppo,
+    samples: u64,
+    elapsed_s: f64,
+    episodes: u64,
+    chunks: Accounting,
+    held: usize,
+    seqs: &Seqs,
+) -> Counters {
+    Counters {
+        updates: ppo.version(),
+        samples,
+        elapsed_ms: (elapsed_s * 1e3).round() as u64,
+        episodes,
+        chunks,
+        held_chunks: held as u64,
+        seqs: seqs.entries(),
+    }
 }
 
 /// An empty time-major batch for `chunks` chunks of `d`: column `c` of chunk `k` is column

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use sitecrew_actor::kernel::{self, Scratch};
 use sitecrew_actor::process::dims_for;
 use sitecrew_env::policy::Policy;
@@ -23,12 +23,12 @@ pub struct Checkpoint {
 }
 
 impl Checkpoint {
-    /// Reads a checkpoint written by the learner; refuses a truncated or foreign file.
+    /// Reads a checkpoint written by the learner (`checkpoint-NNNNNN.safetensors` or
+    /// `latest.safetensors`); refuses a truncated, corrupt or foreign file with an error naming
+    /// the file and the offending key or tensor, and loads nothing of it then.
     pub fn load(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-        let ppo = sitecrew_learner::ppo::Ppo::from_state_bytes(&bytes)
-            .with_context(|| format!("{} is not a valid sitecrew checkpoint", path.display()))?;
-        Ok(Self { dims: ppo.dims(), weights: ppo.weights(), version: ppo.version() })
+        let ckpt = sitecrew_learner::checkpoint::read(path)?;
+        Ok(Self { dims: ckpt.meta.dims, weights: ckpt.weights, version: ckpt.meta.policy_version })
     }
 
     /// Checks that the networks fit `scenario`'s observations and actions.
