@@ -15,7 +15,7 @@ pub struct EvalArgs {
     /// (default: oracle, or none when --checkpoint is given).
     #[arg(long)]
     policy: Vec<String>,
-    /// A training checkpoint (`runs/<run>/latest.bin`): evaluate the learned policy too.
+    /// A training checkpoint (`runs/<run>/latest.safetensors`): evaluate the learned policy too.
     #[arg(long)]
     checkpoint: Option<std::path::PathBuf>,
     /// Embedded scenario name or path to a scenario TOML file.
