@@ -115,7 +115,7 @@ fn a_short_run_is_plotted_rendered_and_evaluated() {
     svg(&other.join("training.svg"));
 
     // render --checkpoint: the learned policy on the run's scenario (from run.json), animated.
-    let ckpt = dir.join("latest.bin");
+    let ckpt = dir.join("latest.safetensors");
     let ckpt = ckpt.to_str().unwrap();
     let picture = dir.join("learned.svg");
     let out = ok(&["render", "--checkpoint", ckpt, "--seed", "2", "--animate", "--out", picture.to_str().unwrap()]);

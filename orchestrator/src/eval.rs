@@ -21,7 +21,7 @@ pub struct EvalArgs {
     /// (default: oracle, or all of them when --checkpoint is given).
     #[arg(long)]
     policy: Vec<String>,
-    /// A training checkpoint (`runs/<run>/latest.bin`): evaluate the learned policy beside the
+    /// A training checkpoint (`runs/<run>/latest.safetensors`): evaluate the learned policy beside the
     /// baselines (the oracle always runs with it: the ratios refer to it).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
@@ -264,7 +264,7 @@ mod tests {
     fn the_scenario_of_a_checkpoint_comes_from_its_run() {
         let dir = std::env::temp_dir().join(format!("sitecrew-eval-scenario-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let ckpt = dir.join("latest.bin");
+        let ckpt = dir.join("latest.safetensors");
         assert_eq!(scenario_arg(None, Some(&ckpt)).unwrap(), "default");
         assert_eq!(scenario_arg(Some("site-large"), Some(&ckpt)).unwrap(), "site-large");
         std::fs::write(dir.join("run.json"), r#"{"scenario_arg": "paper-simplified"}"#).unwrap();

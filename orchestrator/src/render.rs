@@ -31,7 +31,7 @@ pub struct RenderArgs {
     /// Policy: random, greedy or oracle (default: oracle, unless --checkpoint is given).
     #[arg(long, conflicts_with = "checkpoint")]
     policy: Option<String>,
-    /// A training checkpoint (`runs/<run>/latest.bin`): draw an episode of its learned policy
+    /// A training checkpoint (`runs/<run>/latest.safetensors`): draw an episode of its learned policy
     /// (deterministic: the most likely task choice and the mean drive command).
     #[arg(long)]
     checkpoint: Option<PathBuf>,

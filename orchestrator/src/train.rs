@@ -34,6 +34,8 @@ use sitecrew_ipc_schema::{
     RequestServer, RolloutDims, StatusSubscriber, cleanup, leftover_files,
 };
 
+use sitecrew_learner::checkpoint;
+
 use crate::config::{MAX_ACTORS, TrainConfig, write_atomic};
 
 /// Arguments of `sitecrew train`. Every flag overrides the same key of `--config`.
@@ -176,7 +178,8 @@ pub fn train(args: TrainArgs) -> Result<Value> {
     );
     let resume_from = match &args.resume {
         Some(dir) => Some(
-            latest_checkpoint(dir).with_context(|| format!("cannot resume {}: no checkpoint in it", dir.display()))?,
+            checkpoint::latest_in(dir)?
+                .with_context(|| format!("cannot resume {}: it holds no checkpoint", dir.display()))?,
         ),
         None => None,
     };
@@ -355,6 +358,8 @@ struct Supervisor {
     learner_requests: RequestClient,
     learner: Slot,
     actors: Vec<Slot>,
+    /// First incarnation of each actor id (a resumed run continues above the checkpoint's).
+    first_incarnation: Vec<u32>,
     /// Actors wanted (changed by `scale`).
     target_actors: usize,
     next_actor_id: u32,
@@ -406,6 +411,7 @@ impl Supervisor {
             learner: Slot::new(Role::Learner, None, 0),
             actors: Vec::new(),
             target_actors: cfg.actors,
+            first_incarnation: Vec::new(),
             next_actor_id: 0,
             max_version: 0,
             recoveries: Vec::new(),
@@ -413,6 +419,10 @@ impl Supervisor {
             start: Instant::now(),
             started_unix_ms: status::unix_ns() / 1_000_000,
         };
+        if let Some(path) = &resume_from {
+            let meta = checkpoint::read_meta(path)?;
+            me.first_incarnation = (0..MAX_ACTORS as u32).map(|id| meta.counters.next_incarnation(id)).collect();
+        }
         me.learner.child = Some(me.spawn_learner(resume_from.as_deref())?);
         for _ in 0..cfg.actors {
             me.add_actor()?;
@@ -454,7 +464,10 @@ impl Supervisor {
         a.extend(self.learner_labels.iter().cloned());
         if let Some(p) = resume {
             a.extend(["--resume".into(), p.display().to_string()]);
-            a.extend(["--min-version".into(), s(&self.max_version)]);
+            // Above every version the previous learner published (none yet at a first resume).
+            if self.max_version > 0 {
+                a.extend(["--min-version".into(), s(&(self.max_version + 1))]);
+            }
         }
         a
     }
@@ -494,9 +507,10 @@ impl Supervisor {
 
     fn add_actor(&mut self) -> Result<()> {
         let id = self.next_actor_id;
-        let child = self.spawn_actor(id, 0)?;
+        let incarnation = self.first_incarnation.get(id as usize).copied().unwrap_or(0);
+        let child = self.spawn_actor(id, incarnation)?;
         self.next_actor_id += 1;
-        self.actors.push(Slot::new(Role::Actor(id), Some(child), 0));
+        self.actors.push(Slot::new(Role::Actor(id), Some(child), incarnation));
         Ok(())
     }
 
@@ -592,7 +606,7 @@ impl Supervisor {
         let now = Instant::now();
         if self.learner.restart_at.is_some_and(|t| now >= t) {
             self.learner.restart_at = None;
-            let ckpt = latest_checkpoint(&self.run_dir);
+            let ckpt = checkpoint::latest_in(&self.run_dir).ok().flatten();
             self.learner.child = Some(self.spawn_learner(ckpt.as_deref())?);
             self.learner.incarnation += 1;
             self.learner.restarts += 1;
@@ -903,9 +917,4 @@ fn spawn(name: &str, args: &[String], log: &Path) -> Result<Child> {
         });
     }
     cmd.spawn().with_context(|| format!("cannot start the {name}"))
-}
-
-/// The newest checkpoint of a run directory, if any.
-fn latest_checkpoint(dir: &Path) -> Option<PathBuf> {
-    ["latest.safetensors", "latest.bin"].iter().map(|n| dir.join(n)).find(|p| p.is_file())
 }
