@@ -730,6 +730,22 @@ impl RolloutPublisher {
         *sample.user_header_mut() = ChunkHeader { seq: self.next_seq, ..self.template };
         Ok(RolloutChunkMut { sample, owner: self })
     }
+
+    /// Loans the next chunk like [`Self::loan`] but without zero-filling it (2 MB of writes per
+    /// chunk of the default run): its payload holds what an earlier chunk left there (zeros at
+    /// first). For a writer that overwrites every float, as the actor does.
+    pub fn loan_for_overwrite(&mut self) -> Result<RolloutChunkMut<'_>> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(self.layout.len())
+            .map_err(|e| IpcError::ipc("loan a rollout chunk", e))?;
+        // SAFETY: the payload is mapped shared memory of the service's data segment, created
+        // zero-filled by the OS and only ever written with f32 values since, so every element is
+        // initialized, and every bit pattern is a valid f32.
+        let mut sample = unsafe { sample.assume_init() };
+        *sample.user_header_mut() = ChunkHeader { seq: self.next_seq, ..self.template };
+        Ok(RolloutChunkMut { sample, owner: self })
+    }
 }
 
 /// A loaned chunk: write the arrays in place, then [`send`](Self::send) it. Dropping it unsent

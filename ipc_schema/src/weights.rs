@@ -26,7 +26,7 @@ use crate::wake::{Wake, WakeListener};
 /// Subscribers (actors plus the orchestrator and spares) the weights service takes.
 pub const MAX_WEIGHTS_SUBSCRIBERS: usize = 68;
 
-/// The header of a weights message. `#[repr(C)]`, 48 bytes (4 of them trailing padding).
+/// The header of a weights message. `#[repr(C)]`, 64 bytes (4 of them trailing padding).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 pub struct WeightsHeader {
@@ -40,6 +40,9 @@ pub struct WeightsHeader {
     pub layout_hash: u64,
     /// Floats in the payload ([`ModelDims::total_len`]).
     pub len: u64,
+    /// When the learner sent it: nanoseconds since the Unix epoch (wall clock), set just before
+    /// the send, for measuring how long a hot swap takes.
+    pub published_unix_ns: u64,
     /// Network shapes.
     pub dims: ModelDims,
 }
@@ -52,6 +55,7 @@ impl Default for WeightsHeader {
             version: 0,
             layout_hash: 0,
             len: 0,
+            published_unix_ns: 0,
             dims: ModelDims { obs: 0, state: 0, hidden: 0, choices: 0, drive: 0 },
         }
     }
@@ -108,6 +112,12 @@ pub fn validate_weights(
         return Err(bad("payload length", len, payload_len as u64));
     }
     Ok(())
+}
+
+/// Nanoseconds since the Unix epoch on the wall clock (0 if the clock is before it); comparable
+/// between the processes of one machine.
+pub fn unix_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }
 
 /// The learner's end of the weights service.
@@ -167,9 +177,11 @@ impl WeightsPublisher {
             version,
             layout_hash: self.dims.layout_hash(),
             len: len as u64,
+            published_unix_ns: 0,
             dims: self.dims,
         };
         fill(sample.payload_mut());
+        sample.user_header_mut().published_unix_ns = unix_ns();
         let receivers = sample.send().map_err(|e| IpcError::ipc(format!("send weights version {version}"), e))?;
         self.subscribers_seen = self.subscribers();
         self.wake.notify()?;
@@ -262,5 +274,17 @@ impl WeightsSample {
     /// The flat parameters, in [`ModelDims::tensors`] order.
     pub fn weights(&self) -> &[f32] {
         self.sample.payload()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn header_is_64_bytes_and_the_clock_runs() {
+        assert_eq!(size_of::<WeightsHeader>(), 64);
+        let (a, b) = (unix_ns(), unix_ns());
+        assert!(a > 1_600_000_000_000_000_000 && b >= a, "{a} {b}");
     }
 }

@@ -181,7 +181,10 @@ fn schema_mismatch_is_refused_naming_both_versions() {
     assert!(msg.contains(&format!("schema version {}", SCHEMA_VERSION + 1)), "{msg}");
     assert!(msg.contains("rollouts"), "{msg}");
     let err = WeightsPublisher::new(&old, model()).and_then(|_| WeightsSubscriber::new(&ours, model())).unwrap_err();
-    assert!(matches!(err, IpcError::Schema { error: SchemaError { ours: 1, theirs: 2 }, .. }), "{err:?}");
+    assert!(
+        matches!(err, IpcError::Schema { error: SchemaError { ours, theirs }, .. } if ours == SCHEMA_VERSION && theirs == SCHEMA_VERSION + 1),
+        "{err:?}"
+    );
     drop((publisher, old, ours));
 
     // Same version at open, a tampered header in flight: refused as a value, not a panic.
