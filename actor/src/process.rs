@@ -16,6 +16,10 @@
 //! After `T` steps the critic input after the last step goes into `next_state` and its value
 //! under the actor's critic copy into `next_value` (the GAE bootstrap), and the chunk is sent. The critic input of a robot is its environment's global
 //! state followed by the robot's one-hot index (agent-specific global state, as MAPPO does).
+//!
+//! The stepping of one chunk is [`Stepper::fill`]; it writes into any payload of the chunk
+//! layout, so `sitecrew bench collect` runs the very same code into local buffers to compare.
+//! Hot swaps are timed for `sitecrew bench swap` with the hidden `--swap-log FILE`.
 
 use std::time::{Duration, Instant};
 
@@ -23,7 +27,9 @@ use clap::Args;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use sitecrew_env::{Actions, EndReason, EpisodeMetrics, N_TERMS, Scenario, StepOut, VecEnv};
+use sitecrew_ipc_schema::rollout::RolloutArraysMut;
 use sitecrew_ipc_schema::stats::{END_COLLISION, END_DONE, END_TIMEOUT};
+use sitecrew_ipc_schema::weights::unix_ns;
 use sitecrew_ipc_schema::{
     Command, ControlSubscriber, EpisodePublisher, EpisodeStat, IpcContext, IpcError, MAX_ROBOTS, MAX_TERMS, ModelDims,
     RolloutDims, RolloutPublisher, WeightsSample, WeightsSubscriber,
@@ -61,6 +67,9 @@ pub struct ActorArgs {
     /// How long to wait for the learner (its rollout subscription and first weights), seconds.
     #[arg(long, default_value_t = 60.0)]
     pub connect_timeout_s: f64,
+    /// Write, when stopped, when each weights version first acted to this file (`bench swap`).
+    #[arg(long, hide = true)]
+    pub swap_log: Option<std::path::PathBuf>,
 }
 
 /// What went wrong in an actor.
@@ -207,16 +216,10 @@ pub fn episode_stat(
 
 /// Runs an actor until the orchestrator says stop (or the learner goes away and never returns).
 pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
-    if args.envs == 0 || args.steps == 0 {
-        return Err(ActorError::Args("--envs and --steps must be at least 1".into()));
-    }
     let scenario = Scenario::load(&args.scenario)?;
-    let (model, rdims) = dims_for(&scenario, args.envs, args.steps, args.hidden)?;
-    let seed = args.seed ^ ((args.actor_id as u64) << 32) ^ ((args.incarnation as u64) << 48);
-    let mut env = VecEnv::new(scenario, args.envs, seed)?;
-    let d = env.dims();
-    let (n, e_n, t_n) = (d.agents(), d.num_envs, args.steps);
-    let (o, si, c, dr) = (d.obs, model.state as usize, d.choices, d.drive);
+    let mut stepper =
+        Stepper::new(scenario, args.envs, args.steps, args.hidden, args.seed, args.actor_id, args.incarnation)?;
+    let (model, rdims) = (stepper.model(), stepper.rollout_dims());
     let timeout = Duration::from_secs_f64(args.connect_timeout_s.max(0.1));
 
     let ctx = IpcContext::new(&args.run)?;
@@ -225,37 +228,20 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
     let episodes = EpisodePublisher::new(&ctx)?;
     let control = ControlSubscriber::new(&ctx)?;
     rollouts.wait_for_subscribers(1, timeout)?;
-    let Some(mut weights) = first_weights(&weights_sub, &control, args.actor_id, timeout)? else {
+    let Some(weights) = first_weights(&weights_sub, &control, args.actor_id, timeout)? else {
         return Ok(ActorReport::default());
     };
     tracing::info!(actor = args.actor_id, incarnation = args.incarnation, version = weights.version(), "acting");
-
-    let mut rng = Pcg64Mcg::seed_from_u64(seed ^ 0xA5A5_5A5A);
-    let mut scratch = Scratch::new();
-    let mut obs_last = vec![0.0f32; n * o];
-    let mut env_state = vec![0.0f32; e_n * d.state];
-    let mut crit_last = vec![0.0f32; n * si];
-    let mut mask = vec![0u8; n * c];
-    let mut reward0 = vec![0.0f32; n];
-    let mut terms0 = vec![0.0f32; n * N_TERMS];
-    let mut terminated = vec![0u8; e_n];
-    let mut truncated = vec![0u8; e_n];
-    let mut choice = vec![0u32; n];
-    let mut logits = vec![0.0f32; n * c];
-    let mut mean = vec![0.0f32; n * dr];
-    env.reset(&mut StepOut {
-        obs: &mut obs_last,
-        state: &mut env_state,
-        mask: &mut mask,
-        reward: &mut reward0,
-        terms: &mut terms0,
-        terminated: &mut terminated,
-        truncated: &mut truncated,
-    })?;
-    critic_inputs(&env_state, e_n, d.n_robots, &mut crit_last);
-    let log_std_range = model.tensors()[8].range();
+    let mut acting = IpcActing {
+        sub: &weights_sub,
+        current: weights,
+        episodes: &episodes,
+        swaps: 0,
+        log: args.swap_log.as_ref().map(|_| Vec::with_capacity(1 << 14)),
+    };
     let mut report = ActorReport::default();
     let mut paused = false;
+    let mut acting_s = 0.0;
     loop {
         match control.latest_for(args.actor_id)? {
             Some(Command::Stop) => break,
@@ -267,96 +253,18 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
             control.wait_timeout(Duration::from_millis(50))?;
             continue;
         }
-        let mut chunk = rollouts.loan()?;
-        let layout = *chunk.layout();
-        let a = layout.arrays_mut(chunk.payload_mut());
-        a.obs[..n * o].copy_from_slice(&obs_last);
-        a.state[..n * si].copy_from_slice(&crit_last);
-        for (dst, &m) in a.mask[..n * c].iter_mut().zip(&mask) {
-            *dst = m as f32;
-        }
-        for t in 0..t_n {
-            if weights_sub.has_new()?
-                && let Some(w) = weights_sub.latest()?
-            {
-                if w.version() != weights.version() {
-                    report.swaps += 1;
-                }
-                weights = w;
-            }
-            a.policy_version[t] = weights.version() as f32;
-            let w = weights.weights();
-            let rows = t * n..(t + 1) * n;
-            kernel::forward(&model, w, &a.obs[t * n * o..(t + 1) * n * o], n, &mut scratch, &mut logits, &mut mean)?;
-            kernel::value(
-                &model,
-                w,
-                &a.state[t * n * si..(t + 1) * n * si],
-                n,
-                &mut scratch,
-                &mut a.value[rows.clone()],
-            )?;
-            kernel::sample(
-                &model,
-                &logits,
-                &mean,
-                &w[log_std_range.clone()],
-                &mask,
-                &mut rng,
-                &mut choice,
-                &mut a.drive[t * n * dr..(t + 1) * n * dr],
-                &mut a.logp[rows.clone()],
-            )?;
-            for (dst, &ch) in a.choice[rows.clone()].iter_mut().zip(&choice) {
-                *dst = ch as f32;
-            }
-            a.active[rows.clone()].fill(1.0);
-            let next_obs: &mut [f32] =
-                if t + 1 < t_n { &mut a.obs[(t + 1) * n * o..(t + 2) * n * o] } else { &mut obs_last };
-            env.step(
-                Actions { choice: &choice, drive: &a.drive[t * n * dr..(t + 1) * n * dr] },
-                &mut StepOut {
-                    obs: next_obs,
-                    state: &mut env_state,
-                    mask: &mut mask,
-                    reward: &mut a.reward[rows.clone()],
-                    terms: &mut a.terms[t * n * N_TERMS..(t + 1) * n * N_TERMS],
-                    terminated: &mut terminated,
-                    truncated: &mut truncated,
-                },
-            )?;
-            for (dst, &f) in a.done[t * e_n..(t + 1) * e_n].iter_mut().zip(&terminated) {
-                *dst = f as f32;
-            }
-            for (dst, &f) in a.truncated[t * e_n..(t + 1) * e_n].iter_mut().zip(&truncated) {
-                *dst = f as f32;
-            }
-            if t + 1 < t_n {
-                critic_inputs(&env_state, e_n, d.n_robots, &mut a.state[(t + 1) * n * si..(t + 2) * n * si]);
-                for (dst, &m) in a.mask[(t + 1) * n * c..(t + 2) * n * c].iter_mut().zip(&mask) {
-                    *dst = m as f32;
-                }
-            } else {
-                critic_inputs(&env_state, e_n, d.n_robots, &mut crit_last);
-            }
-            for &e in env.finished() {
-                let stat = episode_stat(
-                    env.last_episode(e),
-                    args.actor_id,
-                    args.incarnation,
-                    e,
-                    weights.version(),
-                    report.episodes,
-                );
-                episodes.send(&stat)?;
-                report.episodes += 1;
-            }
-            report.steps += 1;
-        }
-        a.next_state.copy_from_slice(&crit_last);
-        kernel::value(&model, weights.weights(), &crit_last, n, &mut scratch, a.next_value)?;
+        let chunk_start = Instant::now();
+        let mut chunk = rollouts.loan_for_overwrite()?;
+        stepper.fill(&mut chunk.arrays_mut(), &mut acting)?;
         chunk.send()?;
+        acting_s += chunk_start.elapsed().as_secs_f64();
         report.chunks += 1;
+    }
+    report.steps = stepper.steps;
+    report.episodes = stepper.episodes;
+    report.swaps = acting.swaps;
+    if let (Some(path), Some(log)) = (&args.swap_log, &acting.log) {
+        write_swap_log(path, args, &report, acting_s, log)?;
     }
     tracing::info!(actor = args.actor_id, chunks = report.chunks, "stopped");
     Ok(report)
@@ -381,5 +289,329 @@ fn first_weights(
             return Err(ActorError::Timeout { what: "weights", seconds: timeout.as_secs_f64() });
         }
         weights.wait_timeout(Duration::from_millis(20))?;
+    }
+}
+
+/// What [`Stepper::fill`] asks of the process around it: the weights to act with, and where
+/// finished episodes go. The actor process reads both from iceoryx2; a benchmark without IPC
+/// keeps fixed weights in a local buffer.
+pub trait Acting {
+    /// Called before every step: switch to newer weights if some have arrived (hot swap).
+    fn refresh(&mut self) -> Result<(), ActorError>;
+    /// The version of the weights acting now.
+    fn version(&self) -> u64;
+    /// The weights acting now (a whole weights message, [`ModelDims::tensors`] order).
+    fn weights(&self) -> &[f32];
+    /// An episode finished during the last step.
+    fn episode(&mut self, stat: &EpisodeStat) -> Result<(), ActorError>;
+}
+
+/// An actor's environments, sampler and buffers: it fills rollout chunks, one after the other,
+/// into any payload of its [`RolloutLayout`](sitecrew_ipc_schema::RolloutLayout) — a loaned
+/// shared-memory chunk or a local `Vec<f32>`.
+pub struct Stepper {
+    model: ModelDims,
+    rdims: RolloutDims,
+    actor_id: u32,
+    incarnation: u32,
+    env: VecEnv,
+    rng: Pcg64Mcg,
+    scratch: Scratch,
+    obs_last: Vec<f32>,
+    env_state: Vec<f32>,
+    crit_last: Vec<f32>,
+    mask: Vec<u8>,
+    terminated: Vec<u8>,
+    truncated: Vec<u8>,
+    choice: Vec<u32>,
+    logits: Vec<f32>,
+    mean: Vec<f32>,
+    /// Environment steps taken.
+    pub steps: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+}
+
+impl Stepper {
+    /// `envs` environments of `scenario` with chunks of `steps` steps, seeded as actor
+    /// `actor_id` (life `incarnation`) of a run with `seed` is; the environments are reset.
+    pub fn new(
+        scenario: Scenario,
+        envs: usize,
+        steps: usize,
+        hidden: u32,
+        seed: u64,
+        actor_id: u32,
+        incarnation: u32,
+    ) -> Result<Self, ActorError> {
+        if envs == 0 || steps == 0 {
+            return Err(ActorError::Args("--envs and --steps must be at least 1".into()));
+        }
+        let (model, rdims) = dims_for(&scenario, envs, steps, hidden)?;
+        let seed = seed ^ ((actor_id as u64) << 32) ^ ((incarnation as u64) << 48);
+        let mut env = VecEnv::new(scenario, envs, seed)?;
+        let d = env.dims();
+        let n = d.agents();
+        let mut obs_last = vec![0.0; n * d.obs];
+        let mut env_state = vec![0.0; d.num_envs * d.state];
+        let mut mask = vec![0; n * d.choices];
+        let mut terminated = vec![0; d.num_envs];
+        let mut truncated = vec![0; d.num_envs];
+        env.reset(&mut StepOut {
+            obs: &mut obs_last,
+            state: &mut env_state,
+            mask: &mut mask,
+            reward: &mut vec![0.0; n],
+            terms: &mut vec![0.0; n * N_TERMS],
+            terminated: &mut terminated,
+            truncated: &mut truncated,
+        })?;
+        let mut crit_last = vec![0.0; n * model.state as usize];
+        critic_inputs(&env_state, d.num_envs, d.n_robots, &mut crit_last);
+        Ok(Self {
+            model,
+            rdims,
+            actor_id,
+            incarnation,
+            env,
+            rng: Pcg64Mcg::seed_from_u64(seed ^ 0xA5A5_5A5A),
+            scratch: Scratch::new(),
+            obs_last,
+            env_state,
+            crit_last,
+            mask,
+            terminated,
+            truncated,
+            choice: vec![0; n],
+            logits: vec![0.0; n * d.choices],
+            mean: vec![0.0; n * d.drive],
+            steps: 0,
+            episodes: 0,
+        })
+    }
+
+    /// The network shapes.
+    pub fn model(&self) -> ModelDims {
+        self.model
+    }
+
+    /// The chunk shapes.
+    pub fn rollout_dims(&self) -> RolloutDims {
+        self.rdims
+    }
+
+    /// Robot-steps in one chunk (T × E × R).
+    pub fn robot_steps_per_chunk(&self) -> usize {
+        (self.rdims.steps * self.rdims.envs * self.rdims.robots) as usize
+    }
+
+    /// Steps the environments `T` times, writing every array of `a` (see the module
+    /// documentation); `a` must have this stepper's layout.
+    pub fn fill(&mut self, a: &mut RolloutArraysMut<'_>, acting: &mut impl Acting) -> Result<(), ActorError> {
+        let d = self.env.dims();
+        let (n, e_n, t_n) = (d.agents(), d.num_envs, self.rdims.steps as usize);
+        let (o, si, c, dr) = (d.obs, self.model.state as usize, d.choices, d.drive);
+        let log_std_range = self.model.tensors()[8].range();
+        let Self { model, env, rng, scratch, obs_last, env_state, crit_last, mask, terminated, truncated, .. } = self;
+        a.obs[..n * o].copy_from_slice(obs_last);
+        a.state[..n * si].copy_from_slice(crit_last);
+        for (dst, &m) in a.mask[..n * c].iter_mut().zip(mask.iter()) {
+            *dst = m as f32;
+        }
+        for t in 0..t_n {
+            acting.refresh()?;
+            a.policy_version[t] = acting.version() as f32;
+            let w = acting.weights();
+            let rows = t * n..(t + 1) * n;
+            kernel::forward(
+                model,
+                w,
+                &a.obs[t * n * o..(t + 1) * n * o],
+                n,
+                scratch,
+                &mut self.logits,
+                &mut self.mean,
+            )?;
+            kernel::value(model, w, &a.state[t * n * si..(t + 1) * n * si], n, scratch, &mut a.value[rows.clone()])?;
+            kernel::sample(
+                model,
+                &self.logits,
+                &self.mean,
+                &w[log_std_range.clone()],
+                mask,
+                rng,
+                &mut self.choice,
+                &mut a.drive[t * n * dr..(t + 1) * n * dr],
+                &mut a.logp[rows.clone()],
+            )?;
+            for (dst, &ch) in a.choice[rows.clone()].iter_mut().zip(&self.choice) {
+                *dst = ch as f32;
+            }
+            a.active[rows.clone()].fill(1.0);
+            let next_obs: &mut [f32] =
+                if t + 1 < t_n { &mut a.obs[(t + 1) * n * o..(t + 2) * n * o] } else { &mut obs_last[..] };
+            env.step(
+                Actions { choice: &self.choice, drive: &a.drive[t * n * dr..(t + 1) * n * dr] },
+                &mut StepOut {
+                    obs: next_obs,
+                    state: env_state,
+                    mask,
+                    reward: &mut a.reward[rows.clone()],
+                    terms: &mut a.terms[t * n * N_TERMS..(t + 1) * n * N_TERMS],
+                    terminated,
+                    truncated,
+                },
+            )?;
+            for (dst, &f) in a.done[t * e_n..(t + 1) * e_n].iter_mut().zip(terminated.iter()) {
+                *dst = f as f32;
+            }
+            for (dst, &f) in a.truncated[t * e_n..(t + 1) * e_n].iter_mut().zip(truncated.iter()) {
+                *dst = f as f32;
+            }
+            if t + 1 < t_n {
+                critic_inputs(env_state, e_n, d.n_robots, &mut a.state[(t + 1) * n * si..(t + 2) * n * si]);
+                for (dst, &m) in a.mask[(t + 1) * n * c..(t + 2) * n * c].iter_mut().zip(mask.iter()) {
+                    *dst = m as f32;
+                }
+            } else {
+                critic_inputs(env_state, e_n, d.n_robots, crit_last);
+            }
+            for &e in env.finished() {
+                let stat = episode_stat(
+                    env.last_episode(e),
+                    self.actor_id,
+                    self.incarnation,
+                    e,
+                    acting.version(),
+                    self.episodes,
+                );
+                acting.episode(&stat)?;
+                self.episodes += 1;
+            }
+            self.steps += 1;
+        }
+        a.next_state.copy_from_slice(crit_last);
+        kernel::value(model, acting.weights(), crit_last, n, scratch, a.next_value)?;
+        Ok(())
+    }
+}
+
+/// The actor process's [`Acting`]: weights from the learner over iceoryx2 (hot swaps between
+/// steps), episodes to the episode service.
+struct IpcActing<'a> {
+    sub: &'a WeightsSubscriber,
+    current: WeightsSample,
+    episodes: &'a EpisodePublisher,
+    swaps: u64,
+    /// `(version, unix ns the learner published it, unix ns it first acted)` per swap, when
+    /// `--swap-log` asks for it.
+    log: Option<Vec<(u64, u64, u64)>>,
+}
+
+impl Acting for IpcActing<'_> {
+    fn refresh(&mut self) -> Result<(), ActorError> {
+        if self.sub.has_new()?
+            && let Some(w) = self.sub.latest()?
+        {
+            if w.version() != self.current.version() {
+                self.swaps += 1;
+                if let Some(log) = &mut self.log {
+                    log.push((w.version(), w.header().published_unix_ns, unix_ns()));
+                }
+            }
+            self.current = w;
+        }
+        Ok(())
+    }
+
+    fn version(&self) -> u64 {
+        self.current.version()
+    }
+
+    fn weights(&self) -> &[f32] {
+        self.current.weights()
+    }
+
+    fn episode(&mut self, stat: &EpisodeStat) -> Result<(), ActorError> {
+        self.episodes.send(stat)?;
+        Ok(())
+    }
+}
+
+/// Writes the `--swap-log` file: one JSON object with the steps taken, the time spent acting
+/// (loaning, stepping and sending chunks; pauses excluded) and, for each weights version after
+/// the first, `[version, published unix ns (from its header), unix ns of its first step]`.
+fn write_swap_log(
+    path: &std::path::Path,
+    args: &ActorArgs,
+    report: &ActorReport,
+    acting_s: f64,
+    log: &[(u64, u64, u64)],
+) -> Result<(), ActorError> {
+    let mut text = format!(
+        "{{\"actor\":{},\"steps\":{},\"chunks\":{},\"acting_s\":{acting_s},\"first_acted\":[",
+        args.actor_id, report.steps, report.chunks
+    );
+    for (i, (v, published, acted)) in log.iter().enumerate() {
+        text.push_str(&format!("{}[{v},{published},{acted}]", if i > 0 { "," } else { "" }));
+    }
+    text.push_str("]}\n");
+    std::fs::write(path, text).map_err(|e| ActorError::Args(format!("cannot write --swap-log {}: {e}", path.display())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sitecrew_ipc_schema::{Field, RolloutLayout};
+
+    /// Fixed weights, no IPC; counts what the stepper asks for.
+    struct Fixed {
+        weights: Vec<f32>,
+        refreshes: u64,
+        episodes: u64,
+    }
+
+    impl Acting for Fixed {
+        fn refresh(&mut self) -> Result<(), ActorError> {
+            self.refreshes += 1;
+            Ok(())
+        }
+        fn version(&self) -> u64 {
+            7
+        }
+        fn weights(&self) -> &[f32] {
+            &self.weights
+        }
+        fn episode(&mut self, _: &EpisodeStat) -> Result<(), ActorError> {
+            self.episodes += 1;
+            Ok(())
+        }
+    }
+
+    /// `loan_for_overwrite` hands out chunks with stale contents: `fill` must write every float
+    /// of the layout, every time.
+    #[test]
+    fn fill_writes_every_float_of_the_chunk() {
+        let scenario = Scenario::load("default").unwrap();
+        let mut st = Stepper::new(scenario, 3, 4, 16, 5, 1, 0).unwrap();
+        let layout = RolloutLayout::new(st.rollout_dims()).unwrap();
+        let weights = (0..st.model().total_len()).map(|i| 0.05 * (i as f32 * 0.37).sin()).collect();
+        let mut acting = Fixed { weights, refreshes: 0, episodes: 0 };
+        let mut buf = vec![f32::NAN; layout.len()];
+        for round in 1..=3 {
+            buf.fill(f32::NAN);
+            st.fill(&mut layout.arrays_mut(&mut buf), &mut acting).unwrap();
+            let left: Vec<&str> = Field::ALL
+                .iter()
+                .filter(|f| buf[layout.range(**f)].iter().any(|v| v.is_nan()))
+                .map(|f| f.name())
+                .collect();
+            assert!(left.is_empty(), "round {round}: fields not written: {left:?}");
+            assert!(buf[layout.range(Field::PolicyVersion)].iter().all(|&v| v == 7.0));
+            assert!(buf[layout.range(Field::Active)].iter().all(|&v| v == 1.0));
+        }
+        // One refresh per step (hot swaps only between steps), steps counted.
+        assert_eq!((acting.refreshes, st.steps), (12, 12));
+        assert_eq!(st.robot_steps_per_chunk(), 4 * 3 * 3);
     }
 }
