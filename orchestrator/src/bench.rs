@@ -7,15 +7,24 @@
 //!   update for given network shapes, median over runs.
 //! - `bench train`: the whole training loop (`sitecrew train` with real processes) for a while,
 //!   reporting env frames per second consumed by the learner.
+//! - `bench collect`: rollout collection through iceoryx2 (2 real actor processes into the
+//!   learner's `--sink` mode) ÷ the same envs and policy stepped in this process without IPC
+//!   (one thread per actor, plain local buffers of the same layout), in interleaved windows.
+//! - `bench swap`: hot-swap latency, from the sink publishing a weights version to every actor
+//!   acting on it.
 
 use std::time::{Duration, Instant};
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use serde_json::json;
+use sitecrew_actor::process::{Acting, ActorError, Stepper};
 use sitecrew_env::policy::Policy;
 use sitecrew_env::policy::random::RandomPolicy;
 use sitecrew_env::{Actions, Buffers, Scenario, VecEnv};
+use sitecrew_ipc_schema::control::{ALL_ACTORS, LEARNER};
+use sitecrew_ipc_schema::weights::unix_ns;
+use sitecrew_ipc_schema::{Command as Ctl, ControlPublisher, EpisodeStat, IpcContext, ModelDims, RolloutDims};
 
 /// What to measure.
 #[derive(Subcommand)]
@@ -26,6 +35,10 @@ pub enum BenchWhat {
     Learner(LearnerBenchArgs),
     /// Env frames per second of the whole training loop (real processes).
     Train(TrainBenchArgs),
+    /// Collection through iceoryx2 (actor processes → sink) ÷ the same loop without IPC.
+    Collect(CollectBenchArgs),
+    /// Hot-swap latency: weights published → every actor acting on them.
+    Swap(SwapBenchArgs),
 }
 
 /// Arguments of `sitecrew bench learner`.
@@ -103,12 +116,72 @@ pub struct EnvBenchArgs {
     json: bool,
 }
 
+/// Arguments of `sitecrew bench collect`.
+#[derive(Args)]
+pub struct CollectBenchArgs {
+    /// Embedded scenario name or path to a scenario TOML file.
+    #[arg(long, default_value = "default")]
+    scenario: String,
+    /// Environments per actor.
+    #[arg(long, default_value_t = 32)]
+    envs_per_actor: usize,
+    /// Steps per rollout chunk (T).
+    #[arg(long, default_value_t = 32)]
+    steps: usize,
+    /// Actor processes (and threads of the loop without IPC).
+    #[arg(long, default_value_t = 2)]
+    actors: usize,
+    /// Seconds of timed windows, both sides together (warm-up and pauses come on top).
+    #[arg(long, default_value_t = 20.0)]
+    seconds: f64,
+    /// Timed windows per side; the medians are compared.
+    #[arg(long, default_value_t = 5)]
+    windows: usize,
+    /// Seed (as `sitecrew train --seed`).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Arguments of `sitecrew bench swap`.
+#[derive(Args)]
+pub struct SwapBenchArgs {
+    /// Embedded scenario name or path to a scenario TOML file.
+    #[arg(long, default_value = "default")]
+    scenario: String,
+    /// Environments per actor.
+    #[arg(long, default_value_t = 32)]
+    envs_per_actor: usize,
+    /// Steps per rollout chunk (T).
+    #[arg(long, default_value_t = 32)]
+    steps: usize,
+    /// Actor processes.
+    #[arg(long, default_value_t = 2)]
+    actors: usize,
+    /// Seconds to run (the first second is warm-up).
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// The sink publishes a new weights version every this many milliseconds.
+    #[arg(long, default_value_t = 20.0)]
+    publish_every_ms: f64,
+    /// Seed (as `sitecrew train --seed`).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
 /// Runs `sitecrew bench`.
 pub fn run(what: BenchWhat) -> Result<()> {
     match what {
         BenchWhat::Env(args) => bench_env(args),
         BenchWhat::Learner(args) => bench_learner(args),
         BenchWhat::Train(args) => bench_train(args),
+        BenchWhat::Collect(args) => bench_collect(args),
+        BenchWhat::Swap(args) => bench_swap(args),
     }
 }
 
@@ -249,6 +322,546 @@ fn bench_train(args: TrainBenchArgs) -> Result<()> {
             "train: {frames_per_s:.0} env frames/s consumed by the learner ({} s, {} actors)",
             elapsed.round(),
             args.actors
+        );
+    }
+    Ok(())
+}
+
+/// The bus of a benchmark: the learner in `--sink` mode and `actors` actor processes (`sitecrew
+/// actor`, started as `sitecrew train` starts them) on a fresh run prefix, with a control
+/// publisher. Dropping it kills what still runs and removes the run's shared memory and files.
+struct Bus {
+    run_id: String,
+    dir: std::path::PathBuf,
+    control: ControlPublisher,
+    sink: Option<std::process::Child>,
+    actors: Vec<std::process::Child>,
+    _ctx: IpcContext,
+}
+
+/// What the sink wrote when it stopped (`sink.json`).
+struct SinkReport {
+    chunks: serde_json::Value,
+    /// `(actor, seq, unix ns)` of every valid chunk, in arrival order.
+    arrivals: Vec<(u64, u64, u64)>,
+    /// `(version, unix ns)` of every weights version published after the first.
+    published: Vec<(u64, u64)>,
+}
+
+impl Bus {
+    #[allow(clippy::too_many_arguments)]
+    fn start(
+        name: &str,
+        scenario: &str,
+        model: ModelDims,
+        rdims: RolloutDims,
+        actors: usize,
+        seed: u64,
+        publish_every_ms: Option<f64>,
+        swap_logs: bool,
+    ) -> Result<Self> {
+        use std::os::unix::process::CommandExt;
+        let run_id = format!("{name}{:x}-{}", unix_ns() / 1_000_000 % (1 << 32), std::process::id());
+        let dir = std::env::temp_dir().join(format!("sitecrew-bench-{run_id}"));
+        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let ctx = IpcContext::new(&run_id)?;
+        let control = ControlPublisher::new(&ctx)?;
+        let exe = std::env::current_exe().context("cannot find the sitecrew executable")?;
+        let spawn = |args: Vec<String>, log: &str| -> Result<std::process::Child> {
+            let path = dir.join(log);
+            let file = std::fs::File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+            std::process::Command::new(&exe)
+                .args(&args)
+                .stdin(std::process::Stdio::null())
+                .stdout(file.try_clone()?)
+                .stderr(file)
+                .process_group(0)
+                .spawn()
+                .with_context(|| format!("cannot start `sitecrew {}`", args[0]))
+        };
+        let mut bus =
+            Self { run_id: run_id.clone(), dir: dir.clone(), control, sink: None, actors: Vec::new(), _ctx: ctx };
+        let s = |v: &dyn ToString| v.to_string();
+        let mut sink_args: Vec<String> = vec!["learner".into(), "--sink".into(), "--run".into(), run_id.clone()];
+        sink_args.extend(["--run-dir".into(), dir.display().to_string(), "--seed".into(), s(&seed)]);
+        for (k, v) in [
+            ("--obs", model.obs),
+            ("--state", model.state),
+            ("--hidden", model.hidden),
+            ("--choices", model.choices),
+            ("--drive", model.drive),
+            ("--steps", rdims.steps),
+            ("--envs", rdims.envs),
+            ("--robots", rdims.robots),
+            ("--terms", rdims.terms),
+        ] {
+            sink_args.extend([k.to_string(), s(&v)]);
+        }
+        if let Some(ms) = publish_every_ms {
+            sink_args.extend(["--publish-every-ms".into(), s(&ms)]);
+        }
+        bus.sink = Some(spawn(sink_args, "learner.log")?);
+        for i in 0..actors {
+            let mut a: Vec<String> = vec!["actor".into(), "--run".into(), run_id.clone(), "--actor-id".into(), s(&i)];
+            a.extend(["--scenario".into(), scenario.to_string(), "--envs".into(), s(&rdims.envs)]);
+            a.extend(["--steps".into(), s(&rdims.steps), "--hidden".into(), s(&model.hidden)]);
+            a.extend(["--seed".into(), s(&actor_seed(seed, i))]);
+            if swap_logs {
+                a.extend(["--swap-log".into(), dir.join(format!("swap-{i}.json")).display().to_string()]);
+            }
+            let child = spawn(a, &format!("actor-{i}.log"))?;
+            bus.actors.push(child);
+        }
+        Ok(bus)
+    }
+
+    /// Fails if a process has exited (naming it and its log).
+    fn check_alive(&mut self) -> Result<()> {
+        let dir = self.dir.display().to_string();
+        if let Some(Ok(Some(st))) = self.sink.as_mut().map(|c| c.try_wait()) {
+            bail!("the sink exited ({st}): {}", log_tail(&self.dir.join("learner.log")).unwrap_or(dir));
+        }
+        for (i, c) in self.actors.iter_mut().enumerate() {
+            if let Ok(Some(st)) = c.try_wait() {
+                bail!("actor {i} exited ({st}): {}", log_tail(&self.dir.join(format!("actor-{i}.log"))).unwrap_or(dir));
+            }
+        }
+        Ok(())
+    }
+
+    /// CPU time (ns) used so far by the actors and by the sink, every thread.
+    fn cpu_ns(&self) -> (u64, u64) {
+        (self.actors.iter().map(|c| proc_cpu_ns(c.id())).sum(), self.sink.as_ref().map_or(0, |c| proc_cpu_ns(c.id())))
+    }
+
+    /// Sends `command` to every actor.
+    fn actors_do(&mut self, command: Ctl) -> Result<()> {
+        self.control.send(command, ALL_ACTORS)?;
+        Ok(())
+    }
+
+    /// Sleeps `d`, keeping the control connections up to date and watching the processes.
+    fn sleep(&mut self, d: Duration) -> Result<()> {
+        let end = Instant::now() + d;
+        loop {
+            self.check_alive()?;
+            self.control.update_connections()?;
+            let left = end.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(());
+            }
+            std::thread::sleep(left.min(Duration::from_millis(20)));
+        }
+    }
+
+    /// Stops the actors, then the sink (which takes in their last chunks), and reads its report.
+    fn stop(&mut self) -> Result<SinkReport> {
+        self.check_alive()?;
+        self.actors_do(Ctl::Stop)?;
+        let mut actors = std::mem::take(&mut self.actors);
+        for (i, c) in actors.iter_mut().enumerate() {
+            self.wait_exit(c, &format!("actor {i}"), &format!("actor-{i}.log"))?;
+        }
+        self.control.send(Ctl::Stop, LEARNER)?;
+        if let Some(mut c) = self.sink.take() {
+            self.wait_exit(&mut c, "sink", "learner.log")?;
+        }
+        let path = self.dir.join("sink.json");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("the sink wrote no {}", path.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+        let triples = |key: &str| -> Vec<Vec<u64>> {
+            v[key].as_array().map_or(Vec::new(), |a| {
+                a.iter()
+                    .map(|x| x.as_array().map_or(Vec::new(), |x| x.iter().filter_map(|n| n.as_u64()).collect()))
+                    .collect()
+            })
+        };
+        let arrivals = triples("arrivals").into_iter().filter(|t| t.len() == 3).map(|t| (t[0], t[1], t[2])).collect();
+        let published = triples("published").into_iter().filter(|t| t.len() == 2).map(|t| (t[0], t[1])).collect();
+        Ok(SinkReport { chunks: v["chunks"].clone(), arrivals, published })
+    }
+
+    fn wait_exit(&mut self, c: &mut std::process::Child, name: &str, log: &str) -> Result<()> {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            match c.try_wait()? {
+                Some(st) if st.success() => return Ok(()),
+                Some(st) => bail!(
+                    "the {name} failed ({st}): {}",
+                    log_tail(&self.dir.join(log)).unwrap_or_else(|| self.dir.display().to_string())
+                ),
+                None if Instant::now() > deadline => {
+                    let _ = c.kill();
+                    let _ = c.wait();
+                    bail!("the {name} did not stop within 20 s");
+                }
+                None => {
+                    let _ = self.control.update_connections();
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Bus {
+    fn drop(&mut self) {
+        for c in self.actors.iter_mut().chain(self.sink.as_mut()) {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        if let Err(e) = sitecrew_ipc_schema::cleanup(&self.run_id) {
+            eprintln!("warning: cleanup of run {} failed: {e}", self.run_id);
+        }
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// CPU time (ns) of every thread of process `pid` so far, from `/proc/<pid>/task/*/schedstat`
+/// (0 when unreadable, e.g. not on Linux).
+fn proc_cpu_ns(pid: u32) -> u64 {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return 0 };
+    tasks.flatten().map(|t| schedstat_ns(&t.path().join("schedstat"))).sum()
+}
+
+/// The first field of a `schedstat` file: nanoseconds on a CPU.
+fn schedstat_ns(path: &std::path::Path) -> u64 {
+    std::fs::read_to_string(path).ok().and_then(|s| s.split_whitespace().next()?.parse().ok()).unwrap_or(0)
+}
+
+/// The 1-minute load average (NaN when unreadable): how busy the machine was.
+fn loadavg() -> f64 {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+/// The last lines of a process log, for an error message.
+fn log_tail(path: &std::path::Path) -> Option<String> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let lines: Vec<&str> = text.lines().collect();
+    Some(format!("{}:\n{}", path.display(), lines[lines.len().saturating_sub(8)..].join("\n")))
+}
+
+/// The seed `sitecrew train` gives actor `i`.
+fn actor_seed(seed: u64, i: usize) -> u64 {
+    seed.wrapping_mul(1000) + i as u64
+}
+
+/// [`Acting`] without IPC: the initial weights in a local buffer, never swapped; episodes counted.
+struct LocalActing {
+    weights: Vec<f32>,
+    episodes: u64,
+}
+
+impl Acting for LocalActing {
+    fn refresh(&mut self) -> Result<(), ActorError> {
+        Ok(())
+    }
+
+    fn version(&self) -> u64 {
+        0
+    }
+
+    fn weights(&self) -> &[f32] {
+        &self.weights
+    }
+
+    fn episode(&mut self, stat: &EpisodeStat) -> Result<(), ActorError> {
+        std::hint::black_box(stat);
+        self.episodes += 1;
+        Ok(())
+    }
+}
+
+/// One side of the no-IPC loop: a stepper, its acting and a local chunk buffer.
+struct Local {
+    stepper: Stepper,
+    acting: LocalActing,
+    buf: Vec<f32>,
+}
+
+/// What one window of the no-IPC loop did.
+struct LocalWindow {
+    /// Robot-steps per second, every thread together.
+    rate: f64,
+    /// Robot-steps per CPU second.
+    per_cpu_s: f64,
+    /// Mean seconds per chunk.
+    chunk_s: f64,
+}
+
+/// Runs every local side on its own thread for `window`, whole chunks only.
+fn local_window(locals: &mut [Local], window: Duration) -> Result<LocalWindow> {
+    let results: Vec<Result<(u64, f64, u64), ActorError>> = std::thread::scope(|s| {
+        let handles: Vec<_> = locals
+            .iter_mut()
+            .map(|l| {
+                s.spawn(move || {
+                    let layout = sitecrew_ipc_schema::RolloutLayout::new(l.stepper.rollout_dims())?;
+                    let me = std::path::Path::new("/proc/thread-self/schedstat");
+                    let cpu0 = schedstat_ns(me);
+                    let start = Instant::now();
+                    let mut chunks = 0u64;
+                    while start.elapsed() < window {
+                        l.stepper.fill(&mut layout.arrays_mut(&mut l.buf), &mut l.acting)?;
+                        std::hint::black_box(&l.buf);
+                        chunks += 1;
+                    }
+                    Ok((chunks, start.elapsed().as_secs_f64(), schedstat_ns(me).saturating_sub(cpu0)))
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().expect("a bench thread panicked")).collect()
+    });
+    let per_chunk = locals.first().map_or(0, |l| l.stepper.robot_steps_per_chunk()) as f64;
+    let (mut rate, mut chunk_s, mut steps, mut cpu_ns) = (0.0, 0.0, 0.0, 0u64);
+    for r in &results {
+        let (chunks, secs, cpu) = r.as_ref().map_err(|e| anyhow::anyhow!("local stepping: {e}"))?;
+        rate += *chunks as f64 * per_chunk / secs;
+        chunk_s += secs / (*chunks).max(1) as f64 / results.len() as f64;
+        steps += *chunks as f64 * per_chunk;
+        cpu_ns += cpu;
+    }
+    Ok(LocalWindow { rate, per_cpu_s: steps / (cpu_ns as f64 * 1e-9), chunk_s })
+}
+
+fn median(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+/// The nearest-rank `q` quantile of sorted values.
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = (q * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+fn bench_collect(args: CollectBenchArgs) -> Result<()> {
+    if !(args.seconds.is_finite() && args.seconds > 0.0) || args.windows == 0 || args.actors == 0 {
+        bail!("--seconds, --windows and --actors must be positive");
+    }
+    let scenario = Scenario::load(&args.scenario)?;
+    let robots = scenario.robots.len();
+    let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, args.envs_per_actor, args.steps, 64)?;
+    let window = Duration::from_secs_f64(args.seconds / (2 * args.windows) as f64);
+    // The no-IPC side: the same envs (seeds of actors 0, 1, …), the sink's initial weights.
+    let weights =
+        sitecrew_learner::ppo::Ppo::new(model, sitecrew_learner::ppo::PpoConfig::default(), args.seed)?.weights();
+    let layout = sitecrew_ipc_schema::RolloutLayout::new(rdims)?;
+    let mut locals = (0..args.actors)
+        .map(|i| {
+            let stepper = Stepper::new(
+                scenario.clone(),
+                args.envs_per_actor,
+                args.steps,
+                model.hidden,
+                actor_seed(args.seed, i),
+                i as u32,
+                0,
+            )?;
+            Ok(Local {
+                stepper,
+                acting: LocalActing { weights: weights.clone(), episodes: 0 },
+                buf: vec![0.0; layout.len()],
+            })
+        })
+        .collect::<Result<Vec<_>, ActorError>>()?;
+    let mut bus = Bus::start("bc", &args.scenario, model, rdims, args.actors, args.seed, None, false)?;
+    // Warm-up of both sides; the local one also gives the chunk time, which bounds how long an
+    // actor takes to notice a pause (it looks between chunks).
+    bus.sleep(Duration::from_secs_f64(1.5).max(window))?;
+    bus.actors_do(Ctl::Pause)?;
+    bus.sleep(Duration::from_millis(200))?;
+    let load_before = loadavg();
+    let chunk_s = local_window(&mut locals, window.min(Duration::from_millis(500)))?.chunk_s;
+    let settle = Duration::from_secs_f64((3.0 * chunk_s).max(0.05));
+    let (mut local_rates, mut local_cpu) = (Vec::new(), Vec::new());
+    // Per IPC window: resume time, pause time, settled time (every actor idle again), CPU ns.
+    let mut ipc_spans = Vec::new();
+    for _ in 0..args.windows {
+        let l = local_window(&mut locals, window)?;
+        local_rates.push(l.rate);
+        local_cpu.push(l.per_cpu_s);
+        let cpu0 = bus.cpu_ns();
+        let from = unix_ns();
+        bus.actors_do(Ctl::Resume)?;
+        bus.sleep(window)?;
+        let to = unix_ns();
+        bus.actors_do(Ctl::Pause)?;
+        bus.sleep(settle)?;
+        let cpu1 = bus.cpu_ns();
+        ipc_spans.push((from, to, unix_ns(), cpu1.0.saturating_sub(cpu0.0), cpu1.1.saturating_sub(cpu0.1)));
+    }
+    let load_after = loadavg();
+    let sink = bus.stop()?;
+    let per_chunk = (rdims.steps * rdims.envs * rdims.robots) as f64;
+    let (mut ipc_rates, mut ipc_cpu) = (Vec::new(), Vec::new());
+    let sink_share = ipc_spans.iter().map(|s| s.4).sum::<u64>() as f64
+        / ipc_spans.iter().map(|s| s.3 + s.4).sum::<u64>().max(1) as f64;
+    for (w, &(from, to, settled, actors_ns, sink_ns)) in ipc_spans.iter().enumerate() {
+        let cpu_ns = actors_ns + sink_ns;
+        // Actors start fresh chunks on resume and finish the one in hand after the pause: the
+        // CPU of the span went into the chunks that arrived in it.
+        let all = sink.arrivals.iter().filter(|x| (from..=settled).contains(&x.2)).count();
+        ipc_cpu.push(all as f64 * per_chunk / (cpu_ns as f64 * 1e-9));
+        let mut rate = 0.0;
+        for a in 0..args.actors as u64 {
+            let t: Vec<u64> =
+                sink.arrivals.iter().filter(|x| x.0 == a && (from..=to).contains(&x.2)).map(|x| x.2).collect();
+            if t.len() < 3 {
+                bail!(
+                    "actor {a} sent {} chunks in IPC window {w} ({:.2} s); give more --seconds",
+                    t.len(),
+                    window.as_secs_f64()
+                );
+            }
+            rate += (t.len() - 1) as f64 * per_chunk / ((t[t.len() - 1] - t[0]) as f64 * 1e-9);
+        }
+        ipc_rates.push(rate);
+    }
+    let (ipc, local) = (median(&ipc_rates), median(&local_rates));
+    let paired: Vec<f64> = ipc_rates.iter().zip(&local_rates).map(|(i, l)| i / l).collect();
+    let cpu_ratio = median(&ipc_cpu) / median(&local_cpu);
+    let out = json!({
+        "bench": "collect",
+        "scenario": scenario.name,
+        "actors": args.actors,
+        "envs_per_actor": args.envs_per_actor,
+        "steps": args.steps,
+        "robots": robots,
+        "window_s": window.as_secs_f64(),
+        "ratio": ipc / local,
+        "ipc_robot_steps_per_s": ipc,
+        "ipc_env_frames_per_s": ipc / robots as f64,
+        "local_robot_steps_per_s": local,
+        "local_env_frames_per_s": local / robots as f64,
+        "windows_ipc_robot_steps_per_s": ipc_rates,
+        "windows_local_robot_steps_per_s": local_rates,
+        "windows_ratio": paired,
+        "median_windows_ratio": median(&paired),
+        "cpu_ratio": cpu_ratio,
+        "ipc_robot_steps_per_cpu_s": median(&ipc_cpu),
+        "local_robot_steps_per_cpu_s": median(&local_cpu),
+        "sink_cpu_share": sink_share,
+        "local_chunk_ms": chunk_s * 1e3,
+        "loadavg": [load_before, load_after],
+        "chunks": sink.chunks,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!(
+            "collect: ratio {:.3} (per CPU second {cpu_ratio:.3}) — through iceoryx2 {:.0} env frames/s ({:.0} robot-steps/s), without IPC {:.0} ({:.0}); {} actors × {} envs, median of {} windows of {:.1} s",
+            ipc / local,
+            ipc / robots as f64,
+            ipc,
+            local / robots as f64,
+            local,
+            args.actors,
+            args.envs_per_actor,
+            args.windows,
+            window.as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+fn bench_swap(args: SwapBenchArgs) -> Result<()> {
+    if !(args.seconds.is_finite() && args.seconds > 1.0) || args.actors == 0 {
+        bail!("--seconds must be more than 1 (the first second is warm-up) and --actors positive");
+    }
+    if !(args.publish_every_ms.is_finite() && args.publish_every_ms > 0.0) {
+        bail!("--publish-every-ms must be positive");
+    }
+    let scenario = Scenario::load(&args.scenario)?;
+    let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, args.envs_per_actor, args.steps, 64)?;
+    let mut bus =
+        Bus::start("bs", &args.scenario, model, rdims, args.actors, args.seed, Some(args.publish_every_ms), true)?;
+    bus.sleep(Duration::from_secs_f64(args.seconds))?;
+    let stop_ns = unix_ns();
+    let sink = bus.stop()?;
+    // Per actor: version → (published by the header, first acted); and its mean time per step.
+    let mut first: Vec<std::collections::HashMap<u64, (u64, u64)>> = Vec::new();
+    let mut step_ms = Vec::new();
+    for i in 0..args.actors {
+        let path = bus.dir.join(format!("swap-{i}.json"));
+        let text = std::fs::read_to_string(&path).with_context(|| format!("actor {i} wrote no {}", path.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+        let steps = v["steps"].as_f64().unwrap_or(0.0);
+        step_ms.push(v["acting_s"].as_f64().unwrap_or(f64::NAN) * 1e3 / steps.max(1.0));
+        let map = v["first_acted"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .filter_map(|p| Some((p.get(0)?.as_u64()?, (p.get(1)?.as_u64()?, p.get(2)?.as_u64()?))))
+                    .collect()
+            })
+            .unwrap_or_default();
+        first.push(map);
+    }
+    // Versions the sink published once every actor was acting (+ 1 s of warm-up), and not in
+    // the last 100 ms before the stop. Latency: the last actor's first step on it − the publish
+    // time in its header.
+    let ready = first.iter().map(|m| m.values().map(|t| t.1).min().unwrap_or(u64::MAX)).max().unwrap_or(u64::MAX);
+    let (lo, hi) = (ready.saturating_add(1_000_000_000), stop_ns.saturating_sub(100_000_000));
+    let mut lat = Vec::new();
+    let mut skipped = 0u64;
+    for &(v, _) in sink.published.iter().filter(|p| (lo..hi).contains(&p.1)) {
+        match first.iter().map(|m| m.get(&v).copied()).collect::<Option<Vec<(u64, u64)>>>() {
+            Some(times) => {
+                let published = times[0].0;
+                if times.iter().any(|t| t.0 != published) {
+                    bail!("the actors saw different publish times for weights version {v}");
+                }
+                let last = times.iter().map(|t| t.1).max().unwrap_or(published);
+                lat.push(last.saturating_sub(published) as f64 * 1e-6);
+            }
+            None => skipped += 1,
+        }
+    }
+    if lat.is_empty() {
+        bail!("no weights version was acted on by every actor after the warm-up; give more --seconds");
+    }
+    lat.sort_by(f64::total_cmp);
+    let env_step_ms = step_ms.iter().sum::<f64>() / step_ms.len() as f64;
+    let (p50, p99) = (quantile(&lat, 0.5), quantile(&lat, 0.99));
+    let out = json!({
+        "bench": "swap",
+        "scenario": scenario.name,
+        "actors": args.actors,
+        "envs_per_actor": args.envs_per_actor,
+        "publish_every_ms": args.publish_every_ms,
+        "versions": lat.len(),
+        "skipped": skipped,
+        "p50_ms": p50,
+        "p90_ms": quantile(&lat, 0.9),
+        "p99_ms": p99,
+        "max_ms": lat[lat.len() - 1],
+        "mean_ms": lat.iter().sum::<f64>() / lat.len() as f64,
+        "env_step_ms": env_step_ms,
+        "actor_step_ms": step_ms,
+        "target_p99_ms": 1.0 + env_step_ms,
+        "chunks": sink.chunks,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!(
+            "swap: publish → every actor acting: p50 {p50:.3} ms, p99 {p99:.3} ms over {} versions ({skipped} skipped); env step {env_step_ms:.3} ms, target p99 ≤ {:.3} ms",
+            lat.len(),
+            1.0 + env_step_ms
         );
     }
     Ok(())

@@ -1,0 +1,57 @@
+//! The bus benchmarks run end to end for a few seconds: `sitecrew bench collect` (iceoryx2 with
+//! real actor processes into the learner's sink ÷ the same loop without IPC) and `sitecrew bench
+//! swap` (weights published → every actor acting on them). They check that the figures exist and
+//! are sane and that nothing was lost — not the targets, which a shared CI machine cannot hold.
+
+use std::process::Command;
+
+use serde_json::Value;
+
+fn bench(args: &[&str]) -> Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_sitecrew")).arg("bench").args(args).output().expect("sitecrew runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "sitecrew bench {args:?} failed:\n{stderr}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout.lines().rev().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no JSON:\n{stdout}"));
+    serde_json::from_str(line).expect("the report is JSON")
+}
+
+fn num(v: &Value, key: &str) -> f64 {
+    v[key].as_f64().unwrap_or_else(|| panic!("`{key}` is missing or not a number in {v}"))
+}
+
+fn no_chunk_lost(v: &Value) {
+    let c = &v["chunks"];
+    for key in ["rejected", "duplicates", "missing"] {
+        assert_eq!(c[key], 0, "{key}: {v}");
+    }
+    assert!(c["received"].as_u64().unwrap_or(0) > 0, "{v}");
+    assert_eq!(c["received"], c["used"], "{v}");
+}
+
+#[test]
+fn bench_collect_reports_a_ratio_of_two_throughputs() {
+    let v = bench(&["collect", "--envs-per-actor", "8", "--steps", "8", "--seconds", "2", "--windows", "2", "--json"]);
+    let ratio = num(&v, "ratio");
+    assert!(ratio.is_finite() && ratio > 0.0, "{v}");
+    for key in ["ipc_robot_steps_per_s", "local_robot_steps_per_s", "ipc_env_frames_per_s", "local_env_frames_per_s"] {
+        let x = num(&v, key);
+        assert!(x.is_finite() && x > 1000.0, "{key}: {v}");
+    }
+    let robots = num(&v, "robots");
+    assert!((num(&v, "ipc_robot_steps_per_s") / num(&v, "ipc_env_frames_per_s") - robots).abs() < 1e-6, "{v}");
+    assert_eq!(v["windows_ipc_robot_steps_per_s"].as_array().map(Vec::len), Some(2), "{v}");
+    assert!(num(&v, "cpu_ratio") > 0.0, "{v}");
+    no_chunk_lost(&v);
+}
+
+#[test]
+fn bench_swap_reports_latency_percentiles() {
+    let v = bench(&["swap", "--envs-per-actor", "8", "--steps", "8", "--seconds", "2.5", "--json"]);
+    let (p50, p99, step) = (num(&v, "p50_ms"), num(&v, "p99_ms"), num(&v, "env_step_ms"));
+    assert!(p50.is_finite() && p50 >= 0.0 && p99 >= p50 && num(&v, "max_ms") >= p99, "{v}");
+    assert!(step.is_finite() && step > 0.0, "{v}");
+    // 1.4 s of publishing every 20 ms after the warm-up: dozens of versions, each acted on.
+    assert!(num(&v, "versions") >= 10.0, "{v}");
+    no_chunk_lost(&v);
+}
