@@ -483,9 +483,39 @@ pub fn sink(args: &LearnerArgs) -> Result<(), LearnerError> {
 }
 
 /// Whether every value is finite (neither NaN nor ±∞): the same test as `f32::is_finite`,
-/// branch-free so that the compiler vectorizes it. A value is not finite when its exponent bits
-/// are all ones; adding one to such an exponent carries into the sign bit, and only then.
+/// branch-free so that the compiler vectorizes it, with AVX-512 or AVX2 when the CPU has them
+/// (the sink reads every chunk, 1.9 MB in the default run, right after an actor on another core
+/// wrote it). A value is not finite when its exponent bits are all ones; adding one to such an
+/// exponent carries into the sign bit, and only then.
 pub fn all_finite(xs: &[f32]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F.
+            return unsafe { all_finite_avx512(xs) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2.
+            return unsafe { all_finite_avx2(xs) };
+        }
+    }
+    all_finite_portable(xs)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn all_finite_avx512(xs: &[f32]) -> bool {
+    all_finite_portable(xs)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn all_finite_avx2(xs: &[f32]) -> bool {
+    all_finite_portable(xs)
+}
+
+#[inline(always)]
+fn all_finite_portable(xs: &[f32]) -> bool {
     const EXP: u32 = 0x7f80_0000;
     const ONE: u32 = 0x0080_0000;
     xs.chunks(8192)
@@ -602,6 +632,8 @@ mod tests {
 
     #[test]
     fn all_finite_agrees_with_is_finite() {
+        // Every code path this CPU runs, and the portable one.
+        assert!(super::all_finite_portable(&[1.0, -2.0]) && !super::all_finite_portable(&[1.0, f32::NAN]));
         let mut xs: Vec<f32> = (0..10_000).map(|i| (i as f32 - 5000.0) * 1e30).collect();
         assert!(xs.iter().all(|v| v.is_finite()) == all_finite(&xs));
         for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -f32::NAN] {

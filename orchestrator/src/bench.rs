@@ -741,6 +741,7 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
         "steps": args.steps,
         "robots": robots,
         "window_s": window.as_secs_f64(),
+        "chunk_bytes": layout.bytes(),
         "ratio": ipc / local,
         "ipc_robot_steps_per_s": ipc,
         "ipc_env_frames_per_s": ipc / robots as f64,
