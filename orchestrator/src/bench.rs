@@ -135,7 +135,7 @@ pub struct CollectBenchArgs {
     #[arg(long, default_value_t = 20.0)]
     seconds: f64,
     /// Timed windows per side; the medians are compared.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 10)]
     windows: usize,
     /// Seed (as `sitecrew train --seed`).
     #[arg(long, default_value_t = 0)]
