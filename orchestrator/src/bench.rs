@@ -787,9 +787,11 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
     }
     let scenario = Scenario::load(&args.scenario)?;
     let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, args.envs_per_actor, args.steps, 64)?;
+    let load_before = loadavg();
     let mut bus =
         Bus::start("bs", &args.scenario, model, rdims, args.actors, args.seed, Some(args.publish_every_ms), true)?;
     bus.sleep(Duration::from_secs_f64(args.seconds))?;
+    let load_after = loadavg();
     let stop_ns = unix_ns();
     let sink = bus.stop()?;
     // Per actor: version → (published by the header, first acted); and its mean time per step.
@@ -854,6 +856,7 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
         "env_step_ms": env_step_ms,
         "actor_step_ms": step_ms,
         "target_p99_ms": 1.0 + env_step_ms,
+        "loadavg": [load_before, load_after],
         "chunks": sink.chunks,
     });
     if args.json {
