@@ -7,6 +7,9 @@ use std::process::Command;
 
 use serde_json::Value;
 
+#[allow(dead_code)] // only `leftovers` is used here
+mod common;
+
 fn bench(args: &[&str]) -> Value {
     let out = Command::new(env!("CARGO_BIN_EXE_sitecrew")).arg("bench").args(args).output().expect("sitecrew runs");
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -20,7 +23,10 @@ fn num(v: &Value, key: &str) -> f64 {
     v[key].as_f64().unwrap_or_else(|| panic!("`{key}` is missing or not a number in {v}"))
 }
 
+/// Nothing lost, and the run's shared memory gone.
 fn no_chunk_lost(v: &Value) {
+    let run = v["run"].as_str().unwrap_or_else(|| panic!("no run id in {v}"));
+    assert!(common::leftovers(run).is_empty(), "run {run} left files: {:?}", common::leftovers(run));
     let c = &v["chunks"];
     for key in ["rejected", "duplicates", "missing"] {
         assert_eq!(c[key], 0, "{key}: {v}");

@@ -333,10 +333,10 @@ fn bench_train(args: TrainBenchArgs) -> Result<()> {
 struct Bus {
     run_id: String,
     dir: std::path::PathBuf,
-    control: ControlPublisher,
     sink: Option<std::process::Child>,
     actors: Vec<std::process::Child>,
-    _ctx: IpcContext,
+    /// The bench's own ports; dropped before the run's files are removed.
+    ipc: Option<(ControlPublisher, IpcContext)>,
 }
 
 /// What the sink wrote when it stopped (`sink.json`).
@@ -379,8 +379,13 @@ impl Bus {
                 .spawn()
                 .with_context(|| format!("cannot start `sitecrew {}`", args[0]))
         };
-        let mut bus =
-            Self { run_id: run_id.clone(), dir: dir.clone(), control, sink: None, actors: Vec::new(), _ctx: ctx };
+        let mut bus = Self {
+            run_id: run_id.clone(),
+            dir: dir.clone(),
+            sink: None,
+            actors: Vec::new(),
+            ipc: Some((control, ctx)),
+        };
         let s = |v: &dyn ToString| v.to_string();
         let mut sink_args: Vec<String> = vec!["learner".into(), "--sink".into(), "--run".into(), run_id.clone()];
         sink_args.extend(["--run-dir".into(), dir.display().to_string(), "--seed".into(), s(&seed)]);
@@ -434,9 +439,13 @@ impl Bus {
         (self.actors.iter().map(|c| proc_cpu_ns(c.id())).sum(), self.sink.as_ref().map_or(0, |c| proc_cpu_ns(c.id())))
     }
 
+    fn control(&mut self) -> Result<&mut ControlPublisher> {
+        self.ipc.as_mut().map(|(c, _)| c).context("the bench's control publisher is gone")
+    }
+
     /// Sends `command` to every actor.
     fn actors_do(&mut self, command: Ctl) -> Result<()> {
-        self.control.send(command, ALL_ACTORS)?;
+        self.control()?.send(command, ALL_ACTORS)?;
         Ok(())
     }
 
@@ -445,7 +454,7 @@ impl Bus {
         let end = Instant::now() + d;
         loop {
             self.check_alive()?;
-            self.control.update_connections()?;
+            self.control()?.update_connections()?;
             let left = end.saturating_duration_since(Instant::now());
             if left.is_zero() {
                 return Ok(());
@@ -462,7 +471,7 @@ impl Bus {
         for (i, c) in actors.iter_mut().enumerate() {
             self.wait_exit(c, &format!("actor {i}"), &format!("actor-{i}.log"))?;
         }
-        self.control.send(Ctl::Stop, LEARNER)?;
+        self.control()?.send(Ctl::Stop, LEARNER)?;
         if let Some(mut c) = self.sink.take() {
             self.wait_exit(&mut c, "sink", "learner.log")?;
         }
@@ -497,7 +506,9 @@ impl Bus {
                     bail!("the {name} did not stop within 20 s");
                 }
                 None => {
-                    let _ = self.control.update_connections();
+                    if let Some((c, _)) = &self.ipc {
+                        let _ = c.update_connections();
+                    }
                     std::thread::sleep(Duration::from_millis(10));
                 }
             }
@@ -511,6 +522,7 @@ impl Drop for Bus {
             let _ = c.kill();
             let _ = c.wait();
         }
+        self.ipc = None;
         if let Err(e) = sitecrew_ipc_schema::cleanup(&self.run_id) {
             eprintln!("warning: cleanup of run {} failed: {e}", self.run_id);
         }
@@ -735,6 +747,7 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
     let cpu_ratio = median(&ipc_cpu) / median(&local_cpu);
     let out = json!({
         "bench": "collect",
+        "run": bus.run_id,
         "scenario": scenario.name,
         "actors": args.actors,
         "envs_per_actor": args.envs_per_actor,
@@ -842,6 +855,7 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
     let (p50, p99) = (quantile(&lat, 0.5), quantile(&lat, 0.99));
     let out = json!({
         "bench": "swap",
+        "run": bus.run_id,
         "scenario": scenario.name,
         "actors": args.actors,
         "envs_per_actor": args.envs_per_actor,
