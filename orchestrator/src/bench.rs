@@ -464,53 +464,58 @@ impl Bus {
     }
 
     /// Stops the actors, then the sink (which takes in their last chunks), and reads its report.
+    /// On an error, what still runs is killed when the bus is dropped.
     fn stop(&mut self) -> Result<SinkReport> {
         self.check_alive()?;
         self.actors_do(Ctl::Stop)?;
-        let mut actors = std::mem::take(&mut self.actors);
-        for (i, c) in actors.iter_mut().enumerate() {
-            self.wait_exit(c, &format!("actor {i}"), &format!("actor-{i}.log"))?;
+        let control = self.ipc.as_ref().map(|(c, _)| c);
+        for (i, c) in self.actors.iter_mut().enumerate() {
+            wait_exit(c, control, &format!("actor {i}"), &self.dir.join(format!("actor-{i}.log")))?;
         }
+        self.actors.clear();
         self.control()?.send(Ctl::Stop, LEARNER)?;
-        if let Some(mut c) = self.sink.take() {
-            self.wait_exit(&mut c, "sink", "learner.log")?;
+        let control = self.ipc.as_ref().map(|(c, _)| c);
+        if let Some(c) = self.sink.as_mut() {
+            wait_exit(c, control, "sink", &self.dir.join("learner.log"))?;
         }
+        self.sink = None;
         let path = self.dir.join("sink.json");
         let text = std::fs::read_to_string(&path).with_context(|| format!("the sink wrote no {}", path.display()))?;
         let v: serde_json::Value =
             serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
-        let triples = |key: &str| -> Vec<Vec<u64>> {
+        let rows = |key: &str| -> Vec<Vec<u64>> {
             v[key].as_array().map_or(Vec::new(), |a| {
                 a.iter()
                     .map(|x| x.as_array().map_or(Vec::new(), |x| x.iter().filter_map(|n| n.as_u64()).collect()))
                     .collect()
             })
         };
-        let arrivals = triples("arrivals").into_iter().filter(|t| t.len() == 3).map(|t| (t[0], t[1], t[2])).collect();
-        let published = triples("published").into_iter().filter(|t| t.len() == 2).map(|t| (t[0], t[1])).collect();
+        let arrivals = rows("arrivals").into_iter().filter(|t| t.len() == 3).map(|t| (t[0], t[1], t[2])).collect();
+        let published = rows("published").into_iter().filter(|t| t.len() == 2).map(|t| (t[0], t[1])).collect();
         Ok(SinkReport { chunks: v["chunks"].clone(), arrivals, published })
     }
+}
 
-    fn wait_exit(&mut self, c: &mut std::process::Child, name: &str, log: &str) -> Result<()> {
-        let deadline = Instant::now() + Duration::from_secs(20);
-        loop {
-            match c.try_wait()? {
-                Some(st) if st.success() => return Ok(()),
-                Some(st) => bail!(
-                    "the {name} failed ({st}): {}",
-                    log_tail(&self.dir.join(log)).unwrap_or_else(|| self.dir.display().to_string())
-                ),
-                None if Instant::now() > deadline => {
-                    let _ = c.kill();
-                    let _ = c.wait();
-                    bail!("the {name} did not stop within 20 s");
+/// Waits up to 20 s for a process told to stop; a failure names it and shows its log.
+fn wait_exit(
+    c: &mut std::process::Child,
+    control: Option<&ControlPublisher>,
+    name: &str,
+    log: &std::path::Path,
+) -> Result<()> {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        match c.try_wait()? {
+            Some(st) if st.success() => return Ok(()),
+            Some(st) => {
+                bail!("the {name} failed ({st}): {}", log_tail(log).unwrap_or_else(|| log.display().to_string()))
+            }
+            None if Instant::now() > deadline => bail!("the {name} did not stop within 20 s"),
+            None => {
+                if let Some(c) = control {
+                    let _ = c.update_connections();
                 }
-                None => {
-                    if let Some((c, _)) = &self.ipc {
-                        let _ = c.update_connections();
-                    }
-                    std::thread::sleep(Duration::from_millis(10));
-                }
+                std::thread::sleep(Duration::from_millis(10));
             }
         }
     }
@@ -663,6 +668,9 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
     if !(args.seconds.is_finite() && args.seconds > 0.0) || args.windows == 0 || args.actors == 0 {
         bail!("--seconds, --windows and --actors must be positive");
     }
+    if args.envs_per_actor == 0 || args.steps == 0 {
+        bail!("--envs-per-actor and --steps must be at least 1");
+    }
     let scenario = Scenario::load(&args.scenario)?;
     let robots = scenario.robots.len();
     let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, args.envs_per_actor, args.steps, 64)?;
@@ -797,6 +805,9 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
     }
     if !(args.publish_every_ms.is_finite() && args.publish_every_ms > 0.0) {
         bail!("--publish-every-ms must be positive");
+    }
+    if args.envs_per_actor == 0 || args.steps == 0 {
+        bail!("--envs-per-actor and --steps must be at least 1");
     }
     let scenario = Scenario::load(&args.scenario)?;
     let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, args.envs_per_actor, args.steps, 64)?;
