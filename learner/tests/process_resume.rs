@@ -37,7 +37,12 @@ fn args(run: &str, dir: &Path, resume: Option<PathBuf>) -> LearnerArgs {
         envs: ROLLOUT.envs,
         robots: ROLLOUT.robots,
         terms: ROLLOUT.terms,
+        term_names: Vec::new(),
+        roles: Vec::new(),
         resume,
+        min_version: 0,
+        sink: false,
+        publish_every_ms: None,
     }
 }
 
