@@ -51,3 +51,46 @@ fn a_killed_orchestrator_leaves_nothing_the_next_start_does_not_remove() {
     std::fs::remove_dir_all(dir).ok();
     std::fs::remove_dir_all(next).ok();
 }
+
+#[test]
+fn a_killed_learner_comes_back_from_its_checkpoint_and_versions_go_on() {
+    let dir = common::run_dir("learner-kill");
+    let d = dir.to_str().unwrap();
+    let child = common::spawn_train(&[
+        "--scenario",
+        "paper-simplified",
+        "--actors",
+        "2",
+        "--checkpoint-every",
+        "5",
+        "--minutes",
+        "2",
+        "--run-dir",
+        d,
+    ]);
+    let s = common::wait_status(&dir, 60.0, "a checkpoint and two running actors", |s| {
+        common::running_actors(s) == 2 && s["learner"]["policy_version"].as_u64().unwrap_or(0) >= 12
+    });
+    let (pid, before) = (s["learner"]["pid"].as_u64().unwrap(), s["learner"]["policy_version"].as_u64().unwrap());
+    // SAFETY: a signal to a process of this test's run.
+    unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+    let s = common::wait_status(&dir, 20.0, "the new learner publishing", |s| {
+        s["learner"]["incarnation"] == 1 && s["learner"]["policy_version"].as_u64().unwrap_or(0) > before + 3
+    });
+    assert_eq!(s["restarts"], 1, "{s}");
+    // The actors took the new learner's versions, which went on above the old ones.
+    common::wait_status(&dir, 10.0, "actors on the new learner's versions", |s| {
+        s["actors"].as_array().unwrap().iter().all(|a| a["policy_version"].as_u64().unwrap_or(0) > before)
+    });
+    let summary = common::terminate(child);
+    // The metrics of the second learner continue, with versions above the first one's.
+    let metrics = common::json_lines(&dir.join("metrics.jsonl"));
+    let versions: Vec<u64> =
+        metrics.iter().filter(|m| m["final"] != true).filter_map(|m| m["policy_version"].as_u64()).collect();
+    let restart = versions.windows(2).position(|w| w[1] <= w[0]);
+    assert!(restart.is_none(), "versions went back: {versions:?}");
+    let c = &summary["chunks"];
+    assert_eq!(c["duplicates"], 0, "a chunk counted twice: {c}");
+    assert!(common::leftovers(summary["run"].as_str().unwrap()).is_empty());
+    std::fs::remove_dir_all(dir).ok();
+}

@@ -99,3 +99,76 @@ fn print_config_is_a_valid_config_and_bad_files_name_the_key() {
     assert!(!ok && err.contains("/nonexistent/x.toml"), "{err}");
     std::fs::remove_dir_all(dir).ok();
 }
+
+#[test]
+fn swap_publishes_a_checkpoint_and_refuses_one_that_does_not_fit() {
+    // Two finished runs to take checkpoints from: one of the same networks, one of another site.
+    let same = common::run_dir("swap-src");
+    common::train(&[
+        "--scenario",
+        "paper-simplified",
+        "--actors",
+        "1",
+        "--envs-per-actor",
+        "4",
+        "--updates",
+        "3",
+        "--run-dir",
+        same.to_str().unwrap(),
+    ]);
+    let other = common::run_dir("swap-other");
+    common::train(&[
+        "--scenario",
+        "default",
+        "--actors",
+        "1",
+        "--envs-per-actor",
+        "4",
+        "--updates",
+        "1",
+        "--run-dir",
+        other.to_str().unwrap(),
+    ]);
+
+    let dir = common::run_dir("swap");
+    let d = dir.to_str().unwrap();
+    let child = common::spawn_train(&[
+        "--scenario",
+        "paper-simplified",
+        "--actors",
+        "2",
+        "--envs-per-actor",
+        "8",
+        "--minutes",
+        "3",
+        "--run-dir",
+        d,
+    ]);
+    common::wait_status(&dir, 60.0, "two running actors", |s| common::running_actors(s) == 2);
+    let ckpt = same.join("latest.safetensors");
+    let (ok, out, err) = common::sitecrew(&["swap", "--run", d, "--checkpoint", ckpt.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let version: u64 = out.trim().rsplit(' ').next().unwrap().trim_end_matches(')').parse().unwrap();
+    // Every actor acts on the swapped-in version (or a later one trained from it).
+    let s = common::wait_status(&dir, 10.0, "the actors on the swapped-in version", |s| {
+        s["actors"].as_array().unwrap().iter().all(|a| a["policy_version"].as_u64().unwrap_or(0) >= version)
+    });
+    assert!(s["learner"]["policy_version"].as_u64().unwrap() >= version, "{s}");
+
+    // Another site's networks: refused, naming what differs; the running policy stays.
+    let bad = other.join("latest.safetensors");
+    let before = common::status(&dir).unwrap()["learner"]["policy_version"].as_u64().unwrap();
+    let (ok, _, err) = common::sitecrew(&["swap", "--run", d, "--checkpoint", bad.to_str().unwrap()]);
+    assert!(!ok && err.contains("refused") && err.contains("obs"), "{err}");
+    let (ok, _, err) = common::sitecrew(&["swap", "--run", d, "--checkpoint", "/nonexistent.safetensors"]);
+    assert!(!ok && err.contains("/nonexistent.safetensors"), "{err}");
+    let s = common::wait_status(&dir, 30.0, "training going on", |s| {
+        s["learner"]["policy_version"].as_u64().unwrap() > before + 2
+    });
+    assert_eq!((s["restarts"].as_u64(), s["learner"]["incarnation"].as_u64()), (Some(0), Some(0)), "{s}");
+    let summary = common::terminate(child);
+    assert!(common::leftovers(summary["run"].as_str().unwrap()).is_empty());
+    for d in [dir, same, other] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}
