@@ -254,23 +254,36 @@ impl EpisodeWindow {
     }
 }
 
+impl LearnerArgs {
+    /// The model and rollout-chunk dims the arguments describe.
+    pub fn dims(&self) -> (ModelDims, RolloutDims) {
+        let model = ModelDims {
+            obs: self.obs,
+            state: self.state,
+            hidden: self.hidden,
+            choices: self.choices,
+            drive: self.drive,
+        };
+        let rdims = RolloutDims {
+            steps: self.steps,
+            envs: self.envs,
+            robots: self.robots,
+            obs: self.obs,
+            state: self.state,
+            choices: self.choices,
+            drive: self.drive,
+            terms: self.terms,
+        };
+        (model, rdims)
+    }
+}
+
 /// Runs the learner until the orchestrator says stop.
 pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     if args.sink {
         return sink(args);
     }
-    let model =
-        ModelDims { obs: args.obs, state: args.state, hidden: args.hidden, choices: args.choices, drive: args.drive };
-    let rdims = RolloutDims {
-        steps: args.steps,
-        envs: args.envs,
-        robots: args.robots,
-        obs: args.obs,
-        state: args.state,
-        choices: args.choices,
-        drive: args.drive,
-        terms: args.terms,
-    };
+    let (model, rdims) = args.dims();
     let file_config = match &args.ppo_config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -575,18 +588,7 @@ impl LearnerBeat {
 /// When told to stop it writes `sink.json` to the run directory: the accounting, the arrival time
 /// (Unix ns) of every chunk by actor and seq, and the publish time of every weights version.
 pub fn sink(args: &LearnerArgs) -> Result<(), LearnerError> {
-    let model =
-        ModelDims { obs: args.obs, state: args.state, hidden: args.hidden, choices: args.choices, drive: args.drive };
-    let rdims = RolloutDims {
-        steps: args.steps,
-        envs: args.envs,
-        robots: args.robots,
-        obs: args.obs,
-        state: args.state,
-        choices: args.choices,
-        drive: args.drive,
-        terms: args.terms,
-    };
+    let (model, rdims) = args.dims();
     let period = match args.publish_every_ms {
         Some(ms) if !(ms.is_finite() && ms > 0.0) => {
             return Err(LearnerError::Config { key: "publish-every-ms", reason: format!("{ms} is not positive") });
