@@ -1,6 +1,8 @@
 //! End-to-end tests of the `sitecrew` binary: scenarios, evaluation of the baselines (the
 //! acceptance bar of the simulator issue), rendering, benchmarking and clear errors on bad input.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
@@ -169,6 +171,7 @@ fn bench_train_reports_frames_per_second() {
     let v: Value = serde_json::from_str(out.lines().last().unwrap()).expect("valid JSON");
     assert!(v["frames_per_s"].as_f64().unwrap() > 100.0, "{v}");
     assert_eq!(v["chunks"]["missing"], 0, "{v}");
+    assert!(common::leftovers(v["run"].as_str().unwrap()).is_empty(), "{v}");
 }
 
 /// A checkpoint the learner API writes for `scenario`'s networks (fresh weights, no update).

@@ -313,6 +313,7 @@ fn bench_train(args: TrainBenchArgs) -> Result<()> {
         "frames_per_s": frames_per_s,
         "updates": summary["updates"],
         "chunks": summary["chunks"],
+        "run": summary["run"],
     });
     let _ = std::fs::remove_dir_all(&dir);
     if args.json {
