@@ -223,11 +223,13 @@ pub fn episode_stat(
 
 /// Runs an actor until the orchestrator says stop (or the learner goes away and never returns).
 pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
+    let started = Instant::now();
     let scenario = Scenario::load(&args.scenario)?;
     let mut stepper =
         Stepper::new(scenario, args.envs, args.steps, args.hidden, args.seed, args.actor_id, args.incarnation)?;
     let (model, rdims) = (stepper.model(), stepper.rollout_dims());
     let timeout = Duration::from_secs_f64(args.connect_timeout_s.max(0.1));
+    let envs_ready = started.elapsed();
 
     let mut ctx = IpcContext::new(&args.run)?;
     if let Some(v) = args.schema_version {
@@ -239,11 +241,22 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
     let control = ControlSubscriber::new(&ctx)?;
     let mut beat = Beat::new(&ctx, args, (rdims.envs * rdims.robots) as u64)?;
     beat.send(status::STATE_STARTING, 0, &ActorReport::default())?;
+    let ports_ready = started.elapsed();
     rollouts.wait_for_subscribers(1, timeout)?;
+    let connected = started.elapsed();
     let Some(weights) = first_weights(&weights_sub, &control, args.actor_id, timeout)? else {
         return Ok(ActorReport::default());
     };
-    tracing::info!(actor = args.actor_id, incarnation = args.incarnation, version = weights.version(), "acting");
+    tracing::info!(
+        actor = args.actor_id,
+        incarnation = args.incarnation,
+        version = weights.version(),
+        envs_ready_ms = envs_ready.as_millis() as u64,
+        ports_ready_ms = ports_ready.as_millis() as u64,
+        connected_ms = connected.as_millis() as u64,
+        acting_ms = started.elapsed().as_millis() as u64,
+        "acting"
+    );
     let mut acting = IpcActing {
         sub: &weights_sub,
         current: weights,

@@ -818,11 +818,14 @@ pub struct RolloutSubscriber {
     ack: Publisher<ipc::Service, RolloutAck, ()>,
     acked: RefCell<HashSet<u128>>,
     receives: Cell<u32>,
+    last_connect: Cell<Instant>,
     _ack_service: AckFactory,
 }
 
 /// [`RolloutSubscriber::receive`] runs the handshake at least every this many calls.
 const CONNECT_EVERY: u32 = 64;
+/// …and at least this often while chunks keep coming.
+const CONNECT_PERIOD: Duration = Duration::from_millis(5);
 
 impl RolloutSubscriber {
     /// Opens (or creates) the run's rollout service with the default [`RolloutOptions`]; `buffer`
@@ -853,6 +856,7 @@ impl RolloutSubscriber {
             ack,
             acked: RefCell::new(HashSet::new()),
             receives: Cell::new(0),
+            last_connect: Cell::new(Instant::now()),
             _ack_service: ack_service,
         };
         sub.connect()?;
@@ -869,6 +873,7 @@ impl RolloutSubscriber {
             CallbackProgression::Continue
         });
         self.subscriber.update_connections().map_err(|e| IpcError::ipc("connect to the rollout publishers", e))?;
+        self.last_connect.set(Instant::now());
         let (subscriber_lo, subscriber_hi) = halves(self.subscriber.id().value());
         let mut acked = self.acked.borrow_mut();
         acked.retain(|id| ids.contains(id));
@@ -904,7 +909,8 @@ impl RolloutSubscriber {
     pub fn receive(&self) -> Result<Option<RolloutChunk>> {
         let n = self.receives.get().wrapping_add(1);
         self.receives.set(n);
-        if n.is_multiple_of(CONNECT_EVERY) {
+        // Also by time: while chunks keep arriving, a new (or restarted) actor waits for its ack.
+        if n.is_multiple_of(CONNECT_EVERY) || self.last_connect.get().elapsed() >= CONNECT_PERIOD {
             self.connect()?;
         }
         let received = self.subscriber.receive().map_err(|e| match e {
