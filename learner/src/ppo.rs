@@ -46,6 +46,7 @@
 //! clip + Adam ~5%, critic passes + GAE ~5%. `cargo run --release -p sitecrew-learner --example
 //! bench_update` prints the figures as JSON.
 
+use std::sync::mpsc;
 use std::time::Instant;
 
 use burn::module::{Module, ModuleVisitor, Param};
@@ -60,7 +61,7 @@ use sitecrew_ipc_schema::{ModelDims, TENSOR_NAMES};
 
 use crate::LearnerError;
 use crate::checkpoint::{Checkpoint, Counters, Meta};
-use crate::model::{Policy, to_vec};
+use crate::model::{Actor, Critic, Policy, to_vec};
 
 /// ln(2π).
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
@@ -520,36 +521,77 @@ pub struct HeadGrads {
 /// * value: the larger of h(R − v) and h(R − v_c), v_c = V₀ + clip(v − V₀, ±c); h′(e) = clip(e, ±δ)
 ///   (Huber) or e; ∂v_c/∂v = 1 inside the clip range, else 0.
 ///
+/// The policy part depends on the actor's outputs only and the value part on the critic's only;
+/// [`Ppo::update`] runs them as [`policy_head`] and [`value_head`], each beside its own network.
+///
 /// # Panics
 /// If the slices disagree on `m`, or a task choice is ≥ choices ([`Ppo::update`] validates first).
 pub fn ppo_head(cfg: &PpoConfig, out: HeadOutputs<'_>, tgt: HeadTargets<'_>) -> (LossParts, HeadGrads) {
     let m = tgt.old_logp.len();
     let (c, d) = (out.logits.len() / m.max(1), out.log_std.len());
+    let w = c + d;
+    // The actor's fused head layout: per row the logits, then the drive mean.
+    let mut heads = vec![0.0f32; m * w];
+    for j in 0..m {
+        heads[j * w..j * w + c].copy_from_slice(&out.logits[j * c..(j + 1) * c]);
+        heads[j * w + c..(j + 1) * w].copy_from_slice(&out.mean[j * d..(j + 1) * d]);
+    }
+    let (mut parts, g_heads, g_log_std) = policy_head(cfg, &heads, c, out.log_std, &tgt);
+    let (value_loss, g_value) = value_head(cfg, out.value, tgt.ret, tgt.old_v);
+    parts.value_loss = value_loss;
+    parts.total = total_loss(cfg, &parts);
+    let mut g = HeadGrads {
+        logits: Vec::with_capacity(m * c),
+        mean: Vec::with_capacity(m * d),
+        log_std: g_log_std,
+        value: g_value,
+    };
+    for row in g_heads.chunks_exact(w.max(1)) {
+        g.logits.extend_from_slice(&row[..c]);
+        g.mean.extend_from_slice(&row[c..]);
+    }
+    (parts, g)
+}
+
+/// `policy_loss − entropy_coef · entropy + value_coef · value_loss`.
+fn total_loss(cfg: &PpoConfig, parts: &LossParts) -> f64 {
+    parts.policy_loss - cfg.entropy_coef as f64 * parts.entropy + cfg.value_coef as f64 * parts.value_loss
+}
+
+/// The policy part of [`ppo_head`] (surrogate and entropy bonus) on the actor's fused head output
+/// `heads [m × (choices + drive)]` (per row the raw logits, then the drive mean; `choices` = `c`).
+/// Returns the parts (`value_loss` and `total` left 0), ∂L/∂heads in the same layout, and
+/// ∂L/∂log_std. Reads `mask`, `task`, `drive`, `old_logp` and `adv` of `tgt`.
+///
+/// # Panics
+/// If the slices disagree on `m`, or a task choice is ≥ `c` ([`Ppo::update`] validates first).
+pub fn policy_head(
+    cfg: &PpoConfig,
+    heads: &[f32],
+    c: usize,
+    log_std: &[f32],
+    tgt: &HeadTargets<'_>,
+) -> (LossParts, Vec<f32>, Vec<f32>) {
+    let m = tgt.old_logp.len();
+    let d = log_std.len();
+    let w = c + d;
     let inv_m = 1.0 / m.max(1) as f64;
     let (clip, beta) = (cfg.clip as f64, cfg.entropy_coef as f64);
-    let mut g =
-        HeadGrads { logits: vec![0.0; m * c], mean: vec![0.0; m * d], log_std: vec![0.0; d], value: vec![0.0; m] };
+    let mut g_heads = vec![0.0f32; m * w];
     let mut lp = LossParts::default();
     let mut g_log_std = vec![0.0f64; d];
-    let log_sigma: Vec<f64> = out.log_std.iter().map(|&l| l as f64).collect();
+    let log_sigma: Vec<f64> = log_std.iter().map(|&l| l as f64).collect();
     let inv_sigma: Vec<f64> = log_sigma.iter().map(|&l| (-l).exp()).collect();
     let gauss_const = -(log_sigma.iter().sum::<f64>() + 0.5 * LN_2PI * d as f64);
     let (mut logp_cat, mut p_cat) = (vec![0.0f64; c], vec![0.0f64; c]);
-    let huber = |e: f64| -> (f64, f64) {
-        match cfg.huber_delta {
-            Some(delta) => {
-                let delta = delta as f64;
-                if e.abs() <= delta { (0.5 * e * e, e) } else { (delta * (e.abs() - 0.5 * delta), delta * e.signum()) }
-            }
-            None => (0.5 * e * e, e),
-        }
-    };
     for j in 0..m {
-        // Policy.
-        let (z, mask) = (&out.logits[j * c..(j + 1) * c], &tgt.mask[j * c..(j + 1) * c]);
+        let (row, g_row) = (&heads[j * w..(j + 1) * w], &mut g_heads[j * w..(j + 1) * w]);
+        let (z, mu) = row.split_at(c);
+        let (gz, g_mu) = g_row.split_at_mut(c);
+        let mask = &tgt.mask[j * c..(j + 1) * c];
         let h_cat = masked_categorical_into(z, mask, &mut logp_cat, &mut p_cat);
         let k = tgt.task[j] as usize;
-        let (mu, a) = (&out.mean[j * d..(j + 1) * d], &tgt.drive[j * d..(j + 1) * d]);
+        let a = &tgt.drive[j * d..(j + 1) * d];
         let mut logp_drive = gauss_const;
         for q in 0..d {
             let u = (a[q] as f64 - mu[q] as f64) * inv_sigma[q];
@@ -568,7 +610,6 @@ pub fn ppo_head(cfg: &PpoConfig, out: HeadOutputs<'_>, tgt: HeadTargets<'_>) -> 
         lp.entropy += h_cat * inv_m;
         // ∂L/∂log π (the unclipped term is the minimum, or both are equal inside the clip range).
         let g_logp = if s1 <= s2 || (ratio - 1.0).abs() <= clip { -s1 * inv_m } else { 0.0 };
-        let gz = &mut g.logits[j * c..(j + 1) * c];
         for i in 0..c {
             if mask[i] == 0 {
                 continue;
@@ -579,12 +620,36 @@ pub fn ppo_head(cfg: &PpoConfig, out: HeadOutputs<'_>, tgt: HeadTargets<'_>) -> 
         }
         for q in 0..d {
             let u = (a[q] as f64 - mu[q] as f64) * inv_sigma[q];
-            g.mean[j * d + q] = (g_logp * u * inv_sigma[q]) as f32;
+            g_mu[q] = (g_logp * u * inv_sigma[q]) as f32;
             g_log_std[q] += g_logp * (u * u - 1.0);
         }
+    }
+    lp.entropy += gaussian_entropy(log_std);
+    let g_log_std = g_log_std.iter().map(|&x| (x - beta) as f32).collect();
+    (lp, g_heads, g_log_std)
+}
 
-        // Value.
-        let (v, v0, r) = (out.value[j] as f64, tgt.old_v[j] as f64, tgt.ret[j] as f64);
+/// The value part of [`ppo_head`] on the critic's outputs `value [m]` with targets `ret` and
+/// pre-update outputs `old_v`: the value loss (mean) and ∂L/∂value (`value_coef` included).
+///
+/// # Panics
+/// If the slices disagree on `m`.
+pub fn value_head(cfg: &PpoConfig, value: &[f32], ret: &[f32], old_v: &[f32]) -> (f64, Vec<f32>) {
+    let m = ret.len();
+    let inv_m = 1.0 / m.max(1) as f64;
+    let huber = |e: f64| -> (f64, f64) {
+        match cfg.huber_delta {
+            Some(delta) => {
+                let delta = delta as f64;
+                if e.abs() <= delta { (0.5 * e * e, e) } else { (delta * (e.abs() - 0.5 * delta), delta * e.signum()) }
+            }
+            None => (0.5 * e * e, e),
+        }
+    };
+    let mut value_loss = 0.0;
+    let mut g = vec![0.0f32; m];
+    for j in 0..m {
+        let (v, v0, r) = (value[j] as f64, old_v[j] as f64, ret[j] as f64);
         let (l1, d1) = huber(r - v);
         let (loss_v, dv) = match cfg.value_clip {
             Some(vc) => {
@@ -595,48 +660,59 @@ pub fn ppo_head(cfg: &PpoConfig, out: HeadOutputs<'_>, tgt: HeadTargets<'_>) -> 
             }
             None => (l1, -d1),
         };
-        lp.value_loss += loss_v * inv_m;
-        g.value[j] = (cfg.value_coef as f64 * dv * inv_m) as f32;
+        value_loss += loss_v * inv_m;
+        g[j] = (cfg.value_coef as f64 * dv * inv_m) as f32;
     }
-    lp.entropy += gaussian_entropy(out.log_std);
-    for (gl, &x) in g.log_std.iter_mut().zip(&g_log_std) {
-        *gl = (x - beta) as f32;
-    }
-    lp.total = lp.policy_loss - beta * lp.entropy + cfg.value_coef as f64 * lp.value_loss;
-    (lp, g)
+    (value_loss, g)
 }
 
-/// One minibatch's network inputs on the training device.
-pub struct Minibatch {
-    /// `[m, obs]`.
-    pub obs: Tensor<2>,
-    /// `[m, state]`.
-    pub state: Tensor<2>,
-}
-
-/// Forward both networks on a minibatch, evaluate [`ppo_head`] on the host, and return the
-/// surrogate Σ outputs ⊙ ∂L/∂outputs (a constant), whose backward gives ∂L/∂θ, with the loss parts.
-pub fn ppo_loss(
-    policy: &Policy,
-    mb: Minibatch,
-    tgt: HeadTargets<'_>,
+/// The actor's half of a minibatch step: forward on `obs [m, obs]`, [`policy_head`] on the host,
+/// and the surrogate Σ heads ⊙ ∂L/∂heads + Σ log_std ⊙ ∂L/∂log_std (constants), whose backward
+/// gives ∂L/∂θ. Returns it with the policy parts of the loss.
+pub fn actor_surrogate(
+    actor: &Actor,
+    obs: Tensor<2>,
+    tgt: &HeadTargets<'_>,
     cfg: &PpoConfig,
 ) -> Result<(Tensor<1>, LossParts), LearnerError> {
-    let (logits, mean) = policy.actor.heads(mb.obs);
-    let value = policy.critic.forward(mb.state);
-    let log_std = policy.actor.log_std.val();
-    let (zl, ml, vl, ll) =
-        (to_vec(logits.clone())?, to_vec(mean.clone())?, to_vec(value.clone())?, to_vec(log_std.clone())?);
-    let (parts, g) = ppo_head(cfg, HeadOutputs { logits: &zl, mean: &ml, log_std: &ll, value: &vl }, tgt);
+    let (logits, mean) = actor.heads(obs);
+    let log_std = actor.log_std.val();
+    let [m, c] = logits.dims();
+    let d = mean.dims()[1];
+    let (zl, ml, ll) = (to_vec(logits.clone())?, to_vec(mean.clone())?, to_vec(log_std.clone())?);
+    let mut heads = vec![0.0f32; m * (c + d)];
+    for j in 0..m {
+        heads[j * (c + d)..j * (c + d) + c].copy_from_slice(&zl[j * c..(j + 1) * c]);
+        heads[j * (c + d) + c..(j + 1) * (c + d)].copy_from_slice(&ml[j * d..(j + 1) * d]);
+    }
+    let (parts, g_heads, g_log_std) = policy_head(cfg, &heads, c, &ll, tgt);
+    let (mut gl, mut gm) = (Vec::with_capacity(m * c), Vec::with_capacity(m * d));
+    for row in g_heads.chunks_exact(c + d) {
+        gl.extend_from_slice(&row[..c]);
+        gm.extend_from_slice(&row[c..]);
+    }
     let dev = logits.device();
-    let like = |v: Vec<f32>, t: &Tensor<2>| Tensor::<2>::from_data(TensorData::new(v, t.shape()), &dev);
-    let g_logits = like(g.logits, &logits);
-    let g_mean = like(g.mean, &mean);
-    let g_value = like(g.value, &value);
-    let g_log_std = Tensor::<1>::from_data(TensorData::new(g.log_std, log_std.shape()), &dev);
-    let surrogate =
-        (logits * g_logits).sum() + (mean * g_mean).sum() + (value * g_value).sum() + (log_std * g_log_std).sum();
+    let g_logits = Tensor::<2>::from_data(TensorData::new(gl, [m, c]), &dev);
+    let g_mean = Tensor::<2>::from_data(TensorData::new(gm, [m, d]), &dev);
+    let g_log_std = Tensor::<1>::from_data(TensorData::new(g_log_std, log_std.shape()), &dev);
+    let surrogate = (logits * g_logits).sum() + (mean * g_mean).sum() + (log_std * g_log_std).sum();
     Ok((surrogate, parts))
+}
+
+/// The critic's half of a minibatch step: forward on `state [m, state]`, [`value_head`] on the
+/// host, and the surrogate Σ value ⊙ ∂L/∂value. Returns it with the value loss.
+pub fn critic_surrogate(
+    critic: &Critic,
+    state: Tensor<2>,
+    ret: &[f32],
+    old_v: &[f32],
+    cfg: &PpoConfig,
+) -> Result<(Tensor<1>, f64), LearnerError> {
+    let value = critic.forward(state);
+    let vl = to_vec(value.clone())?;
+    let (value_loss, g) = value_head(cfg, &vl, ret, old_v);
+    let g_value = Tensor::<2>::from_data(TensorData::new(g, value.shape()), &value.device());
+    Ok(((value * g_value).sum(), value_loss))
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -678,6 +754,20 @@ impl ModuleVisitor for GradScale<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         if let Some(g) = self.grads.remove::<D>(param.id) {
             self.grads.register(param.id, g.mul_scalar(self.scale));
+        }
+    }
+}
+
+/// Moves the gradients of a module's parameters from one [`GradientsParams`] into another.
+struct GradMove<'a> {
+    from: GradientsParams,
+    to: &'a mut GradientsParams,
+}
+
+impl ModuleVisitor for GradMove<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.from.remove::<D>(param.id) {
+            self.to.register(param.id, g);
         }
     }
 }
@@ -1009,70 +1099,97 @@ impl Ppo {
         let mut order = fresh;
         let mut sums = [0.0f64; 5];
         let (mut gsum, mut gasum, mut gcsum, mut clipped) = (0.0f64, 0.0f64, 0.0f64, 0usize);
-        for _epoch in 0..cfg.epochs {
-            shuffle(&mut order, &mut rng);
-            let m_total = order.len();
-            for k in 0..cfg.minibatches {
-                // Minibatch k: rows [k·M/mb, (k+1)·M/mb) of the shuffled order (sizes differ by ≤ 1).
-                let idx = &mut order[k * m_total / cfg.minibatches..(k + 1) * m_total / cfg.minibatches];
-                if idx.is_empty() {
-                    continue;
+        // The critic's half of every minibatch step (gather, forward, value head, backward) runs on
+        // a second thread beside the actor's half on this one: the two networks share no parameter
+        // and burn's autodiff keeps disjoint graphs apart, so each half is exactly what one graph
+        // over both would compute. The clip and Adam wait for both.
+        let (state, device) = (&batch.state, &self.device);
+        let (target, old_v) = (&target, &old_v);
+        std::thread::scope(|scope| -> Result<(), LearnerError> {
+            let (job_tx, job_rx) = mpsc::channel::<(Critic, Vec<usize>)>();
+            let (res_tx, res_rx) = mpsc::channel::<Result<(GradientsParams, f64), LearnerError>>();
+            let cfg_worker = &cfg;
+            scope.spawn(move || {
+                for (critic, idx) in job_rx {
+                    let step = || -> Result<(GradientsParams, f64), LearnerError> {
+                        let x = gather_tensor(state, s, &idx, device);
+                        let (ret_mb, old_v_mb) = (gather(target, 1, &idx), gather(old_v, 1, &idx));
+                        let (surrogate, value_loss) = critic_surrogate(&critic, x, &ret_mb, &old_v_mb, cfg_worker)?;
+                        Ok((GradientsParams::from_grads(surrogate.backward(), &critic), value_loss))
+                    };
+                    if res_tx.send(step()).is_err() {
+                        break;
+                    }
                 }
-                // The loss is a mean over the minibatch, so its row order is free: sorted rows make the
-                // gathers below run through memory in order.
-                idx.sort_unstable();
-                let idx = &*idx;
-                let t0 = Instant::now();
+            });
+            let worker_gone = || LearnerError::Backend("the critic's worker thread stopped".into());
+            for _epoch in 0..cfg.epochs {
+                shuffle(&mut order, &mut rng);
+                let m_total = order.len();
+                for k in 0..cfg.minibatches {
+                    // Minibatch k: rows [k·M/mb, (k+1)·M/mb) of the shuffled order (sizes differ by ≤ 1).
+                    let idx = &mut order[k * m_total / cfg.minibatches..(k + 1) * m_total / cfg.minibatches];
+                    if idx.is_empty() {
+                        continue;
+                    }
+                    // The loss is a mean over the minibatch, so its row order is free: sorted rows make
+                    // the gathers below run through memory in order.
+                    idx.sort_unstable();
+                    let idx = &*idx;
+                    let t0 = Instant::now();
+                    job_tx.send((self.policy.critic.clone(), idx.to_vec())).map_err(|_| worker_gone())?;
 
-                // Forward, loss head on the host.
-                let mb = Minibatch {
-                    obs: gather_tensor(&batch.obs, o, idx, &self.device),
-                    state: gather_tensor(&batch.state, s, idx, &self.device),
-                };
-                let (mask, task) = (gather(&batch.mask, c, idx), gather(&batch.task, 1, idx));
-                let (drive, old_logp) = (gather(&batch.drive, d, idx), gather(&batch.logp, 1, idx));
-                let (adv_mb, ret_mb, old_v_mb) =
-                    (gather(&adv, 1, idx), gather(&target, 1, idx), gather(&old_v, 1, idx));
-                let tgt = HeadTargets {
-                    mask: &mask,
-                    task: &task,
-                    drive: &drive,
-                    old_logp: &old_logp,
-                    adv: &adv_mb,
-                    ret: &ret_mb,
-                    old_v: &old_v_mb,
-                };
-                let (surrogate, parts) = ppo_loss(&self.policy, mb, tgt, &cfg)?;
-                let t1 = Instant::now();
+                    // Actor: forward, policy head on the host.
+                    let obs = gather_tensor(&batch.obs, o, idx, &self.device);
+                    let (mask, task) = (gather(&batch.mask, c, idx), gather(&batch.task, 1, idx));
+                    let (drive, old_logp) = (gather(&batch.drive, d, idx), gather(&batch.logp, 1, idx));
+                    let adv_mb = gather(&adv, 1, idx);
+                    let tgt = HeadTargets {
+                        mask: &mask,
+                        task: &task,
+                        drive: &drive,
+                        old_logp: &old_logp,
+                        adv: &adv_mb,
+                        ret: &[],
+                        old_v: &[],
+                    };
+                    let (surrogate, mut parts) = actor_surrogate(&self.policy.actor, obs, &tgt, &cfg)?;
+                    let t1 = Instant::now();
 
-                // Backward.
-                let mut grads = GradientsParams::from_grads(surrogate.backward(), &self.policy);
-                let t2 = Instant::now();
+                    // Actor backward; the critic's gradients join them.
+                    let mut grads = GradientsParams::from_grads(surrogate.backward(), &self.policy.actor);
+                    let (critic_grads, value_loss) = res_rx.recv().map_err(|_| worker_gone())??;
+                    self.policy.critic.visit(&mut GradMove { from: critic_grads, to: &mut grads });
+                    parts.value_loss = value_loss;
+                    parts.total = total_loss(&cfg, &parts);
+                    let t2 = Instant::now();
 
-                // Global-norm clip, Adam.
-                let norms = match cfg.max_grad_norm {
-                    Some(max) => clip_grad_global_norm(&self.policy, &mut grads, max)?,
-                    None => grad_norms(&self.policy, &grads)?,
-                };
-                if cfg.max_grad_norm.is_some_and(|max| norms.0 > max) {
-                    clipped += 1;
+                    // Global-norm clip, Adam.
+                    let norms = match cfg.max_grad_norm {
+                        Some(max) => clip_grad_global_norm(&self.policy, &mut grads, max)?,
+                        None => grad_norms(&self.policy, &grads)?,
+                    };
+                    if cfg.max_grad_norm.is_some_and(|max| norms.0 > max) {
+                        clipped += 1;
+                    }
+                    self.policy = self.optim.step(cfg.lr, self.policy.clone(), grads);
+
+                    stats.time_forward_ms += (t1 - t0).as_secs_f64() * 1e3;
+                    stats.time_backward_ms += (t2 - t1).as_secs_f64() * 1e3;
+                    stats.time_step_ms += ms_since(t2);
+                    let part_values =
+                        [parts.policy_loss, parts.value_loss, parts.entropy, parts.approx_kl, parts.clip_fraction];
+                    for (acc, x) in sums.iter_mut().zip(part_values) {
+                        *acc += x;
+                    }
+                    gsum += norms.0 as f64;
+                    gasum += norms.1 as f64;
+                    gcsum += norms.2 as f64;
+                    stats.steps += 1;
                 }
-                self.policy = self.optim.step(cfg.lr, self.policy.clone(), grads);
-
-                stats.time_forward_ms += (t1 - t0).as_secs_f64() * 1e3;
-                stats.time_backward_ms += (t2 - t1).as_secs_f64() * 1e3;
-                stats.time_step_ms += ms_since(t2);
-                let part_values =
-                    [parts.policy_loss, parts.value_loss, parts.entropy, parts.approx_kl, parts.clip_fraction];
-                for (acc, x) in sums.iter_mut().zip(part_values) {
-                    *acc += x;
-                }
-                gsum += norms.0 as f64;
-                gasum += norms.1 as f64;
-                gcsum += norms.2 as f64;
-                stats.steps += 1;
             }
-        }
+            Ok(())
+        })?;
 
         let k = stats.steps.max(1) as f64;
         stats.policy_loss = (sums[0] / k) as f32;
