@@ -154,9 +154,29 @@ impl Actor {
 
     /// `(raw logits [n, choices], drive_mean [n, drive])`, before masking (training masks on the host).
     pub fn heads(&self, obs: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
-        let x = relu(self.l1.forward(obs));
-        let x = relu(self.l2.forward(x));
+        let x = self.trunk(obs);
         (self.task.forward(x.clone()), self.drive.forward(x))
+    }
+
+    /// Both heads as one `[n, choices + drive]` output — per row the raw logits, then the drive
+    /// mean — from one matmul with the two head weights side by side (`[h, choices + drive]`).
+    /// Training uses it: one product, one bias add and their backward instead of two of each.
+    pub fn heads_fused(&self, obs: Tensor<2>) -> Tensor<2> {
+        let x = self.trunk(obs);
+        let weight = Tensor::cat(vec![self.task.weight.val(), self.drive.weight.val()], 1);
+        let y = x.matmul(weight);
+        let bias = |l: &Linear| {
+            let out = l.weight.dims()[1];
+            l.bias.as_ref().map(|b| b.val()).unwrap_or_else(|| Tensor::zeros([out], &l.weight.device()))
+        };
+        let bias = Tensor::cat(vec![bias(&self.task), bias(&self.drive)], 0);
+        y + bias.unsqueeze::<2>()
+    }
+
+    /// The shared trunk: obs → h → h with ReLU.
+    fn trunk(&self, obs: Tensor<2>) -> Tensor<2> {
+        let x = relu(self.l1.forward(obs));
+        relu(self.l2.forward(x))
     }
 }
 

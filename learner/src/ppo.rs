@@ -675,27 +675,16 @@ pub fn actor_surrogate(
     tgt: &HeadTargets<'_>,
     cfg: &PpoConfig,
 ) -> Result<(Tensor<1>, LossParts), LearnerError> {
-    let (logits, mean) = actor.heads(obs);
+    let heads = actor.heads_fused(obs);
     let log_std = actor.log_std.val();
-    let [m, c] = logits.dims();
-    let d = mean.dims()[1];
-    let (zl, ml, ll) = (to_vec(logits.clone())?, to_vec(mean.clone())?, to_vec(log_std.clone())?);
-    let mut heads = vec![0.0f32; m * (c + d)];
-    for j in 0..m {
-        heads[j * (c + d)..j * (c + d) + c].copy_from_slice(&zl[j * c..(j + 1) * c]);
-        heads[j * (c + d) + c..(j + 1) * (c + d)].copy_from_slice(&ml[j * d..(j + 1) * d]);
-    }
-    let (parts, g_heads, g_log_std) = policy_head(cfg, &heads, c, &ll, tgt);
-    let (mut gl, mut gm) = (Vec::with_capacity(m * c), Vec::with_capacity(m * d));
-    for row in g_heads.chunks_exact(c + d) {
-        gl.extend_from_slice(&row[..c]);
-        gm.extend_from_slice(&row[c..]);
-    }
-    let dev = logits.device();
-    let g_logits = Tensor::<2>::from_data(TensorData::new(gl, [m, c]), &dev);
-    let g_mean = Tensor::<2>::from_data(TensorData::new(gm, [m, d]), &dev);
+    let d = log_std.dims()[0];
+    let c = heads.dims()[1] - d;
+    let (hv, lv) = (to_vec(heads.clone())?, to_vec(log_std.clone())?);
+    let (parts, g_heads, g_log_std) = policy_head(cfg, &hv, c, &lv, tgt);
+    let dev = heads.device();
+    let g_heads = Tensor::<2>::from_data(TensorData::new(g_heads, heads.shape()), &dev);
     let g_log_std = Tensor::<1>::from_data(TensorData::new(g_log_std, log_std.shape()), &dev);
-    let surrogate = (logits * g_logits).sum() + (mean * g_mean).sum() + (log_std * g_log_std).sum();
+    let surrogate = (heads * g_heads).sum() + (log_std * g_log_std).sum();
     Ok((surrogate, parts))
 }
 
@@ -1007,17 +996,27 @@ impl Ppo {
         self.policy.to_flat()
     }
 
-    /// Critic outputs for `states [n × state]`, without autodiff.
-    fn critic_values(&self, states: &[f32]) -> Result<Vec<f32>, LearnerError> {
+    /// Critic outputs for `states [n × state]` and `next_states [n × state]`, without autodiff,
+    /// the second on another thread.
+    fn critic_values(&self, states: &[f32], next_states: &[f32]) -> Result<(Vec<f32>, Vec<f32>), LearnerError> {
         let s = self.dims.state as usize;
-        let n = states.len() / s.max(1);
-        if n == 0 {
-            return Ok(Vec::new());
-        }
         let critic = self.policy.critic.valid();
-        let device = critic.l1.weight.device();
-        let x = Tensor::<2>::from_data(TensorData::new(states.to_vec(), [n, s]), &device);
-        to_vec(critic.forward(x))
+        let run = |critic: &Critic, states: &[f32]| -> Result<Vec<f32>, LearnerError> {
+            let n = states.len() / s.max(1);
+            if n == 0 {
+                return Ok(Vec::new());
+            }
+            let device = critic.l1.weight.device();
+            let x = Tensor::<2>::from_data(TensorData::new(states.to_vec(), [n, s]), &device);
+            to_vec(critic.forward(x))
+        };
+        let other = critic.clone();
+        std::thread::scope(|scope| {
+            let next = scope.spawn(move || run(&other, next_states));
+            let values = run(&critic, states);
+            let next = next.join().map_err(|_| LearnerError::Backend("the critic's value thread panicked".into()))?;
+            Ok((values?, next?))
+        })
     }
 
     /// One PPO update on `batch`: see the module documentation for the steps.
@@ -1053,8 +1052,7 @@ impl Ppo {
 
         // Values with the current critic, raw units; GAE over the whole batch (dropped rows too: they
         // still carry the reward chain of their column).
-        let critic_out = self.critic_values(&batch.state)?;
-        let next_out = self.critic_values(&batch.next_state)?;
+        let (critic_out, next_out) = self.critic_values(&batch.state, &batch.next_state)?;
         let raw = |x: f32| if cfg.value_norm { self.value_norm.denormalize(x) } else { x };
         let values: Vec<f32> = critic_out.iter().map(|&x| raw(x)).collect();
         let next_values: Vec<f32> = next_out.iter().map(|&x| raw(x)).collect();
