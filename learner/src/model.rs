@@ -159,18 +159,16 @@ impl Actor {
     }
 
     /// Both heads as one `[n, choices + drive]` output — per row the raw logits, then the drive
-    /// mean — from one matmul with the two head weights side by side (`[h, choices + drive]`).
-    /// Training uses it: one product, one bias add and their backward instead of two of each.
-    pub fn heads_fused(&self, obs: Tensor<2>) -> Tensor<2> {
-        let x = self.trunk(obs);
+    /// mean — for training. `obs_1 [n, obs + 1]` is the observation with a trailing column of
+    /// ones, which folds the first layer's bias into its product ([`linear_ones`]); the two heads
+    /// run as one product with their weights side by side (`[h, choices + drive]`). Against
+    /// [`Actor::heads`] this saves two products, three bias adds and their backward per step.
+    pub fn heads_fused(&self, obs_1: Tensor<2>) -> Tensor<2> {
+        let x = relu(linear_ones(&self.l1, obs_1));
+        let x = relu(self.l2.forward(x));
         let weight = Tensor::cat(vec![self.task.weight.val(), self.drive.weight.val()], 1);
-        let y = x.matmul(weight);
-        let bias = |l: &Linear| {
-            let out = l.weight.dims()[1];
-            l.bias.as_ref().map(|b| b.val()).unwrap_or_else(|| Tensor::zeros([out], &l.weight.device()))
-        };
-        let bias = Tensor::cat(vec![bias(&self.task), bias(&self.drive)], 0);
-        y + bias.unsqueeze::<2>()
+        let bias = Tensor::cat(vec![bias_or_zeros(&self.task), bias_or_zeros(&self.drive)], 0);
+        x.matmul(weight) + bias.unsqueeze::<2>()
     }
 
     /// The shared trunk: obs → h → h with ReLU.
@@ -197,6 +195,31 @@ impl Critic {
         let x = relu(self.l2.forward(x));
         self.value.forward(x)
     }
+
+    /// [`Critic::forward`] for training: `state_1 [n, state + 1]` has a trailing column of ones,
+    /// which folds the first layer's bias into its product ([`linear_ones`]).
+    pub fn forward_ones(&self, state_1: Tensor<2>) -> Tensor<2> {
+        let x = relu(linear_ones(&self.l1, state_1));
+        let x = relu(self.l2.forward(x));
+        self.value.forward(x)
+    }
+}
+
+/// The bias of `l` (zeros where it has none), `[d_out]`.
+fn bias_or_zeros(l: &Linear) -> Tensor<1> {
+    match &l.bias {
+        Some(b) => b.val(),
+        None => Tensor::zeros([l.weight.dims()[1]], &l.weight.device()),
+    }
+}
+
+/// `x_1 [n, d_in + 1]` — inputs with a trailing column of ones — times `[weight; bias]`
+/// (`[d_in + 1, d_out]`): the Linear with its bias folded into the product, so that neither a
+/// broadcast add nor its backward (a column sum over the rows) runs; the bias gradient comes out
+/// of the weight-gradient product as its last row.
+pub fn linear_ones(l: &Linear, x_1: Tensor<2>) -> Tensor<2> {
+    let w = Tensor::cat(vec![l.weight.val(), bias_or_zeros(l).unsqueeze::<2>()], 0);
+    x_1.matmul(w)
 }
 
 /// `0` for allowed choices (`mask != 0`) and [`MASKED_LOGIT`] for forbidden ones.
@@ -428,6 +451,42 @@ mod tests {
         assert_eq!(w[d.hidden as usize], msg[d.hidden as usize]);
         // Parameters still train after a load.
         assert!(q.actor.l1.weight.val().is_require_grad());
+    }
+
+    #[test]
+    fn training_forwards_match_the_plain_ones() {
+        let d = ModelDims { obs: 5, state: 7, hidden: 16, choices: 3, drive: 2 };
+        let device = Device::flex().autodiff();
+        // Non-zero biases, so that folding them into the products is tested.
+        let msg: Vec<f32> = (0..d.total_len()).map(|i| ((i * 37 % 101) as f32 / 101.0 - 0.5) * 0.8).collect();
+        let p = Policy::new(&d, 1, &device).load_flat(&msg).unwrap();
+        let n = 9;
+        let rows = |w: usize, ones: bool| -> Vec<f32> {
+            let mut v = Vec::new();
+            for r in 0..n {
+                v.extend((0..w).map(|k| ((r * w + k) as f32 * 0.37).sin()));
+                if ones {
+                    v.push(1.0);
+                }
+            }
+            v
+        };
+        let t = |v: Vec<f32>, w: usize| Tensor::<2>::from_data(TensorData::new(v, [n, w]), &device);
+        let (o, s) = (d.obs as usize, d.state as usize);
+        let (logits, mean) = p.actor.heads(t(rows(o, false), o));
+        let fused = to_vec(p.actor.heads_fused(t(rows(o, true), o + 1))).unwrap();
+        let (logits, mean) = (to_vec(logits).unwrap(), to_vec(mean).unwrap());
+        for r in 0..n {
+            let want = [&logits[r * 3..r * 3 + 3], &mean[r * 2..r * 2 + 2]].concat();
+            for (a, b) in fused[r * 5..r * 5 + 5].iter().zip(&want) {
+                assert!((a - b).abs() < 1e-5, "row {r}: {a} vs {b}");
+            }
+        }
+        let v = to_vec(p.critic.forward(t(rows(s, false), s))).unwrap();
+        let v1 = to_vec(p.critic.forward_ones(t(rows(s, true), s + 1))).unwrap();
+        for (a, b) in v.iter().zip(&v1) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
     }
 
     #[test]

@@ -666,7 +666,8 @@ pub fn value_head(cfg: &PpoConfig, value: &[f32], ret: &[f32], old_v: &[f32]) ->
     (value_loss, g)
 }
 
-/// The actor's half of a minibatch step: forward on `obs [m, obs]`, [`policy_head`] on the host,
+/// The actor's half of a minibatch step: forward on `obs_1 [m, obs + 1]` (observations with a
+/// trailing column of ones, see [`Actor::heads_fused`]), [`policy_head`] on the host,
 /// and the surrogate Σ heads ⊙ ∂L/∂heads + Σ log_std ⊙ ∂L/∂log_std (constants), whose backward
 /// gives ∂L/∂θ. Returns it with the policy parts of the loss.
 pub fn actor_surrogate(
@@ -688,7 +689,8 @@ pub fn actor_surrogate(
     Ok((surrogate, parts))
 }
 
-/// The critic's half of a minibatch step: forward on `state [m, state]`, [`value_head`] on the
+/// The critic's half of a minibatch step: forward on `state_1 [m, state + 1]` (states with a
+/// trailing column of ones, see [`Critic::forward_ones`]), [`value_head`] on the
 /// host, and the surrogate Σ value ⊙ ∂L/∂value. Returns it with the value loss.
 pub fn critic_surrogate(
     critic: &Critic,
@@ -697,7 +699,7 @@ pub fn critic_surrogate(
     old_v: &[f32],
     cfg: &PpoConfig,
 ) -> Result<(Tensor<1>, f64), LearnerError> {
-    let value = critic.forward(state);
+    let value = critic.forward_ones(state);
     let vl = to_vec(value.clone())?;
     let (value_loss, g) = value_head(cfg, &vl, ret, old_v);
     let g_value = Tensor::<2>::from_data(TensorData::new(g, value.shape()), &value.device());
@@ -1110,7 +1112,7 @@ impl Ppo {
             scope.spawn(move || {
                 for (critic, idx) in job_rx {
                     let step = || -> Result<(GradientsParams, f64), LearnerError> {
-                        let x = gather_tensor(state, s, &idx, device);
+                        let x = gather_tensor_ones(state, s, &idx, device);
                         let (ret_mb, old_v_mb) = (gather(target, 1, &idx), gather(old_v, 1, &idx));
                         let (surrogate, value_loss) = critic_surrogate(&critic, x, &ret_mb, &old_v_mb, cfg_worker)?;
                         Ok((GradientsParams::from_grads(surrogate.backward(), &critic), value_loss))
@@ -1138,7 +1140,7 @@ impl Ppo {
                     job_tx.send((self.policy.critic.clone(), idx.to_vec())).map_err(|_| worker_gone())?;
 
                     // Actor: forward, policy head on the host.
-                    let obs = gather_tensor(&batch.obs, o, idx, &self.device);
+                    let obs = gather_tensor_ones(&batch.obs, o, idx, &self.device);
                     let (mask, task) = (gather(&batch.mask, c, idx), gather(&batch.task, 1, idx));
                     let (drive, old_logp) = (gather(&batch.drive, d, idx), gather(&batch.logp, 1, idx));
                     let adv_mb = gather(&adv, 1, idx);
@@ -1370,9 +1372,15 @@ fn gather<T: Copy>(src: &[T], w: usize, idx: &[usize]) -> Vec<T> {
     out
 }
 
-/// [`gather`] as a `[idx.len(), w]` tensor.
-fn gather_tensor(src: &[f32], w: usize, idx: &[usize], device: &Device) -> Tensor<2> {
-    Tensor::<2>::from_data(TensorData::new(gather(src, w, idx), [idx.len(), w]), device)
+/// Rows `idx` of a row-major `[_, w]` array, each followed by a 1, as a `[idx.len(), w + 1]`
+/// tensor (the input of [`crate::model::linear_ones`]).
+fn gather_tensor_ones(src: &[f32], w: usize, idx: &[usize], device: &Device) -> Tensor<2> {
+    let mut out = Vec::with_capacity(idx.len() * (w + 1));
+    for &i in idx {
+        out.extend_from_slice(&src[i * w..(i + 1) * w]);
+        out.push(1.0);
+    }
+    Tensor::<2>::from_data(TensorData::new(out, [idx.len(), w + 1]), device)
 }
 
 fn ms_since(t: Instant) -> f64 {
