@@ -3,7 +3,8 @@
 //! 1. [`PpoConfig`]: hyperparameters, defaults from the MAPPO reference implementation.
 //! 2. [`Batch`]: one update's rollout samples, time-major (`row = t · envs + column`, a column being
 //!    one robot of one environment).
-//! 3. [`compute_gae`], [`ValueNorm`], the loss head [`ppo_head`] / [`ppo_loss`], the global-norm clip
+//! 3. [`compute_gae`], [`ValueNorm`], the loss head [`ppo_head`] (run as [`policy_head`] beside the
+//!    actor and [`value_head`] beside the critic, see [`actor_surrogate`] / [`critic_surrogate`]), the global-norm clip
 //!    [`clip_grad_global_norm`].
 //! 4. [`Ppo::update`]:
 //!    * **policy lag**: samples more than `max_lag` policy versions old are dropped (counted, and the
@@ -38,13 +39,18 @@
 //!
 //! **Speed.** The networks run in burn (flex, autodiff); the loss head after the network outputs
 //! runs on the host with a hand-written gradient (see [`ppo_head`]), which removes over a hundred
-//! tiny tensor ops (forward and backward) per minibatch step. For the shapes (actor
-//! 48→64→64→(8+2), critic 96→64→64→1, batch 8192,
-//! 10 epochs × 4 minibatches) an update takes ~155 ms on the 2-core dev machine (≈ 520k
-//! sample-passes/s, median of 5 × 7 updates with other sessions' builds on the machine): minibatch
-//! gathers + burn forward + host head ~45%, burn backward ~45% (gemm about half of those two),
-//! clip + Adam ~5%, critic passes + GAE ~5%. `cargo run --release -p sitecrew-learner --example
-//! bench_update` prints the figures as JSON.
+//! tiny tensor ops (forward and backward) per minibatch step. Each minibatch step runs the actor's
+//! half (gather, forward, policy head, backward) on the calling thread and the critic's half on a
+//! second one: the networks share no parameter and burn's autodiff keeps disjoint graphs apart, so
+//! the gradients are bit for bit those of one graph over both. Only the global-norm clip and Adam
+//! wait for both. The two pre-update critic passes run side by side too. In training the task and
+//! drive heads run as one product and the first layers' biases are folded into their products
+//! (inputs gathered with a ones column), which leaves the results bit for bit unchanged on flex.
+//! For the shapes (actor 48→64→64→(8+2), critic 96→64→64→1, batch 8192, 10 epochs × 4
+//! minibatches) see docs/benchmarks.md; the CPU time of an update is ~150 ms, about 40% of it in
+//! gemm, ~18% in copies (burn's flex zero-fills and then copies every product's output), ~10% in
+//! the host head. `cargo run --release -p sitecrew-learner --example bench_update` prints the
+//! figures as JSON.
 
 use std::sync::mpsc;
 use std::time::Instant;
@@ -389,8 +395,8 @@ impl ValueNorm {
 // The networks run in burn with autodiff; the loss *head* — everything after the logits, the drive
 // mean, `log_std` and the value, which is ~60 elementwise tensor ops on `[m, ≤ 8]` tensors — runs
 // here on the host, in f64, with its gradient written out by hand. Back in burn the gradient is
-// injected with one surrogate, Σ logits ⊙ g_logits + Σ mean ⊙ g_mean + Σ value ⊙ g_value +
-// Σ log_std ⊙ g_log_std, whose backward through the networks is exactly ∂L/∂θ. On flex that cut
+// injected with one surrogate per network, Σ heads ⊙ g_heads + Σ log_std ⊙ g_log_std for the actor
+// and Σ value ⊙ g_value for the critic, whose backward through the networks is exactly ∂L/∂θ. On flex that cut
 // the backward by ~15% and the update by ~7% next to building the head from tensor ops (each its
 // own kernel, allocation and autodiff node), measured on the default build; the head itself costs
 // ~0.2 ms per 2048-row minibatch. `tests::head_gradient_matches_burn_autodiff` checks it against
@@ -842,9 +848,10 @@ pub struct UpdateStats {
     pub time_total_ms: f64,
     /// … spent before the first minibatch (validation, critic passes, GAE, normalizations).
     pub time_prepare_ms: f64,
-    /// … gathering minibatches, forward passes and the loss head.
+    /// … gathering minibatches, the actor's forward and the policy head (the critic's half of
+    /// each step runs beside it on another thread).
     pub time_forward_ms: f64,
-    /// … in burn's backward.
+    /// … in the actor's backward and waiting for the critic's half of the step.
     pub time_backward_ms: f64,
     /// … clipping gradients and stepping Adam.
     pub time_step_ms: f64,
@@ -1439,9 +1446,9 @@ pub struct BenchResult {
     pub sample_passes_per_cpu_s: f64,
     /// Median time per update before the first minibatch (critic passes, GAE, normalizations).
     pub prepare_ms_p50: f64,
-    /// Median time per update gathering minibatches, in forward passes and the loss head.
+    /// Median time per update gathering minibatches, in the actor's forward and the policy head.
     pub forward_ms_p50: f64,
-    /// Median time per update in burn's backward.
+    /// Median time per update in the actor's backward and waiting for the critic's half.
     pub backward_ms_p50: f64,
     /// Median time per update clipping gradients and stepping Adam.
     pub step_ms_p50: f64,
