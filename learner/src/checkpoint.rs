@@ -21,7 +21,7 @@
 //! non-negative second moments. An error names the file and the offending key or tensor; a
 //! truncated or corrupt file never loads in part.
 //!
-//! **Writing is atomic** ([`write`], [`save_in`]): the bytes go to a temporary file beside the
+//! **Writing is atomic** ([`write()`], [`save_in`]): the bytes go to a temporary file beside the
 //! target, are synced, and renamed over it, so a reader sees the old file or the new one. Every
 //! encoded file is decoded again before it is written and must give back exactly what was saved.
 //!

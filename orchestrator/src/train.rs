@@ -265,6 +265,8 @@ struct Slot {
     retiring: bool,
     /// Given up on after too many restarts.
     given_up: bool,
+    /// Stopped by the orchestrator at the end of the run.
+    stopped: bool,
     restarts: u32,
     beat: Option<Heartbeat>,
     beat_at: Option<Instant>,
@@ -283,6 +285,7 @@ impl Slot {
             down_since: None,
             retiring: false,
             given_up: false,
+            stopped: false,
             restarts: 0,
             beat: None,
             beat_at: None,
@@ -304,6 +307,7 @@ impl Slot {
         let b = self.beat.filter(|b| b.incarnation == self.incarnation);
         let state = match (&self.child, b.map(|b| b.state)) {
             (None, _) if self.given_up => "given up",
+            (None, _) if self.stopped => "stopped",
             (None, _) => "restarting",
             (Some(_), Some(status::STATE_RUNNING)) => "running",
             (Some(_), Some(status::STATE_PAUSED)) => "paused",
@@ -858,6 +862,7 @@ impl Supervisor {
             if target == LEARNER { vec![&mut self.learner] } else { self.actors.iter_mut().collect() };
         for slot in slots {
             slot.restart_at = None;
+            slot.stopped = true;
             let name = slot.name();
             let Some(child) = slot.child.as_mut() else { continue };
             loop {
