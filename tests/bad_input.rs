@@ -40,10 +40,7 @@ fn a_nan_in_a_chunk_is_rejected_counted_and_training_goes_on() {
 #[test]
 fn a_peer_of_another_schema_version_is_refused_and_the_run_goes_on() {
     let dir = common::run_dir("schema");
-    let d = dir.to_str().unwrap();
-    let child =
-        common::spawn_train(&["--scenario", "paper-simplified", "--actors", "1", "--minutes", "2", "--run-dir", d]);
-    let s = common::wait_status(&dir, 60.0, "a running actor", |s| common::running_actors(s) == 1);
+    let (child, s) = common::start_run(&dir, 1, &["--minutes", "2"]);
     let run = s["run"].as_str().unwrap().to_string();
     let (ok, _, err) = common::sitecrew(&[
         "actor",

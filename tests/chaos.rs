@@ -33,10 +33,7 @@ fn killing_actors_costs_nothing() {
     ]);
 
     let dir = common::run_dir("chaos");
-    let d = dir.to_str().unwrap();
-    let child =
-        common::spawn_train(&["--scenario", "paper-simplified", "--actors", "2", "--minutes", MINUTES, "--run-dir", d]);
-    common::wait_status(&dir, 60.0, "two running actors", |s| common::running_actors(s) == 2);
+    let (child, _) = common::start_run(&dir, 2, &["--minutes", MINUTES]);
     let mut rng = 0x2545_F491_4F6C_DD1Du64;
     let mut kills = 0;
     let mut worst_back = 0.0f64;

@@ -14,17 +14,7 @@ fn alive(pid: u64) -> bool {
 #[test]
 fn a_killed_orchestrator_leaves_nothing_the_next_start_does_not_remove() {
     let dir = common::run_dir("sigkill");
-    let mut child = common::spawn_train(&[
-        "--scenario",
-        "paper-simplified",
-        "--actors",
-        "2",
-        "--minutes",
-        "2",
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
-    let s = common::wait_status(&dir, 60.0, "two running actors", |s| common::running_actors(s) == 2);
+    let (mut child, s) = common::start_run(&dir, 2, &["--minutes", "2"]);
     let run = s["run"].as_str().unwrap().to_string();
     let mut pids: Vec<u64> = s["actors"].as_array().unwrap().iter().map(|a| a["pid"].as_u64().unwrap()).collect();
     pids.push(s["learner"]["pid"].as_u64().unwrap());
@@ -55,19 +45,7 @@ fn a_killed_orchestrator_leaves_nothing_the_next_start_does_not_remove() {
 #[test]
 fn a_killed_learner_comes_back_from_its_checkpoint_and_versions_go_on() {
     let dir = common::run_dir("learner-kill");
-    let d = dir.to_str().unwrap();
-    let child = common::spawn_train(&[
-        "--scenario",
-        "paper-simplified",
-        "--actors",
-        "2",
-        "--checkpoint-every",
-        "5",
-        "--minutes",
-        "2",
-        "--run-dir",
-        d,
-    ]);
+    let (child, _) = common::start_run(&dir, 2, &["--checkpoint-every", "5", "--minutes", "2"]);
     let s = common::wait_status(&dir, 60.0, "a checkpoint and two running actors", |s| {
         common::running_actors(s) == 2 && s["learner"]["policy_version"].as_u64().unwrap_or(0) >= 12
     });

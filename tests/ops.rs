@@ -8,18 +8,7 @@ mod common;
 fn status_and_scale_while_training() {
     let dir = common::run_dir("ops");
     let d = dir.to_str().unwrap();
-    let child = common::spawn_train(&[
-        "--scenario",
-        "paper-simplified",
-        "--actors",
-        "2",
-        "--envs-per-actor",
-        "8",
-        "--minutes",
-        "3",
-        "--run-dir",
-        d,
-    ]);
+    let (child, _) = common::start_run(&dir, 2, &["--envs-per-actor", "8", "--minutes", "3"]);
     let s = common::wait_status(&dir, 60.0, "two running actors and an update", |s| {
         common::running_actors(s) == 2 && s["learner"]["policy_version"].as_u64().unwrap_or(0) >= 1
     });
@@ -132,19 +121,7 @@ fn swap_publishes_a_checkpoint_and_refuses_one_that_does_not_fit() {
 
     let dir = common::run_dir("swap");
     let d = dir.to_str().unwrap();
-    let child = common::spawn_train(&[
-        "--scenario",
-        "paper-simplified",
-        "--actors",
-        "2",
-        "--envs-per-actor",
-        "8",
-        "--minutes",
-        "3",
-        "--run-dir",
-        d,
-    ]);
-    common::wait_status(&dir, 60.0, "two running actors", |s| common::running_actors(s) == 2);
+    let (child, _) = common::start_run(&dir, 2, &["--envs-per-actor", "8", "--minutes", "3"]);
     let ckpt = same.join("latest.safetensors");
     let (ok, out, err) = common::sitecrew(&["swap", "--run", d, "--checkpoint", ckpt.to_str().unwrap()]);
     assert!(ok, "{err}");

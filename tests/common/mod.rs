@@ -118,3 +118,14 @@ pub fn terminate(mut child: std::process::Child) -> Value {
 pub fn running_actors(s: &Value) -> usize {
     s["actors"].as_array().map_or(0, |a| a.iter().filter(|a| a["state"] == "running").count())
 }
+
+/// Starts `sitecrew train --scenario paper-simplified --actors N --run-dir DIR` plus `extra` in the
+/// background and waits until its N actors act; returns the child and that status.
+pub fn start_run(dir: &Path, actors: usize, extra: &[&str]) -> (std::process::Child, Value) {
+    let n = actors.to_string();
+    let mut args = vec!["--scenario", "paper-simplified", "--actors", &n, "--run-dir", dir.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let child = spawn_train(&args);
+    let s = wait_status(dir, 60.0, "every actor acting", |s| running_actors(s) == actors);
+    (child, s)
+}
