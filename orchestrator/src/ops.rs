@@ -70,7 +70,11 @@ pub fn status(args: StatusArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&v)?);
         return Ok(());
     }
-    let state = if v["live"] == true { "running".to_string() } else { format!("not running ({})", v["state"]) };
+    let state = if v["live"] == true {
+        "running".to_string()
+    } else {
+        format!("not running ({})", v["state"].as_str().unwrap_or("?"))
+    };
     println!(
         "run {}  {}  {}  elapsed {:.0} s  restarts {}",
         v["run"].as_str().unwrap_or("?"),
@@ -123,7 +127,7 @@ fn ask(run_dir: &Path, request: Request, timeout: Duration) -> Result<(u64, Stri
         bail!(
             "run {run} in {} is not running (state {}, status {} ms old)",
             run_dir.display(),
-            status["state"],
+            status["state"].as_str().unwrap_or("?"),
             status["status_age_ms"]
         );
     }
