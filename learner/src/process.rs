@@ -110,8 +110,8 @@ pub struct LearnerArgs {
     /// weights: version, Adam state, value normalization, RNG and counters continue from it.
     #[arg(long)]
     pub resume: Option<PathBuf>,
-    /// With `--resume`: publish at least this version (the orchestrator passes the highest
-    /// version the previous learner published), so versions never go back.
+    /// Publish at least this version (a restarted learner: the orchestrator passes one more than
+    /// the highest version the previous learner published), so versions never go back.
     #[arg(long, default_value_t = 0)]
     pub min_version: u64,
     /// Benchmark mode (`sitecrew bench collect|swap`): no PPO; publish the initial weights, then

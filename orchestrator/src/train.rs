@@ -468,10 +468,11 @@ impl Supervisor {
         a.extend(self.learner_labels.iter().cloned());
         if let Some(p) = resume {
             a.extend(["--resume".into(), p.display().to_string()]);
-            // Above every version the previous learner published (none yet at a first resume).
-            if self.max_version > 0 {
-                a.extend(["--min-version".into(), s(&(self.max_version + 1))]);
-            }
+        }
+        // A restarted learner (with or without a checkpoint) publishes above every version its
+        // predecessor published; none was published yet at the start of a run or a resume.
+        if self.max_version > 0 {
+            a.extend(["--min-version".into(), s(&(self.max_version + 1))]);
         }
         a
     }
