@@ -119,35 +119,22 @@ pub struct EnvBenchArgs {
 /// Arguments of `sitecrew bench collect`.
 #[derive(Args)]
 pub struct CollectBenchArgs {
-    /// Embedded scenario name or path to a scenario TOML file.
-    #[arg(long, default_value = "default")]
-    scenario: String,
-    /// Environments per actor.
-    #[arg(long, default_value_t = 32)]
-    envs_per_actor: usize,
-    /// Steps per rollout chunk (T).
-    #[arg(long, default_value_t = 32)]
-    steps: usize,
-    /// Actor processes (and threads of the loop without IPC).
-    #[arg(long, default_value_t = 2)]
-    actors: usize,
+    #[command(flatten)]
+    bus: BusArgs,
     /// Seconds of timed windows, both sides together (warm-up and pauses come on top).
     #[arg(long, default_value_t = 20.0)]
     seconds: f64,
     /// Timed windows per side; the medians are compared.
     #[arg(long, default_value_t = 10)]
     windows: usize,
-    /// Seed (as `sitecrew train --seed`).
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
 }
 
-/// Arguments of `sitecrew bench swap`.
+/// What `bench collect` and `bench swap` run: the actors' sizes and seed.
 #[derive(Args)]
-pub struct SwapBenchArgs {
+pub struct BusArgs {
     /// Embedded scenario name or path to a scenario TOML file.
     #[arg(long, default_value = "default")]
     scenario: String,
@@ -157,18 +144,37 @@ pub struct SwapBenchArgs {
     /// Steps per rollout chunk (T).
     #[arg(long, default_value_t = 32)]
     steps: usize,
-    /// Actor processes.
+    /// Actor processes (and, for `collect`, threads of the loop without IPC).
     #[arg(long, default_value_t = 2)]
     actors: usize,
+    /// Seed (as `sitecrew train --seed`).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl BusArgs {
+    /// The scenario and the model and chunk dims of its actors; refuses sizes of zero.
+    fn dims(&self) -> Result<(Scenario, ModelDims, RolloutDims)> {
+        if self.envs_per_actor == 0 || self.steps == 0 || self.actors == 0 {
+            bail!("--envs-per-actor, --steps and --actors must be at least 1");
+        }
+        let scenario = Scenario::load(&self.scenario)?;
+        let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, self.envs_per_actor, self.steps, 64)?;
+        Ok((scenario, model, rdims))
+    }
+}
+
+/// Arguments of `sitecrew bench swap`.
+#[derive(Args)]
+pub struct SwapBenchArgs {
+    #[command(flatten)]
+    bus: BusArgs,
     /// Seconds to run (the first second is warm-up).
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
     /// The sink publishes a new weights version every this many milliseconds.
     #[arg(long, default_value_t = 20.0)]
     publish_every_ms: f64,
-    /// Seed (as `sitecrew train --seed`).
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -666,28 +672,24 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 }
 
 fn bench_collect(args: CollectBenchArgs) -> Result<()> {
-    if !(args.seconds.is_finite() && args.seconds > 0.0) || args.windows == 0 || args.actors == 0 {
-        bail!("--seconds, --windows and --actors must be positive");
+    if !(args.seconds.is_finite() && args.seconds > 0.0) || args.windows == 0 {
+        bail!("--seconds and --windows must be positive");
     }
-    if args.envs_per_actor == 0 || args.steps == 0 {
-        bail!("--envs-per-actor and --steps must be at least 1");
-    }
-    let scenario = Scenario::load(&args.scenario)?;
+    let (scenario, model, rdims) = args.bus.dims()?;
     let robots = scenario.robots.len();
-    let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, args.envs_per_actor, args.steps, 64)?;
     let window = Duration::from_secs_f64(args.seconds / (2 * args.windows) as f64);
     // The no-IPC side: the same envs (seeds of actors 0, 1, …), the sink's initial weights.
     let weights =
-        sitecrew_learner::ppo::Ppo::new(model, sitecrew_learner::ppo::PpoConfig::default(), args.seed)?.weights();
+        sitecrew_learner::ppo::Ppo::new(model, sitecrew_learner::ppo::PpoConfig::default(), args.bus.seed)?.weights();
     let layout = sitecrew_ipc_schema::RolloutLayout::new(rdims)?;
-    let mut locals = (0..args.actors)
+    let mut locals = (0..args.bus.actors)
         .map(|i| {
             let stepper = Stepper::new(
                 scenario.clone(),
-                args.envs_per_actor,
-                args.steps,
+                args.bus.envs_per_actor,
+                args.bus.steps,
                 model.hidden,
-                actor_seed(args.seed, i),
+                actor_seed(args.bus.seed, i),
                 i as u32,
                 0,
             )?;
@@ -698,7 +700,7 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
             })
         })
         .collect::<Result<Vec<_>, ActorError>>()?;
-    let mut bus = Bus::start("bc", &args.scenario, model, rdims, args.actors, args.seed, None, false)?;
+    let mut bus = Bus::start("bc", &args.bus.scenario, model, rdims, args.bus.actors, args.bus.seed, None, false)?;
     // Warm-up of both sides; the local one also gives the chunk time, which bounds how long an
     // actor takes to notice a pause (it looks between chunks).
     bus.sleep(Duration::from_secs_f64(1.5).max(window))?;
@@ -737,7 +739,7 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
         let all = sink.arrivals.iter().filter(|x| (from..=settled).contains(&x.2)).count();
         ipc_cpu.push(all as f64 * per_chunk / (cpu_ns as f64 * 1e-9));
         let mut rate = 0.0;
-        for a in 0..args.actors as u64 {
+        for a in 0..args.bus.actors as u64 {
             let t: Vec<u64> =
                 sink.arrivals.iter().filter(|x| x.0 == a && (from..=to).contains(&x.2)).map(|x| x.2).collect();
             if t.len() < 3 {
@@ -758,9 +760,9 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
         "bench": "collect",
         "run": bus.run_id,
         "scenario": scenario.name,
-        "actors": args.actors,
-        "envs_per_actor": args.envs_per_actor,
-        "steps": args.steps,
+        "actors": args.bus.actors,
+        "envs_per_actor": args.bus.envs_per_actor,
+        "steps": args.bus.steps,
         "robots": robots,
         "window_s": window.as_secs_f64(),
         "chunk_bytes": layout.bytes(),
@@ -791,8 +793,8 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
             ipc,
             local / robots as f64,
             local,
-            args.actors,
-            args.envs_per_actor,
+            args.bus.actors,
+            args.bus.envs_per_actor,
             args.windows,
             window.as_secs_f64()
         );
@@ -801,20 +803,24 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
 }
 
 fn bench_swap(args: SwapBenchArgs) -> Result<()> {
-    if !(args.seconds.is_finite() && args.seconds > 1.0) || args.actors == 0 {
-        bail!("--seconds must be more than 1 (the first second is warm-up) and --actors positive");
+    if !(args.seconds.is_finite() && args.seconds > 1.0) {
+        bail!("--seconds must be more than 1 (the first second is warm-up)");
     }
     if !(args.publish_every_ms.is_finite() && args.publish_every_ms > 0.0) {
         bail!("--publish-every-ms must be positive");
     }
-    if args.envs_per_actor == 0 || args.steps == 0 {
-        bail!("--envs-per-actor and --steps must be at least 1");
-    }
-    let scenario = Scenario::load(&args.scenario)?;
-    let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, args.envs_per_actor, args.steps, 64)?;
+    let (scenario, model, rdims) = args.bus.dims()?;
     let load_before = loadavg();
-    let mut bus =
-        Bus::start("bs", &args.scenario, model, rdims, args.actors, args.seed, Some(args.publish_every_ms), true)?;
+    let mut bus = Bus::start(
+        "bs",
+        &args.bus.scenario,
+        model,
+        rdims,
+        args.bus.actors,
+        args.bus.seed,
+        Some(args.publish_every_ms),
+        true,
+    )?;
     bus.sleep(Duration::from_secs_f64(args.seconds))?;
     let load_after = loadavg();
     let stop_ns = unix_ns();
@@ -822,7 +828,7 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
     // Per actor: version → (published by the header, first acted); and its mean time per step.
     let mut first: Vec<std::collections::HashMap<u64, (u64, u64)>> = Vec::new();
     let mut step_ms = Vec::new();
-    for i in 0..args.actors {
+    for i in 0..args.bus.actors {
         let path = bus.dir.join(format!("swap-{i}.json"));
         let text = std::fs::read_to_string(&path).with_context(|| format!("actor {i} wrote no {}", path.display()))?;
         let v: serde_json::Value =
@@ -869,8 +875,8 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
         "bench": "swap",
         "run": bus.run_id,
         "scenario": scenario.name,
-        "actors": args.actors,
-        "envs_per_actor": args.envs_per_actor,
+        "actors": args.bus.actors,
+        "envs_per_actor": args.bus.envs_per_actor,
         "publish_every_ms": args.publish_every_ms,
         "versions": lat.len(),
         "skipped": skipped,

@@ -223,8 +223,8 @@ pub fn train(args: TrainArgs) -> Result<Value> {
         scenario.name,
         resume_from.as_ref().map(|p| format!(", resumed from {}", p.display())).unwrap_or_default()
     );
-    let result =
-        Supervisor::new(&cfg, &args, &run_id, &run_dir, model, rdims, resume_from).and_then(|mut s| s.run(&stop));
+    let result = Supervisor::new(&cfg, &args, &scenario, &run_id, &run_dir, (model, rdims), resume_from)
+        .and_then(|mut s| s.run(&stop));
     let report = cleanup(&run_id);
     match (&result, report) {
         (_, Ok(r)) => tracing::info!(?r, "cleaned up the run's shared memory"),
@@ -382,10 +382,10 @@ impl Supervisor {
     fn new(
         cfg: &TrainConfig,
         args: &TrainArgs,
+        scenario: &Scenario,
         run_id: &str,
         run_dir: &Path,
-        model: ModelDims,
-        rdims: RolloutDims,
+        (model, rdims): (ModelDims, RolloutDims),
         resume_from: Option<PathBuf>,
     ) -> Result<Self> {
         let ctx = IpcContext::new(run_id)?;
@@ -394,7 +394,6 @@ impl Supervisor {
         let requests = RequestServer::new(&ctx, Channel::Requests)?;
         let learner_requests = RequestClient::new(&ctx, Channel::LearnerRequests)?;
         let mut labels = vec!["--term-names".to_string(), sitecrew_env::TERM_NAMES.join(",")];
-        let scenario = Scenario::load(&cfg.scenario)?;
         if !scenario.roles.switching {
             let roles: Vec<&str> = scenario.robots.iter().map(|r| r.role.name()).collect();
             labels.extend(["--roles".to_string(), roles.join(",")]);
