@@ -31,7 +31,7 @@ fn actor_kernel_matches_the_learner_model() {
         let d = env.dims();
         let mut buf = Buffers::new(&d);
         env.reset(&mut buf.out()).unwrap();
-        let drive: Vec<f32> = (0..d.agents() * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let drive: Vec<f32> = (0..d.agents() * d.drive).map(|_| rng.random_range(-1.0..1.0)).collect();
         let wait = vec![(d.choices - 1) as u32; d.agents()];
         for _ in 0..20 {
             env.step(Actions { choice: &wait, drive: &drive }, &mut buf.out()).unwrap();

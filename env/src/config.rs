@@ -339,7 +339,7 @@ pub struct RewardWeights {
     /// e: idle fraction tolerated before r_idle starts (r_idle).
     #[serde(default = "defaults::idle_threshold")]
     pub idle_threshold: f32,
-    /// r^h: reward per metre of progress toward the current goal.
+    /// r^h: weight w of the potential Φ = −w·(path distance to the current goal), per metre.
     #[serde(default = "defaults::progress")]
     pub progress: f32,
     /// r^o: penalty per step of moving toward a goal that another robot also heads for.
@@ -366,6 +366,14 @@ pub struct RewardWeights {
     /// j: ratio of travelled to shortest distance tolerated before r_dis starts.
     #[serde(default = "defaults::distance_threshold")]
     pub distance_threshold: f32,
+    /// r_time: penalty per robot and second until the episode ends; an episode that fails is
+    /// charged up to `max_duration_s` (the makespan of the paper's goal).
+    #[serde(default = "defaults::time_weight")]
+    pub time_weight: f32,
+    /// r_travel: penalty per metre a robot drives, with or without a task (the distance of the
+    /// paper's goal).
+    #[serde(default = "defaults::travel_weight")]
+    pub travel_weight: f32,
 }
 
 impl Default for RewardWeights {
@@ -470,6 +478,12 @@ mod defaults {
     }
     pub fn distance_threshold() -> f32 {
         1.25
+    }
+    pub fn time_weight() -> f32 {
+        0.05
+    }
+    pub fn travel_weight() -> f32 {
+        0.1
     }
 }
 
@@ -727,6 +741,8 @@ impl Scenario {
             ("rewards.collision", w.collision),
             ("rewards.distance_weight", w.distance_weight),
             ("rewards.distance_threshold", w.distance_threshold),
+            ("rewards.time_weight", w.time_weight),
+            ("rewards.travel_weight", w.travel_weight),
         ] {
             non_negative(key, v)?;
         }

@@ -5,6 +5,9 @@
 //! one the robot's disc can drive. Paths are smoothed by line of sight, which brings the 8-connected
 //! grid path close to the true any-angle shortest path; its length is the paper's dis_shortest.
 
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
 use parry2d::query::PointQuery;
 use parry2d::shape::{Ball, Cuboid};
 use pathfinding::prelude::astar;
@@ -18,6 +21,24 @@ pub const PLAN_MARGIN: f32 = 0.08;
 /// A grid cell `(ix, iy)`.
 pub type Cell = (i32, i32);
 
+/// Path distances from every free cell to one goal, for the potential of r^h: filled by
+/// [`OccupancyGrid::fill_field`], read by [`OccupancyGrid::field_distance`].
+#[derive(Debug, Clone, Default)]
+pub struct DistanceField {
+    goal: Vector,
+    /// Metres from each cell's centre to the goal along free cells; `f32::INFINITY` where blocked
+    /// or cut off.
+    dist: Vec<f32>,
+}
+
+/// Scratch of [`OccupancyGrid::fill_field`]: a priority queue reserved for the worst case, so
+/// filling a field allocates nothing.
+#[derive(Debug, Clone, Default)]
+pub struct FieldScratch {
+    heap: BinaryHeap<Reverse<(u32, u32)>>,
+    cost: Vec<u32>,
+}
+
 /// The static occupancy grid of a scenario.
 #[derive(Debug, Clone)]
 pub struct OccupancyGrid {
@@ -28,6 +49,8 @@ pub struct OccupancyGrid {
     /// Cell size, metres.
     pub res: f32,
     blocked: Vec<bool>,
+    /// Whether the scenario has static obstacles.
+    obstacles: bool,
 }
 
 impl OccupancyGrid {
@@ -61,7 +84,7 @@ impl OccupancyGrid {
                 blocked[(iy * nx + ix) as usize] = near;
             }
         }
-        Self { nx, ny, res, blocked }
+        Self { nx, ny, res, blocked, obstacles: !s.obstacles.is_empty() }
     }
 
     /// The cell holding `p`, if inside the grid.
@@ -190,5 +213,104 @@ impl OccupancyGrid {
             i = j;
         }
         Some(length)
+    }
+
+    /// Whether the site has any static obstacle (without one, path distance is straight-line
+    /// distance).
+    pub fn has_obstacles(&self) -> bool {
+        self.obstacles
+    }
+
+    /// A distance field and its scratch sized for this grid.
+    pub fn new_field(&self) -> (DistanceField, FieldScratch) {
+        let cells = (self.nx * self.ny) as usize;
+        let field = DistanceField { goal: Vector::ZERO, dist: vec![f32::INFINITY; cells] };
+        // Every cell is settled once and relaxes at most 8 neighbours: pushes ≤ 8·cells + 1.
+        let scratch = FieldScratch { heap: BinaryHeap::with_capacity(8 * cells + 1), cost: vec![u32::MAX; cells] };
+        (field, scratch)
+    }
+
+    /// Fills `field` with path distances to `goal`: Dijkstra over 8-connected free cells (no
+    /// corner cutting, as [`OccupancyGrid::shortest_path`]) from the free cell nearest the goal.
+    /// Allocates nothing with a field and scratch from [`OccupancyGrid::new_field`].
+    pub fn fill_field(&self, goal: Vector, field: &mut DistanceField, scratch: &mut FieldScratch) {
+        field.goal = goal;
+        if !self.obstacles {
+            return;
+        }
+        let nx = self.nx;
+        let FieldScratch { heap, cost } = scratch;
+        cost.fill(u32::MAX);
+        heap.clear();
+        let straight = (self.res * 1000.0).round() as u32;
+        let diagonal = (self.res * 1000.0 * std::f32::consts::SQRT_2).round() as u32;
+        if let Some(g) = self.nearest_free(goal, &|_| false) {
+            let i = (g.1 * nx + g.0) as usize;
+            cost[i] = ((self.center(g) - goal).length() * 1000.0).round() as u32;
+            heap.push(Reverse((cost[i], i as u32)));
+        }
+        while let Some(Reverse((c, i))) = heap.pop() {
+            if c > cost[i as usize] {
+                continue;
+            }
+            let (x, y) = (i as i32 % nx, i as i32 / nx);
+            for (dx, dy) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+                let n = (x + dx, y + dy);
+                if !self.cell_free(n) {
+                    continue;
+                }
+                let diag = dx != 0 && dy != 0;
+                if diag && !(self.cell_free((x + dx, y)) && self.cell_free((x, y + dy))) {
+                    continue;
+                }
+                let j = (n.1 * nx + n.0) as usize;
+                let nc = c + if diag { diagonal } else { straight };
+                if nc < cost[j] {
+                    cost[j] = nc;
+                    heap.push(Reverse((nc, j as u32)));
+                }
+            }
+        }
+        for (d, &c) in field.dist.iter_mut().zip(cost.iter()) {
+            *d = if c == u32::MAX { f32::INFINITY } else { c as f32 / 1000.0 };
+        }
+    }
+
+    /// Path distance from `p` to the goal of `field`: straight-line on a site without obstacles
+    /// and within two cells of the goal; elsewhere the field interpolated bilinearly between the
+    /// four cell centres around `p`, or, beside blocked cells, the best free neighbour's distance
+    /// plus the straight way to its centre.
+    pub fn field_distance(&self, field: &DistanceField, p: Vector) -> f32 {
+        let straight = (field.goal - p).length();
+        if !self.obstacles || straight <= 2.0 * self.res {
+            return straight;
+        }
+        let fx = p.x / self.res - 0.5;
+        let fy = p.y / self.res - 0.5;
+        let (x0, y0) = (fx.floor() as i32, fy.floor() as i32);
+        let (tx, ty) = (fx - x0 as f32, fy - y0 as f32);
+        let at = |c: Cell| {
+            if self.cell_free(c) { field.dist[(c.1 * self.nx + c.0) as usize] } else { f32::INFINITY }
+        };
+        let corners = [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)];
+        let d = corners.map(at);
+        if d.iter().all(|v| v.is_finite()) {
+            let lo = d[0] + (d[1] - d[0]) * tx;
+            let hi = d[2] + (d[3] - d[2]) * tx;
+            return lo + (hi - lo) * ty;
+        }
+        let best = corners
+            .iter()
+            .zip(d)
+            .filter(|(_, v)| v.is_finite())
+            .map(|(&c, v)| v + (self.center(c) - p).length())
+            .fold(f32::INFINITY, f32::min);
+        if best.is_finite() {
+            return best;
+        }
+        match self.nearest_free(p, &|_| false).map(|c| (c, at(c))) {
+            Some((c, v)) if v.is_finite() => v + (self.center(c) - p).length(),
+            _ => straight,
+        }
     }
 }

@@ -84,7 +84,7 @@ pub struct Dims {
     pub state: usize,
     /// Task choices per robot: K candidates plus wait (the last index).
     pub choices: usize,
-    /// Drive action length per robot (2: v and ω; the paper mode reads only v).
+    /// Drive action length per robot: 2 (v and ω) in the drive mode, 1 (v) in the paper mode.
     pub drive: usize,
 }
 
@@ -99,12 +99,21 @@ impl Dims {
             obs: ObsLayout::new(scenario).len,
             state: n_robots * STATE_ROBOT_FEATURES + n_tasks * STATE_TASK_FEATURES + 1,
             choices: scenario.candidates() + 1,
-            drive: 2,
+            drive: drive_len(scenario.action.mode),
         }
     }
 
     /// Robots over all environments.
     pub fn agents(&self) -> usize {
         self.num_envs * self.n_robots
+    }
+}
+
+/// Drive action length per robot in `mode`: `[v, ω]` to drive, `[v]` in the paper mode (whose
+/// heading turns to the goal by itself).
+pub fn drive_len(mode: crate::ActionMode) -> usize {
+    match mode {
+        crate::ActionMode::Drive => 2,
+        crate::ActionMode::Paper => 1,
     }
 }

@@ -3,18 +3,27 @@
 //! The paper's total for robot i at step t is
 //! `R = r_logic + r_idle + r_path + r_dis`, with the path reward
 //! `r_path = r^h + r^o + r^ob` plus `+f` on reaching a unique goal, `−g` on reaching a goal
-//! another robot holds and `−h` on a collision. Each step reports every term per robot in a
-//! [`RewardTerms`], in the order of [`TERM_NAMES`].
+//! another robot holds and `−h` on a collision. sitecrew adds the two costs the paper's goal
+//! names ("the shortest timespan and shortest distances navigated"): `r_time` per robot and
+//! second until the episode ends and `r_travel` per metre driven. Each step reports every term
+//! per robot in a [`RewardTerms`], in the order of [`TERM_NAMES`].
+//!
+//! r^h is potential-based shaping (Ng, Harada & Russell 1999): Φ = −w·(the path the robot has
+//! left to drive for the work in front of it: to its current goal and through the legs after
+//! it, or, without a task, to the nearest open task of its role), Φ = 0 when no work is left for
+//! it and in every terminal state, and r^h = Φ(s′) − Φ(s), every jump included. Its sum over an
+//! episode is Φ(end) − Φ(start) = −Φ(start), the same for every policy from the same start, so
+//! it guides without changing which schedule earns the most.
 //!
 //! Names used here for the paper's symbols: r_logic → `logic` (a, b, c), r_idle → `idle` (d, e),
 //! r^h → `heading`, r^o → `same_goal`, r^ob → `obstacle`, f/g → `goal`, h → `collision`,
-//! r_dis → `distance` (i, j).
+//! r_dis → `distance` (i, j); sitecrew's own: `time`, `travel`.
 
 use crate::config::RewardWeights;
 
 /// Names of the terms, in the order of [`RewardTerms::as_array`].
-pub const TERM_NAMES: [&str; 8] =
-    ["logic", "idle", "heading", "same_goal", "obstacle", "goal", "collision", "distance"];
+pub const TERM_NAMES: [&str; 10] =
+    ["logic", "idle", "heading", "same_goal", "obstacle", "goal", "collision", "distance", "time", "travel"];
 
 /// Number of reward terms.
 pub const N_TERMS: usize = TERM_NAMES.len();
@@ -27,7 +36,7 @@ pub struct RewardTerms {
     pub logic: f32,
     /// r_idle = −d·max(t_idle/t_total − e, 0).
     pub idle: f32,
-    /// r^h: progress toward the current goal.
+    /// r^h = Φ(s′) − Φ(s), Φ = −w·(path left to drive for the robot's work).
     pub heading: f32,
     /// r^o: heading for a goal another robot heads for.
     pub same_goal: f32,
@@ -39,12 +48,27 @@ pub struct RewardTerms {
     pub collision: f32,
     /// r_dis = −i·max(dis/dis_shortest − j, 0), when a goal is reached.
     pub distance: f32,
+    /// r_time: −w per second of the step, and at a failed end the seconds left of the episode.
+    pub time: f32,
+    /// r_travel: −w per metre driven this step.
+    pub travel: f32,
 }
 
 impl RewardTerms {
     /// The terms in the order of [`TERM_NAMES`].
     pub fn as_array(&self) -> [f32; N_TERMS] {
-        [self.logic, self.idle, self.heading, self.same_goal, self.obstacle, self.goal, self.collision, self.distance]
+        [
+            self.logic,
+            self.idle,
+            self.heading,
+            self.same_goal,
+            self.obstacle,
+            self.goal,
+            self.collision,
+            self.distance,
+            self.time,
+            self.travel,
+        ]
     }
 
     /// The paper's R: the sum of all terms.
@@ -81,9 +105,14 @@ pub fn idle(t_idle: f32, t_total: f32, w: &RewardWeights) -> f32 {
     -w.idle_weight * (t_idle / t_total - w.idle_threshold).max(0.0)
 }
 
-/// r^h: reward for the distance gained toward the current goal this step (negative when moving away).
-pub fn heading(dist_before: f32, dist_after: f32, w: &RewardWeights) -> f32 {
-    w.progress * (dist_before - dist_after)
+/// Φ of r^h: −w·(path left to drive, metres), 0 when there is none (`None`).
+pub fn potential(goal_distance: Option<f32>, w: &RewardWeights) -> f32 {
+    goal_distance.map_or(0.0, |d| -w.progress * d)
+}
+
+/// r^h = Φ(s′) − Φ(s) (potentials from [`potential`]).
+pub fn heading(phi_before: f32, phi_after: f32) -> f32 {
+    phi_after - phi_before
 }
 
 /// r^o: penalty for moving toward a goal that another robot also holds.
@@ -128,4 +157,14 @@ pub fn distance(travelled: f32, shortest: f32, w: &RewardWeights) -> f32 {
         return 0.0;
     }
     -w.distance_weight * (travelled / shortest - w.distance_threshold).max(0.0)
+}
+
+/// r_time for `seconds` of the team's elapsed time.
+pub fn time(seconds: f32, w: &RewardWeights) -> f32 {
+    -w.time_weight * seconds
+}
+
+/// r_travel for `metres` driven.
+pub fn travel(metres: f32, w: &RewardWeights) -> f32 {
+    -w.travel_weight * metres
 }

@@ -21,7 +21,7 @@ use rapier2d::math::Vector;
 
 use crate::config::{ActionMode, OnCollision, Role, Scenario};
 use crate::error::EnvError;
-use crate::grid::OccupancyGrid;
+use crate::grid::{DistanceField, FieldScratch, OccupancyGrid};
 use crate::layout::{CANDIDATE_FEATURES, Dims, ObsLayout, STATE_ROBOT_FEATURES, STATE_TASK_FEATURES};
 use crate::metrics::{EndReason, EpisodeMetrics};
 use crate::physics::{BodyKind, Physics};
@@ -131,6 +131,8 @@ pub struct Robot {
     pub phase: Phase,
     /// Euclidean distance to the current goal after the last step.
     pub goal_dist: f32,
+    /// Φ of r^h after the last step: −w·(path distance to the current goal), 0 without one.
+    pub phi: f32,
     /// Metres driven on the current leg.
     pub leg_travel: f32,
     /// Shortest path length of the current leg, from where it was assigned (dis_shortest).
@@ -163,6 +165,12 @@ struct EnvState {
     dyn_shapes: Vec<ScanShape>,
     /// Scratch for shortest paths.
     path: Vec<Vector>,
+    /// Path distances to each robot's current goal (the potential of r^h).
+    fields: Vec<DistanceField>,
+    /// Per task, the path length from its first leg's goal to its second's (0 with one leg).
+    leg_gap: Vec<f32>,
+    /// Scratch field for `leg_gap`.
+    gap_field: DistanceField,
     /// Scratch for the scan's ray directions.
     rays: Vec<Vector>,
 }
@@ -297,6 +305,8 @@ pub struct VecEnv {
     contacts: Vec<(u32, u32, BodyKind, u32)>,
     finished: Vec<usize>,
     trace: Option<Trace>,
+    /// Scratch for filling distance fields, shared by the environments (stepped one by one).
+    field_scratch: FieldScratch,
 }
 
 impl VecEnv {
@@ -333,6 +343,7 @@ impl VecEnv {
                         leg: 0,
                         phase: Phase::Idle,
                         goal_dist: 0.0,
+                        phi: 0.0,
                         leg_travel: 0.0,
                         leg_shortest: 0.0,
                         idle_s: 0.0,
@@ -349,9 +360,13 @@ impl VecEnv {
                 last: EpisodeMetrics::new(n, site.topology.len()),
                 dyn_shapes: Vec::with_capacity(n + sc.site.moving_obstacles.len()),
                 path: Vec::with_capacity(256),
+                fields: vec![site.grid.new_field().0; n],
+                leg_gap: vec![0.0; site.topology.len()],
+                gap_field: site.grid.new_field().0,
                 rays: vec![Vector::ZERO; site.scanner.rays()],
             })
             .collect();
+        let field_scratch = site.grid.new_field().1;
         Self {
             site,
             dims,
@@ -360,6 +375,7 @@ impl VecEnv {
             contacts: Vec::with_capacity(64),
             finished: Vec::with_capacity(num_envs),
             trace: None,
+            field_scratch,
         }
     }
 
@@ -460,7 +476,8 @@ impl VecEnv {
         self.check_out(out)?;
         let site = self.site.clone();
         for e in 0..self.envs.len() {
-            reset_env(&site, &mut self.envs[e], &mut self.physics, e, self.trace.as_mut().filter(|_| e == 0));
+            let trace = self.trace.as_mut().filter(|_| e == 0);
+            reset_env(&site, &mut self.envs[e], &mut self.physics, &mut self.field_scratch, e, trace);
             write_obs(&site, &mut self.envs[e], e, out);
             write_state(&site, &self.envs[e], e, out);
         }
@@ -485,7 +502,7 @@ impl VecEnv {
         self.finished.clear();
         for (e, env) in self.envs.iter_mut().enumerate() {
             let trace = self.trace.as_mut().filter(|t| e == 0 && !t.complete);
-            pre_step(&site, env, &mut self.physics, e, act, trace);
+            pre_step(&site, env, &mut self.physics, &mut self.field_scratch, e, act, trace);
         }
         self.contacts.clear();
         self.physics.step(&mut self.contacts);
@@ -508,14 +525,14 @@ impl VecEnv {
         }
         for e in 0..self.envs.len() {
             let trace = self.trace.as_mut().filter(|t| e == 0 && !t.complete);
-            let ended = post_step(&site, &mut self.envs[e], &mut self.physics, e, out, trace);
+            let ended = post_step(&site, &mut self.envs[e], &mut self.physics, &mut self.field_scratch, e, out, trace);
             if ended {
                 self.finished.push(e);
                 let trace = self.trace.as_mut().filter(|t| e == 0 && !t.complete);
                 if let Some(tr) = trace {
                     tr.complete = true;
                 }
-                reset_env(&site, &mut self.envs[e], &mut self.physics, e, None);
+                reset_env(&site, &mut self.envs[e], &mut self.physics, &mut self.field_scratch, e, None);
                 write_obs(&site, &mut self.envs[e], e, out);
             }
             write_state(&site, &self.envs[e], e, out);
@@ -524,7 +541,14 @@ impl VecEnv {
     }
 }
 
-fn reset_env(site: &Site, env: &mut EnvState, physics: &mut Physics, e: usize, trace: Option<&mut Trace>) {
+fn reset_env(
+    site: &Site,
+    env: &mut EnvState,
+    physics: &mut Physics,
+    scratch: &mut FieldScratch,
+    e: usize,
+    trace: Option<&mut Trace>,
+) {
     let sc = &site.scenario;
     let n = env.robots.len();
     env.t = 0.0;
@@ -541,6 +565,14 @@ fn reset_env(site: &Site, env: &mut EnvState, physics: &mut Physics, e: usize, t
         }
     }
     env.schedule.draw(&site.topology, sc, &site.grid, &mut env.rng);
+    for (gap, task) in env.leg_gap.iter_mut().zip(&env.schedule.tasks) {
+        *gap = if task.n_legs > 1 {
+            site.grid.fill_field(task.legs[1], &mut env.gap_field, scratch);
+            site.grid.field_distance(&env.gap_field, task.legs[0])
+        } else {
+            0.0
+        };
+    }
     let jitter = sc.robot.start_jitter;
     for (i, cfg) in sc.robots.iter().enumerate() {
         let (jx, jy) = if jitter > 0.0 {
@@ -565,6 +597,7 @@ fn reset_env(site: &Site, env: &mut EnvState, physics: &mut Physics, e: usize, t
             leg: 0,
             phase: Phase::Idle,
             goal_dist: 0.0,
+            phi: 0.0,
             leg_travel: 0.0,
             leg_shortest: 0.0,
             idle_s: 0.0,
@@ -582,6 +615,9 @@ fn reset_env(site: &Site, env: &mut EnvState, physics: &mut Physics, e: usize, t
     }
     env.metrics.clear();
     refresh_candidates(site, env);
+    for i in 0..n {
+        env.robots[i].phi = reward::potential(work_left(site, env, i), &sc.rewards);
+    }
     if let Some(tr) = trace {
         *tr = Trace {
             poses: vec![env.robots.iter().map(|r| (r.pos.x, r.pos.y, r.heading)).collect()],
@@ -604,6 +640,7 @@ fn pre_step(
     site: &Site,
     env: &mut EnvState,
     physics: &mut Physics,
+    scratch: &mut FieldScratch,
     e: usize,
     act: Actions<'_>,
     mut trace: Option<&mut Trace>,
@@ -625,7 +662,7 @@ fn pre_step(
                 } else if !env.schedule.is_ready(&site.topology, slot as usize) {
                     Some(LogicEvent::WrongOrder)
                 } else {
-                    assign(site, env, i, slot as usize);
+                    assign(site, env, scratch, i, slot as usize);
                     if let Some(tr) = trace.as_deref_mut() {
                         let p = env.robots[i].pos;
                         tr.events.push(TraceEvent {
@@ -652,7 +689,9 @@ fn pre_step(
         }
         let r = &mut env.robots[i];
         let clip = |x: f32| if x.is_finite() { x.clamp(-1.0, 1.0) } else { 0.0 };
-        let (a0, a1) = (clip(act.drive[2 * a]), clip(act.drive[2 * a + 1]));
+        let dr = crate::layout::drive_len(sc.action.mode);
+        let a0 = clip(act.drive[dr * a]);
+        let a1 = if dr > 1 { clip(act.drive[dr * a + 1]) } else { 0.0 };
         let serving = matches!(r.phase, Phase::Serving(_));
         match sc.action.mode {
             ActionMode::Drive => {
@@ -691,16 +730,24 @@ fn pre_step(
 }
 
 /// Gives robot `i` task `t`: starts its first leg.
-fn assign(site: &Site, env: &mut EnvState, i: usize, t: usize) {
+fn assign(site: &Site, env: &mut EnvState, scratch: &mut FieldScratch, i: usize, t: usize) {
     env.schedule.tasks[t].holders += 1;
     let r = &mut env.robots[i];
     r.task = Some(t);
     r.phase = Phase::Driving;
-    start_leg(site, &env.schedule, r, &mut env.path, 0);
+    start_leg(site, &env.schedule, r, &mut env.path, (&mut env.fields[i], scratch), 0);
 }
 
-fn start_leg(site: &Site, schedule: &Schedule, r: &mut Robot, path: &mut Vec<Vector>, leg: usize) {
+fn start_leg(
+    site: &Site,
+    schedule: &Schedule,
+    r: &mut Robot,
+    path: &mut Vec<Vector>,
+    (field, scratch): (&mut DistanceField, &mut FieldScratch),
+    leg: usize,
+) {
     let goal = schedule.tasks[r.task.expect("a robot starting a leg holds a task")].legs[leg];
+    site.grid.fill_field(goal, field, scratch);
     r.leg = leg;
     r.goal_dist = (goal - r.pos).length();
     r.leg_travel = 0.0;
@@ -714,6 +761,7 @@ fn post_step(
     site: &Site,
     env: &mut EnvState,
     physics: &mut Physics,
+    scratch: &mut FieldScratch,
     e: usize,
     out: &mut StepOut<'_>,
     mut trace: Option<&mut Trace>,
@@ -733,6 +781,7 @@ fn post_step(
         let moved = (pos - r.pos).length();
         r.travel += moved;
         env.metrics.distance_m += moved;
+        env.terms[i].travel += reward::travel(moved, w);
         if r.phase == Phase::Driving {
             r.leg_travel += moved;
         }
@@ -757,7 +806,6 @@ fn post_step(
                 let goal = env.schedule.tasks[t].legs[leg];
                 let d = (goal - env.robots[i].pos).length();
                 let before = env.robots[i].goal_dist;
-                env.terms[i].heading += reward::heading(before, d, w);
                 let shared = (0..n).any(|j| j != i && goal_of(env, j).is_some_and(|g| (g - goal).length() < near));
                 env.terms[i].same_goal += reward::same_goal(shared, d < before - 1e-5, w);
                 env.robots[i].goal_dist = d;
@@ -792,7 +840,7 @@ fn post_step(
                         r.phase = Phase::Serving(service);
                         env.schedule.tasks[t].in_service = true;
                         if service <= 0.0 {
-                            finish_leg(site, env, i, &mut trace);
+                            finish_leg(site, env, scratch, i, &mut trace);
                         }
                     }
                 }
@@ -801,7 +849,7 @@ fn post_step(
                 let left = left - dt;
                 env.robots[i].phase = Phase::Serving(left);
                 if left <= 1e-4 {
-                    finish_leg(site, env, i, &mut trace);
+                    finish_leg(site, env, scratch, i, &mut trace);
                 }
             }
             Phase::Idle => {}
@@ -809,17 +857,6 @@ fn post_step(
     }
     refresh_candidates(site, env);
     write_obs(site, env, e, out);
-    let k_terms = N_TERMS;
-    for i in 0..n {
-        let r = &env.robots[i];
-        env.terms[i].obstacle += reward::obstacle(r.clearance, w);
-        env.terms[i].idle += reward::idle(r.idle_s, env.t, w);
-        let a = e * n + i;
-        let terms = env.terms[i];
-        out.reward[a] = terms.total();
-        out.terms[a * k_terms..(a + 1) * k_terms].copy_from_slice(&terms.as_array());
-        env.metrics.add(i, &terms);
-    }
     let end = if collided && sc.collision.on_collision == OnCollision::Terminate {
         EndReason::Collision
     } else if env.schedule.remaining == 0 {
@@ -829,6 +866,24 @@ fn post_step(
     } else {
         EndReason::Running
     };
+    // A failed episode is charged the time it had left: its makespan is the whole duration.
+    let time_left = if end == EndReason::Collision { (sc.max_duration_s - env.t).max(0.0) } else { 0.0 };
+    let k_terms = N_TERMS;
+    for i in 0..n {
+        // Φ is 0 in every terminal state, so r^h sums to 0 over every episode.
+        let phi = if end == EndReason::Running { reward::potential(work_left(site, env, i), w) } else { 0.0 };
+        let r = &mut env.robots[i];
+        env.terms[i].heading += reward::heading(r.phi, phi);
+        r.phi = phi;
+        env.terms[i].obstacle += reward::obstacle(r.clearance, w);
+        env.terms[i].idle += reward::idle(r.idle_s, env.t, w);
+        env.terms[i].time += reward::time(dt + time_left, w);
+        let a = e * n + i;
+        let terms = env.terms[i];
+        out.reward[a] = terms.total();
+        out.terms[a * k_terms..(a + 1) * k_terms].copy_from_slice(&terms.as_array());
+        env.metrics.add(i, &terms);
+    }
     out.terminated[e] = matches!(end, EndReason::Done | EndReason::Collision) as u8;
     out.truncated[e] = (end == EndReason::Timeout) as u8;
     if let Some(tr) = trace {
@@ -850,13 +905,13 @@ fn post_step(
 }
 
 /// Robot `i` finished serving the current leg: start the next leg or finish the task.
-fn finish_leg(site: &Site, env: &mut EnvState, i: usize, trace: &mut Option<&mut Trace>) {
+fn finish_leg(site: &Site, env: &mut EnvState, scratch: &mut FieldScratch, i: usize, trace: &mut Option<&mut Trace>) {
     let t = env.robots[i].task.expect("a serving robot holds a task");
     let leg = env.robots[i].leg;
     env.schedule.tasks[t].in_service = false;
     if leg + 1 < env.schedule.tasks[t].n_legs as usize {
         env.robots[i].phase = Phase::Driving;
-        start_leg(site, &env.schedule, &mut env.robots[i], &mut env.path, leg + 1);
+        start_leg(site, &env.schedule, &mut env.robots[i], &mut env.path, (&mut env.fields[i], scratch), leg + 1);
         return;
     }
     let task = &mut env.schedule.tasks[t];
@@ -876,6 +931,29 @@ fn finish_leg(site: &Site, env: &mut EnvState, i: usize, trace: &mut Option<&mut
     if let Some(tr) = trace.as_deref_mut() {
         let p = env.robots[i].pos;
         tr.events.push(TraceEvent { t: env.t, robot: i, pos: (p.x, p.y), kind: TraceKind::Done(t) });
+    }
+}
+
+/// The path robot `i` has left to drive for the work in front of it, the distance in Φ of r^h:
+/// with a task, to its current goal and on through the legs after it; without one, straight to
+/// the first goal of the nearest open task of its role that nobody holds and on through its legs
+/// (so taking that task changes Φ only by how much the path bends around obstacles); `None` when
+/// no such task is left.
+fn work_left(site: &Site, env: &EnvState, i: usize) -> Option<f32> {
+    let r = &env.robots[i];
+    match r.task {
+        Some(t) => {
+            let after = if r.leg == 0 { env.leg_gap[t] } else { 0.0 };
+            Some(site.grid.field_distance(&env.fields[i], r.pos) + after)
+        }
+        None => env
+            .schedule
+            .tasks
+            .iter()
+            .zip(&env.leg_gap)
+            .filter(|(task, _)| task.status == TaskStatus::Open && task.holders == 0 && task.kind.role() == r.role)
+            .map(|(task, gap)| (task.legs[0] - r.pos).length() + gap)
+            .reduce(f32::min),
     }
 }
 

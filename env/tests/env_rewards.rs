@@ -46,16 +46,22 @@ fn far_site_goals_are_where_the_comments_say() {
 
 #[test]
 fn heading_reward_is_progress_v_dt() {
-    // progress weight 2: r^h = 2 · Δd.
+    // progress weight 2: Φ = −2·(path left: to the goal, then P → S), r^h = Φ(s′) − Φ(s).
     let mut sim = far_sim(60.0, "", &[("progress", 2.0)], "");
     let w = sim.wait();
-    // Step 1: the deliveryman takes the deliver task and drives at full speed straight at P,
-    // 1.0 m ahead: Δd = v·dt = 0.26 · 0.2 = 0.052, r^h = 2 · 0.052 = 0.104.
+    // The deliver task's second leg, P (0.7, 0.7) → S (4.45, 2.1), on a site without obstacles.
+    let gap = (3.75f32 * 3.75 + 1.4 * 1.4).sqrt();
+    // Before any step, the idle deliveryman's Φ already counts its nearest open task.
+    close(sim.env.robot(0, D).phi, -2.0 * (1.0 + gap), TOL, "Φ at the start");
+    // Step 1: the deliveryman takes the deliver task (Φ does not jump: it was that task's already)
+    // and drives at full speed straight at P, 1.0 m ahead: Δd = v·dt = 0.26 · 0.2 = 0.052,
+    // r^h = 2 · 0.052 = 0.104.
     sim.step(&[(w, STOP), (0, FULL), (w, STOP)]);
     assert_eq!(sim.env.robot(0, D).task, Some(DELIVER));
     close(sim.env.robot(0, D).goal_dist, 1.0 - STEP_M, TOL, "goal distance after one step");
     close(sim.term(D, "heading"), 2.0 * STEP_M, TOL, "r^h toward the goal");
-    // Robots without a task get no r^h.
+    close(sim.env.robot(0, D).phi, -2.0 * (1.0 - STEP_M + gap), TOL, "Φ after one step");
+    // Robots that stand still get no r^h.
     assert_eq!(sim.term(B, "heading"), 0.0);
     assert_eq!(sim.term(I, "heading"), 0.0);
     // Step 2: full reverse, away from P: r^h = −0.104.
@@ -163,7 +169,7 @@ fn direct_leg_has_no_distance_penalty() {
     close(sim.term(D, "distance"), 0.0, TOL, "r_dis within threshold");
     close(sim.env.robot(0, D).leg_shortest, SHORTEST, 1e-4, "dis_shortest of a straight leg");
     close(sim.env.robot(0, D).leg_travel, 17.0 * STEP_M, 1e-4, "travelled");
-    // Σ r^h = 1.0 − 0.116 = 0.884.
+    // Σ r^h = Φ(arrival) − Φ(start) = 1.0 − 0.116 (the P → S leg is in both).
     close(heading_sum, 1.0 - (1.0 - 17.0 * STEP_M), 1e-4, "Σ r^h");
     // Pick service (default 2 s) starts.
     assert_eq!(sim.env.robot(0, D).phase, Phase::Serving(2.0));
@@ -202,6 +208,7 @@ fn finishing_tasks_pays_f_and_a() {
     let text = near(60.0, "service = { pick = 0.0, drop = 0.0, lay = 0.0, inspect = 0.0 }", &rewards(&[]), "");
     let mut sim = Sim::new(parse(&text), 3);
     let w = sim.wait();
+    let phi0: Vec<f32> = (0..3).map(|a| sim.env.robot(0, a).phi).collect();
     // Step 1: deliveryman takes the deliver task; P is 0.05 m away (≤ 0.12): +f; pick takes 0 s,
     // so leg 1 (to S, also 0.05 m away) starts. No task is done yet: logic 0.
     sim.step(&[(w, STOP), (0, STOP), (w, STOP)]);
@@ -215,7 +222,9 @@ fn finishing_tasks_pays_f_and_a() {
     sim.step(&[(w, STOP), (w, STOP), (w, STOP)]);
     close(sim.term(D, "goal"), 0.75, TOL, "step 2 +f at S");
     close(sim.term(D, "logic"), 1.0, TOL, "step 2 +a");
-    close(sim.buf.reward[D], 1.75, TOL, "step 2 total");
+    // r^h: Φ = −0.05 (S 0.05 m away) → 0 (no task): +0.05.
+    close(sim.term(D, "heading"), 0.05, 1e-4, "step 2 r^h");
+    close(sim.buf.reward[D], 1.8, 1e-4, "step 2 total");
     assert_eq!(sim.env.schedule(0).tasks[DELIVER].status, TaskStatus::Done);
     assert_eq!(sim.env.robot(0, D).task, None);
     // Step 3: the bricklayer lays: +f +a.
@@ -228,10 +237,14 @@ fn finishing_tasks_pays_f_and_a() {
     close(sim.term(I, "logic"), 1.0, TOL, "step 4 +a");
     assert_eq!(sim.buf.terminated[0], 1);
     let m = sim.env.last_episode(0);
-    // Episode returns: D 2f + a = 2.5, B and I f + a = 1.75.
-    close(m.robot_terms[D].iter().sum(), 2.5, TOL, "D return");
-    close(m.robot_terms[B].iter().sum(), 1.75, TOL, "B return");
-    close(m.team_return(), 6.0, TOL, "team return");
+    // r^h sums to Φ(end) − Φ(start) = −Φ(start): it depends on the start alone.
+    for (terms, phi) in m.robot_terms.iter().zip(&phi0) {
+        close(terms[term("heading")], -phi, 1e-5, "Σ r^h over the episode");
+    }
+    // Episode returns besides r^h: D 2f + a = 2.5, B and I f + a = 1.75.
+    close(m.robot_terms[D].iter().sum::<f32>() + phi0[D], 2.5, TOL, "D return");
+    close(m.robot_terms[B].iter().sum::<f32>() + phi0[B], 1.75, TOL, "B return");
+    close(m.team_return() + phi0.iter().sum::<f32>(), 6.0, TOL, "team return");
 }
 
 #[test]

@@ -61,15 +61,30 @@ fn idle_below_at_and_above_threshold() {
 }
 
 #[test]
-fn heading_progress_positive_and_negative() {
+fn heading_is_a_potential_difference() {
     let w = weights();
-    // 0.9 m → 0.848 m: 2 · 0.052 = 0.104.
-    eq(reward::heading(0.9, 0.848, &w), 0.104);
-    // Moving away 0.848 → 0.9: −0.104.
-    eq(reward::heading(0.848, 0.9, &w), -0.104);
-    eq(reward::heading(0.5, 0.5, &w), 0.0);
+    // Φ = −w·d: 0.9 m → −1.8, 0.848 m → −1.696; 0 without a goal.
+    eq(reward::potential(Some(0.9), &w), -1.8);
+    eq(reward::potential(None, &w), 0.0);
+    // 0.9 m → 0.848 m: 2 · 0.052 = 0.104; moving away: −0.104; standing: 0.
+    let (far, near) = (reward::potential(Some(0.9), &w), reward::potential(Some(0.848), &w));
+    eq(reward::heading(far, near), 0.104);
+    eq(reward::heading(near, far), -0.104);
+    eq(reward::heading(near, near), 0.0);
+    // Taking a goal 3 m away costs its potential at once; finishing it gives it back.
     let w1 = RewardWeights { progress: 1.0, ..RewardWeights::default() };
-    eq(reward::heading(1.0, 0.948, &w1), 0.052);
+    eq(reward::heading(0.0, reward::potential(Some(3.0), &w1)), -3.0);
+    eq(reward::heading(reward::potential(Some(0.1), &w1), 0.0), 0.1);
+}
+
+#[test]
+fn time_and_travel_cost_per_second_and_metre() {
+    let w = RewardWeights { time_weight: 0.05, travel_weight: 0.1, ..RewardWeights::default() };
+    eq(reward::time(0.2, &w), -0.01);
+    eq(reward::travel(0.3, &w), -0.03);
+    let off = RewardWeights { time_weight: 0.0, travel_weight: 0.0, ..w };
+    eq(reward::time(0.2, &off), 0.0);
+    eq(reward::travel(0.3, &off), 0.0);
 }
 
 #[test]
@@ -154,8 +169,10 @@ fn defaults_are_the_documented_letters() {
         w.collision,
         w.distance_weight,
         w.distance_threshold,
+        w.time_weight,
+        w.travel_weight,
     ];
-    assert_eq!(got, [1.0, 0.5, 0.2, 0.02, 0.5, 1.0, 0.05, 0.05, 0.2, 1.0, 0.5, 5.0, 0.5, 1.25]);
+    assert_eq!(got, [1.0, 0.5, 0.2, 0.02, 0.5, 1.0, 0.05, 0.05, 0.2, 1.0, 0.5, 5.0, 0.5, 1.25, 0.05, 0.1]);
 }
 
 #[test]
@@ -169,10 +186,15 @@ fn terms_array_order_and_total() {
         goal: 0.75,
         collision: -5.0,
         distance: -0.6,
+        time: -0.01,
+        travel: -0.02,
     };
-    assert_eq!(N_TERMS, 8);
-    assert_eq!(TERM_NAMES, ["logic", "idle", "heading", "same_goal", "obstacle", "goal", "collision", "distance"]);
-    assert_eq!(t.as_array(), [1.0, -0.01, 0.052, -0.05, -0.025, 0.75, -5.0, -0.6]);
-    // 1 − 0.01 + 0.052 − 0.05 − 0.025 + 0.75 − 5 − 0.6 = −3.883.
-    eq(t.total(), -3.883);
+    assert_eq!(N_TERMS, 10);
+    assert_eq!(
+        TERM_NAMES,
+        ["logic", "idle", "heading", "same_goal", "obstacle", "goal", "collision", "distance", "time", "travel"]
+    );
+    assert_eq!(t.as_array(), [1.0, -0.01, 0.052, -0.05, -0.025, 0.75, -5.0, -0.6, -0.01, -0.02]);
+    // 1 − 0.01 + 0.052 − 0.05 − 0.025 + 0.75 − 5 − 0.6 − 0.01 − 0.02 = −3.913.
+    eq(t.total(), -3.913);
 }

@@ -42,8 +42,8 @@ pub use error::{IpcError, Result, SchemaError, check_schema};
 pub use model::{ModelDims, TENSOR_NAMES, TensorSpec};
 pub use request::{Reply, Request, RequestClient, RequestKind, RequestServer};
 pub use rollout::{
-    ChunkHeader, Field, RolloutChunk, RolloutChunkMut, RolloutDims, RolloutLayout, RolloutOptions, RolloutPublisher,
-    RolloutSubscriber, SeqCheck, SeqTracker,
+    ChunkHeader, Field, RolloutArrays, RolloutArraysMut, RolloutChunk, RolloutChunkMut, RolloutDims, RolloutLayout,
+    RolloutOptions, RolloutPublisher, RolloutSubscriber, SeqCheck, SeqTracker,
 };
 pub use run::{Channel, CleanupReport, IpcContext, cleanup, leftover_files, run_config, run_prefix, validate_run_id};
 pub use stats::{EpisodePublisher, EpisodeStat, EpisodeSubscriber, MAX_ROBOTS, MAX_TERMS};
@@ -54,7 +54,7 @@ pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscri
 pub use iceoryx2;
 
 /// Version of the shared-memory message layouts. A process refuses a peer whose version differs.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 
 #[cfg(test)]
 mod tests {

@@ -16,7 +16,7 @@ use crate::run::{Channel, IpcContext};
 /// Robots an [`EpisodeStat`] has room for.
 pub const MAX_ROBOTS: usize = 16;
 /// Reward terms an [`EpisodeStat`] has room for.
-pub const MAX_TERMS: usize = 8;
+pub const MAX_TERMS: usize = 10;
 /// Records that may wait per actor before it waits.
 pub const STATS_BUFFER: usize = 256;
 /// Actors (publishers) the service takes.
@@ -242,7 +242,7 @@ mod tests {
 
     #[test]
     fn size_and_validation() {
-        assert_eq!(size_of::<EpisodeStat>(), 624);
+        assert_eq!(size_of::<EpisodeStat>(), 752);
         let mut s =
             EpisodeStat { schema_version: 1, n_robots: 3, n_terms: 8, end_reason: END_DONE, ..Default::default() };
         s.set_robot_return(2, 7, 1.5);

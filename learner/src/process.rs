@@ -38,8 +38,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use sitecrew_ipc_schema::{
     Channel, ChunkHeader, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, IpcError, ModelDims,
-    Reply, RequestKind, RequestServer, RolloutChunk, RolloutDims, RolloutSubscriber, SeqCheck, SeqTracker,
-    StatusPublisher, WeightsPublisher, status,
+    Reply, RequestKind, RequestServer, RolloutArrays, RolloutChunk, RolloutDims, RolloutSubscriber, SeqCheck,
+    SeqTracker, StatusPublisher, WeightsPublisher, status,
 };
 
 use crate::LearnerError;
@@ -384,7 +384,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
                 } else {
                     *taken.entry(key(&chunk)).or_default() += 1;
                     lags.push(lag);
-                    fill_batch(&mut batch, filled, chunks_per_update, &chunk, &rdims);
+                    fill_batch(&mut batch, filled, chunks_per_update, &chunk.arrays(), &rdims);
                     filled += 1;
                 }
                 continue;
@@ -933,12 +933,11 @@ pub fn empty_batch(d: &RolloutDims, chunks: usize) -> Batch {
 }
 
 /// Copies chunk `chunk` into column block `k` of a batch made by [`empty_batch`] for `chunks`.
-pub fn fill_batch(b: &mut Batch, k: usize, chunks: usize, chunk: &RolloutChunk, d: &RolloutDims) {
+pub fn fill_batch(b: &mut Batch, k: usize, chunks: usize, a: &RolloutArrays<'_>, d: &RolloutDims) {
     let (t_n, e_n, r_n) = (d.steps as usize, d.envs as usize, d.robots as usize);
     let per = e_n * r_n;
     let cols = per * chunks;
     let (o, s, c, dr) = (d.obs as usize, d.state as usize, d.choices as usize, d.drive as usize);
-    let a = chunk.arrays();
     for t in 0..t_n {
         let row0 = t * cols + k * per;
         let src = t * per;
@@ -958,20 +957,18 @@ pub fn fill_batch(b: &mut Batch, k: usize, chunks: usize, chunk: &RolloutChunk, 
         b.reward[row0..row0 + per].copy_from_slice(&a.reward[src..src + per]);
         let version = a.policy_version[t] as u64;
         for e in 0..e_n {
-            let done = a.done[t * e_n + e] != 0.0;
+            // The time limit is part of the task, and every observation and state carries the
+            // elapsed fraction of it: an episode that runs out of time has ended, nothing is
+            // earned after it, and its value there is 0 (Pardo et al. 2018, "Time limits in
+            // reinforcement learning"). A timeout is a termination for the return; `truncated`
+            // keeps saying which it was.
+            let done = a.done[t * e_n + e] != 0.0 || a.truncated[t * e_n + e] != 0.0;
             let trunc = a.truncated[t * e_n + e] != 0.0;
             for r in 0..r_n {
                 let row = row0 + e * r_n + r;
                 b.done[row] = done;
                 b.truncated[row] = trunc;
                 b.version[row] = version;
-                if trunc {
-                    // The env reset right after a truncation, so the state after it is the new
-                    // episode's: bootstrap from the last state of the old one instead.
-                    let (lo, hi) = (row * s, (row + 1) * s);
-                    let (state, next) = (&b.state[lo..hi], &mut b.next_state[lo..hi]);
-                    next.copy_from_slice(state);
-                }
             }
         }
     }
@@ -979,7 +976,38 @@ pub fn fill_batch(b: &mut Batch, k: usize, chunks: usize, chunk: &RolloutChunk, 
 
 #[cfg(test)]
 mod tests {
-    use super::all_finite;
+    use super::{all_finite, empty_batch, fill_batch};
+    use sitecrew_ipc_schema::{RolloutDims, RolloutLayout};
+
+    #[test]
+    fn a_timeout_ends_the_return_like_a_termination() {
+        // 3 steps, 2 envs of 1 robot: env 0 times out at step 1, env 1 terminates at step 2.
+        let d = RolloutDims { steps: 3, envs: 2, robots: 1, obs: 2, state: 2, choices: 2, drive: 1, terms: 1 };
+        let layout = RolloutLayout::new(d).unwrap();
+        let mut buf = vec![0.0; layout.len()];
+        {
+            let a = layout.arrays_mut(&mut buf);
+            a.truncated[2] = 1.0;
+            a.done[2 * 2 + 1] = 1.0;
+            for (i, s) in a.state.iter_mut().enumerate() {
+                *s = i as f32;
+            }
+        }
+        let mut b = empty_batch(&d, 1);
+        fill_batch(&mut b, 0, 1, &layout.arrays(&buf), &d);
+        // Rows are time-major: row = t·2 + env.
+        assert_eq!(b.done, [false, false, true, false, false, true]);
+        assert_eq!(b.truncated, [false, false, true, false, false, false]);
+        // next_state is the following step's state, not rewritten at the timeout.
+        assert_eq!(&b.next_state[2 * 2..3 * 2], &b.state[4 * 2..5 * 2]);
+        // GAE: the timed-out row's return is its reward alone, whatever the critic says next.
+        let values = [0.0; 6];
+        let next_values = [7.0; 6];
+        let rewards = [1.0, 1.0, 2.0, 1.0, 1.0, 3.0];
+        let (_, ret) = crate::ppo::compute_gae(&rewards, &values, &next_values, &b.done, &b.truncated, 0.9, 0.8, 3, 2);
+        assert_eq!(ret[2], 2.0);
+        assert_eq!(ret[5], 3.0);
+    }
 
     #[test]
     fn all_finite_agrees_with_is_finite() {

@@ -3,7 +3,8 @@
 //!
 //! With `--checkpoint`, the learned policy runs beside the baselines on the same seeds, and every
 //! policy's makespan and distance are compared with the oracle's seed by seed
-//! ([`add_oracle_ratios`]).
+//! ([`add_oracle_ratios`]). Every rate and mean comes with its 95% confidence interval (`…_ci`:
+//! Wilson for rates, percentile bootstrap for means; see [`crate::ci`]).
 
 use std::path::{Path, PathBuf};
 
@@ -131,13 +132,28 @@ pub fn scenario_arg(given: Option<&str>, checkpoint: Option<&Path>) -> Result<St
 pub fn add_oracle_ratios(row: &mut Value, eps: &[EpisodeMetrics], oracle: &[EpisodeMetrics]) {
     let both: Vec<(&EpisodeMetrics, &EpisodeMetrics)> =
         eps.iter().zip(oracle).filter(|(m, o)| m.success() && o.success()).collect();
-    let ratio = |f: &dyn Fn(&EpisodeMetrics) -> f32| -> Value {
-        let rs: Vec<f64> = both.iter().filter(|(_, o)| f(o) > 0.0).map(|(m, o)| f(m) as f64 / f(o) as f64).collect();
-        if rs.is_empty() { Value::Null } else { json!(mean(rs.into_iter())) }
+    let ratios = |f: &dyn Fn(&EpisodeMetrics) -> f32| -> Vec<f64> {
+        both.iter().filter(|(_, o)| f(o) > 0.0).map(|(m, o)| f(m) as f64 / f(o) as f64).collect()
     };
-    row["makespan_ratio_to_oracle"] = ratio(&|m| m.makespan_s);
-    row["distance_ratio_to_oracle"] = ratio(&|m| m.distance_m);
+    for (key, rs) in [
+        ("makespan_ratio_to_oracle", ratios(&|m| m.makespan_s)),
+        ("distance_ratio_to_oracle", ratios(&|m| m.distance_m)),
+    ] {
+        row[key] = if rs.is_empty() { Value::Null } else { json!(mean(rs.iter().copied())) };
+        row[format!("{key}_ci")] = mean_ci(&rs);
+    }
     row["ratio_to_oracle_episodes"] = json!(both.len());
+}
+
+/// `[lo, hi]` of the 95% bootstrap interval of the mean, `null` without values.
+fn mean_ci(xs: &[f64]) -> Value {
+    crate::ci::bootstrap_mean(xs).map_or(Value::Null, |(lo, hi)| json!([lo, hi]))
+}
+
+/// `[lo, hi]` of the 95% Wilson interval of `k` in `n`.
+fn rate_ci(k: usize, n: usize) -> Value {
+    let (lo, hi) = crate::ci::wilson(k, n);
+    json!([lo, hi])
 }
 
 fn mean(xs: impl Iterator<Item = f64>) -> f64 {
@@ -158,6 +174,9 @@ pub fn summarize(policy: &str, scenario: &Scenario, eps: &[EpisodeMetrics]) -> V
         terms.insert(name.to_string(), json!(mean(eps.iter().map(|m| m.team_terms()[k] as f64))));
     }
     let robots = scenario.robots.len();
+    let of = |f: &dyn Fn(&EpisodeMetrics) -> f64| -> Vec<f64> { eps.iter().map(f).collect() };
+    let collided = eps.iter().filter(|m| m.collision_count() > 0).count();
+    let makespan_success: Vec<f64> = success.iter().map(|m| m.makespan_s as f64).collect();
     let per_robot: Vec<Value> = (0..robots)
         .map(|i| {
             let mut t = Map::new();
@@ -172,16 +191,24 @@ pub fn summarize(policy: &str, scenario: &Scenario, eps: &[EpisodeMetrics]) -> V
         "scenario": scenario.name,
         "episodes": eps.len(),
         "success_rate": success.len() as f64 / n,
-        "collision_rate": eps.iter().filter(|m| m.collision_count() > 0).count() as f64 / n,
+        "success_rate_ci": rate_ci(success.len(), eps.len()),
+        "collision_rate": collided as f64 / n,
+        "collision_rate_ci": rate_ci(collided, eps.len()),
         "mean_makespan_s": mean(eps.iter().map(|m| m.makespan_s as f64)),
-        "mean_makespan_success_s": if success.is_empty() { Value::Null } else { json!(mean(success.iter().map(|m| m.makespan_s as f64))) },
+        "mean_makespan_s_ci": mean_ci(&of(&|m| m.makespan_s as f64)),
+        "mean_makespan_success_s": if success.is_empty() { Value::Null } else { json!(mean(makespan_success.iter().copied())) },
+        "mean_makespan_success_s_ci": mean_ci(&makespan_success),
         "mean_distance_m": mean(eps.iter().map(|m| m.distance_m as f64)),
+        "mean_distance_m_ci": mean_ci(&of(&|m| m.distance_m as f64)),
+        "mean_contacts": mean(eps.iter().map(|m| m.collision_count() as f64)),
+        "mean_contacts_ci": mean_ci(&of(&|m| m.collision_count() as f64)),
         "distance_ratio_to_shortest": mean(eps.iter().map(|m| m.distance_ratio() as f64)),
         "idle_fraction": mean(eps.iter().map(|m| m.idle_fraction as f64)),
         "tasks_done_fraction": mean(eps.iter().map(|m| m.tasks_done as f64 / m.tasks_total.max(1) as f64)),
         "collisions": collisions,
         "logic_violations": eps.iter().map(|m| m.logic_violations() as u64).sum::<u64>(),
         "mean_return": mean(eps.iter().map(|m| m.team_return() as f64)),
+        "mean_return_ci": mean_ci(&of(&|m| m.team_return() as f64)),
         "mean_return_terms": terms,
         "mean_return_terms_per_robot": per_robot,
     })
@@ -229,6 +256,38 @@ fn print_table(scenario: &str, episodes: u64, rows: &[Value]) {
     if with_ratios {
         println!("mk/oracle, d/oracle: makespan and distance over the oracle's, on the seeds both succeeded");
     }
+    println!("95% confidence intervals (Wilson for rates, bootstrap for means):");
+    let ci = |v: &Value, scale: f64, digits: usize| match (
+        v.get(0).and_then(Value::as_f64),
+        v.get(1).and_then(Value::as_f64),
+    ) {
+        (Some(lo), Some(hi)) => format!("{:.*}–{:.*}", digits, lo * scale, digits, hi * scale),
+        _ => "—".to_string(),
+    };
+    print!(
+        "{:<8} {:>13} {:>13} {:>13} {:>11} {:>15}",
+        "policy", "success %", "collided %", "makespan s", "distance m", "return"
+    );
+    println!("{}", if with_ratios { format!(" {:>11} {:>11}", "mk/oracle", "d/oracle") } else { String::new() });
+    for r in rows {
+        print!(
+            "{:<8} {:>13} {:>13} {:>13} {:>11} {:>15}",
+            r["policy"].as_str().unwrap_or(""),
+            ci(&r["success_rate_ci"], 100.0, 1),
+            ci(&r["collision_rate_ci"], 100.0, 1),
+            ci(&r["mean_makespan_s_ci"], 1.0, 1),
+            ci(&r["mean_distance_m_ci"], 1.0, 1),
+            ci(&r["mean_return_ci"], 1.0, 2),
+        );
+        if with_ratios {
+            print!(
+                " {:>11} {:>11}",
+                ci(&r["makespan_ratio_to_oracle_ci"], 1.0, 2),
+                ci(&r["distance_ratio_to_oracle_ci"], 1.0, 2)
+            );
+        }
+        println!();
+    }
 }
 
 #[cfg(test)]
@@ -250,6 +309,7 @@ mod tests {
         add_oracle_ratios(&mut row, &mine, &oracle);
         assert_eq!(row["makespan_ratio_to_oracle"], 1.5);
         assert_eq!(row["distance_ratio_to_oracle"], 2.0);
+        assert_eq!(row["makespan_ratio_to_oracle_ci"], json!([1.5, 1.5]));
         assert_eq!(row["ratio_to_oracle_episodes"], 1);
         add_oracle_ratios(&mut row, &oracle, &oracle);
         assert_eq!(row["makespan_ratio_to_oracle"], 1.0);
@@ -257,7 +317,37 @@ mod tests {
         let failed: Vec<EpisodeMetrics> = (0..3).map(|_| ep(EndReason::Timeout, 120.0, 1.0)).collect();
         add_oracle_ratios(&mut row, &failed, &oracle);
         assert!(row["makespan_ratio_to_oracle"].is_null() && row["distance_ratio_to_oracle"].is_null());
+        assert!(row["makespan_ratio_to_oracle_ci"].is_null());
         assert_eq!(row["ratio_to_oracle_episodes"], 0);
+    }
+
+    #[test]
+    fn summaries_carry_intervals_around_their_estimates() {
+        let scenario = Scenario::embedded("default").unwrap();
+        let eps: Vec<EpisodeMetrics> = (0..40)
+            .map(|i| {
+                let (end, makespan_s, distance_m) = if i % 4 == 0 {
+                    (EndReason::Collision, 120.0, 3.0)
+                } else {
+                    (EndReason::Done, 30.0 + i as f32, 10.0)
+                };
+                let mut m = EpisodeMetrics { end, makespan_s, distance_m, ..EpisodeMetrics::new(3, 3) };
+                m.robot_terms[0][0] = i as f32;
+                m
+            })
+            .collect();
+        let row = summarize("x", &scenario, &eps);
+        for (est, ci) in [
+            ("success_rate", "success_rate_ci"),
+            ("collision_rate", "collision_rate_ci"),
+            ("mean_makespan_s", "mean_makespan_s_ci"),
+            ("mean_distance_m", "mean_distance_m_ci"),
+            ("mean_return", "mean_return_ci"),
+        ] {
+            let (v, lo, hi) = (row[est].as_f64().unwrap(), row[ci][0].as_f64().unwrap(), row[ci][1].as_f64().unwrap());
+            assert!(lo <= v && v <= hi && lo < hi, "{est}: {v} not in [{lo}, {hi}]");
+        }
+        assert_eq!(row["success_rate"], 0.75);
     }
 
     #[test]

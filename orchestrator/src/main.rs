@@ -9,6 +9,7 @@
 //! and pictures on disk.
 
 mod bench;
+mod ci;
 mod config;
 mod eval;
 mod learned;

@@ -56,8 +56,9 @@ impl Policy for GreedyPolicy {
                     }
                 }
                 let cmd = self.nav[e].command(env, e, i, target, false);
-                drive[2 * a] = cmd[0];
-                drive[2 * a + 1] = cmd[1];
+                for (dst, c) in drive[a * d.drive..(a + 1) * d.drive].iter_mut().zip(cmd) {
+                    *dst = c;
+                }
             }
         }
     }

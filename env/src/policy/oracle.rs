@@ -156,8 +156,9 @@ impl Policy for OraclePolicy {
                 if cmd[0] > 0.0 && must_yield(env, e, i, target) {
                     cmd[0] = 0.0;
                 }
-                drive[2 * a] = cmd[0];
-                drive[2 * a + 1] = cmd[1];
+                for (dst, c) in drive[a * d.drive..(a + 1) * d.drive].iter_mut().zip(cmd) {
+                    *dst = c;
+                }
             }
         }
     }

@@ -58,10 +58,10 @@ impl Sim {
     /// Steps env 0 with one `(choice, [v, ω])` per robot.
     pub fn step(&mut self, acts: &[(u32, [f32; 2])]) {
         assert_eq!(acts.len(), self.env.dims().agents());
+        let dr = self.env.dims().drive;
         for (a, (c, d)) in acts.iter().enumerate() {
             self.choice[a] = *c;
-            self.drive[2 * a] = d[0];
-            self.drive[2 * a + 1] = d[1];
+            self.drive[dr * a..dr * (a + 1)].copy_from_slice(&d[..dr]);
         }
         self.env
             .step(Actions { choice: &self.choice, drive: &self.drive }, &mut self.buf.out())
@@ -94,7 +94,7 @@ impl Sim {
 
 /// The reward weights every env-level test starts from, as `(key, value)`: all terms that are
 /// not under test are switched off, so a term read from `buf.terms` has exactly one cause.
-pub const BASE_WEIGHTS: [(&str, f32); 14] = [
+pub const BASE_WEIGHTS: [(&str, f32); 16] = [
     ("logic_followed", 1.0),      // a
     ("logic_wrong_order", 0.5),   // b
     ("logic_no_task", 0.2),       // c
@@ -109,6 +109,8 @@ pub const BASE_WEIGHTS: [(&str, f32); 14] = [
     ("collision", 5.0),           // h
     ("distance_weight", 0.0),     // i
     ("distance_threshold", 1.25), // j
+    ("time_weight", 0.0),         // r_time
+    ("travel_weight", 0.0),       // r_travel
 ];
 
 /// A `[rewards]` table: [`BASE_WEIGHTS`] with `overrides` replacing values by key.

@@ -1,0 +1,194 @@
+//! The reward is a specification of what the user wants — the schedule with the shortest
+//! timespan and the shortest distances navigated — so on every embedded scenario the mean team
+//! return over 200 seeds must rank the behaviours the way that goal does: the oracle above the
+//! greedy rule above random; the oracle with a detour (a robot driving loops while it waits, or
+//! the whole team starting late) below the plain oracle; and doing nothing below every policy
+//! that gets the work done. r^h must sum to the same over every policy's episode from the same
+//! start (it is potential-based shaping, so it cannot change which schedule is best).
+
+use sitecrew_env::policy::{self, Policy, oracle::OraclePolicy};
+use sitecrew_env::vec_env::{Buffers, VecEnv};
+use sitecrew_env::{ActionMode, EpisodeMetrics, OnCollision, Role, Scenario, TERM_NAMES};
+
+const SEEDS: std::ops::Range<u64> = 0..200;
+
+/// Every robot waits and stands still, always.
+struct AlwaysWait;
+
+impl Policy for AlwaysWait {
+    fn name(&self) -> &'static str {
+        "always-wait"
+    }
+
+    fn act(&mut self, env: &VecEnv, _out: &Buffers, choice: &mut [u32], drive: &mut [f32]) {
+        choice.fill((env.dims().choices - 1) as u32);
+        drive.fill(0.0);
+    }
+}
+
+/// How [`Detour`] spoils the oracle.
+#[derive(Clone, Copy)]
+enum Spoil {
+    /// Every inspector drives tight loops while it has no task, for the first 10 s.
+    Loops,
+    /// Nobody takes a task before 5 s have passed.
+    LateStart,
+}
+
+/// The oracle with one inefficiency added.
+struct Detour {
+    oracle: OraclePolicy,
+    spoil: Spoil,
+}
+
+impl Policy for Detour {
+    fn name(&self) -> &'static str {
+        "oracle+detour"
+    }
+
+    fn reset(&mut self, env: &VecEnv, e: usize) {
+        self.oracle.reset(env, e);
+    }
+
+    fn act(&mut self, env: &VecEnv, out: &Buffers, choice: &mut [u32], drive: &mut [f32]) {
+        self.oracle.act(env, out, choice, drive);
+        let d = env.dims();
+        for e in 0..d.num_envs {
+            for i in 0..d.n_robots {
+                let a = e * d.n_robots + i;
+                let r = env.robot(e, i);
+                match self.spoil {
+                    Spoil::Loops if r.role == Role::Inspector && r.task.is_none() && env.elapsed(e) < 10.0 => {
+                        drive[a * d.drive..(a + 1) * d.drive].copy_from_slice(&[0.6, 1.0][..d.drive]);
+                    }
+                    Spoil::LateStart if r.task.is_none() && env.elapsed(e) < 5.0 => {
+                        choice[a] = (d.choices - 1) as u32;
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+}
+
+struct Outcome {
+    name: &'static str,
+    /// Σ r^h of each seed's episode.
+    shaping: Vec<f32>,
+    mean_return: f64,
+    success: f64,
+    makespan: f64,
+    distance: f64,
+    violations: f64,
+}
+
+fn evaluate(scenario: &Scenario, name: &'static str, make: &(dyn Fn(u64) -> Box<dyn Policy + Send> + Sync)) -> Outcome {
+    let runs: Vec<EpisodeMetrics> = policy::run_episodes(scenario, SEEDS, make).expect("episodes run");
+    let n = runs.len() as f64;
+    let heading = TERM_NAMES.iter().position(|t| *t == "heading").expect("a heading term");
+    Outcome {
+        name,
+        shaping: runs.iter().map(|m| m.robot_terms.iter().map(|t| t[heading]).sum()).collect(),
+        mean_return: runs.iter().map(|m| m.team_return() as f64).sum::<f64>() / n,
+        success: runs.iter().filter(|m| m.success()).count() as f64 / n,
+        makespan: runs.iter().map(|m| m.makespan_s as f64).sum::<f64>() / n,
+        distance: runs.iter().map(|m| m.distance_m as f64).sum::<f64>() / n,
+        violations: runs.iter().map(|m| m.logic_violations() as f64).sum::<f64>() / n,
+    }
+}
+
+fn check(scenario_name: &str) {
+    let scenario = Scenario::embedded(scenario_name).expect("embedded scenario");
+    let drive_mode = scenario.action.mode == ActionMode::Drive;
+    let oracle = evaluate(&scenario, "oracle", &|_| Box::new(OraclePolicy::default()));
+    let greedy = evaluate(&scenario, "greedy", &|s| policy::baseline("greedy", s).expect("greedy"));
+    let random = evaluate(&scenario, "random", &|s| policy::baseline("random", s).expect("random"));
+    let wait = evaluate(&scenario, "always-wait", &|_| Box::new(AlwaysWait));
+    let late = evaluate(&scenario, "oracle, late start", &|_| {
+        Box::new(Detour { oracle: OraclePolicy::default(), spoil: Spoil::LateStart })
+    });
+    let loops = drive_mode.then(|| {
+        evaluate(&scenario, "oracle, loops while idle", &|_| {
+            Box::new(Detour { oracle: OraclePolicy::default(), spoil: Spoil::Loops })
+        })
+    });
+    let all: Vec<&Outcome> = [&oracle, &greedy, &random, &wait, &late].into_iter().chain(loops.as_ref()).collect();
+    let table: String = all
+        .iter()
+        .map(|o| {
+            format!(
+                "\n  {:<26} return {:>10.3}  success {:>5.1}%  makespan {:>6.1} s  distance {:>6.1} m  violations {:>6.1}",
+                o.name,
+                o.mean_return,
+                100.0 * o.success,
+                o.makespan,
+                o.distance,
+                o.violations
+            )
+        })
+        .collect();
+    let ctx = format!("{scenario_name}, {} seeds:{table}", SEEDS.end - SEEDS.start);
+    eprintln!("{ctx}");
+    for o in &all {
+        for (seed, (a, b)) in o.shaping.iter().zip(&oracle.shaping).enumerate() {
+            assert!(
+                (a - b).abs() < 2e-3,
+                "{scenario_name} seed {seed}: Σ r^h {a} under {}, {b} under the oracle",
+                o.name
+            );
+        }
+    }
+
+    if drive_mode {
+        assert!(oracle.mean_return > greedy.mean_return, "oracle above greedy — {ctx}");
+    } else {
+        // In the paper's mode a robot moves only toward a task it holds and a task can be held
+        // only once it is ready, so the oracle has nothing to plan ahead: it is the greedy rule.
+        assert!((oracle.mean_return - greedy.mean_return).abs() < 1e-3, "oracle equals greedy — {ctx}");
+        assert!((oracle.makespan - greedy.makespan).abs() < 1e-3, "same makespan — {ctx}");
+    }
+    assert!(greedy.mean_return > random.mean_return, "greedy above random — {ctx}");
+    assert!(late.mean_return < oracle.mean_return, "a late start below the oracle — {ctx}");
+    assert!(late.makespan > oracle.makespan, "a late start takes longer — {ctx}");
+    if let Some(loops) = &loops {
+        assert!(loops.mean_return < oracle.mean_return, "loops while idle below the oracle — {ctx}");
+        assert!(loops.distance > oracle.distance, "loops drive farther — {ctx}");
+    }
+    // Doing nothing is below every policy that gets the work done in the order of the schedule,
+    // and below every policy at all where a collision ends the episode and masking keeps choices
+    // in order. (On paper-simplified random choices earn the paper's −b/−c some 800 times an
+    // episode; on site-large the failing greedy rule and random drive into each other, the
+    // worker and the forklift again and again; either is worse than standing still.)
+    let failures_end = scenario.collision.on_collision == OnCollision::Terminate && scenario.schedule.masking;
+    for o in all.iter().filter(|o| o.name != wait.name) {
+        if (o.success >= 0.5 && o.violations == 0.0) || failures_end {
+            assert!(wait.mean_return < o.mean_return, "always-wait below {} — {ctx}", o.name);
+        }
+    }
+}
+
+#[test]
+fn returns_rank_the_schedules_on_default() {
+    check("default");
+}
+
+#[test]
+fn returns_rank_the_schedules_on_paper_simplified() {
+    check("paper-simplified");
+}
+
+#[test]
+fn returns_rank_the_schedules_on_site_large() {
+    check("site-large");
+}
+
+#[test]
+fn returns_rank_the_schedules_on_vmas_equal() {
+    check("vmas-equal");
+}
+
+#[test]
+fn every_embedded_scenario_is_checked() {
+    let names: Vec<&str> = sitecrew_env::config::EMBEDDED.iter().map(|(n, _)| *n).collect();
+    assert_eq!(names, ["default", "paper-simplified", "site-large", "vmas-equal"], "add a ranking test for a new one");
+}
