@@ -1,14 +1,66 @@
-//! Learning, with real processes (one learner, two actors) on two cores: on `paper-simplified`
-//! (the paper's experiment, no action masking), within 5 minutes of wall time, the team's r_logic
-//! episode return is at its maximum — every task done, no choice out of order or without a task —
-//! in at least 90% of the last 100 episodes.
+//! Learning, with real processes (one learner, two actors) on two cores:
+//! - on `paper-simplified` (the paper's experiment, no action masking), within 5 minutes of wall
+//!   time, the team's r_logic episode return is at its maximum — every task done, no choice out
+//!   of order or without a task — in at least 90% of the last 100 episodes;
+//! - on `default`, within 4 minutes, the learned policy, run deterministically on 100 seeds it
+//!   never trained on, succeeds in at least 80% of them and schedules faster than the greedy rule.
+//!
+//! The two share the two cores, so they take turns.
 
 mod common;
 
+use std::sync::Mutex;
 use std::time::Instant;
+
+static CORES: Mutex<()> = Mutex::new(());
+
+#[test]
+fn default_site_is_learned_within_four_minutes_on_unseen_seeds() {
+    let _turn = CORES.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = common::run_dir("learns-default");
+    let start = Instant::now();
+    let s = common::train(&[
+        "--actors",
+        "2",
+        "--minutes",
+        "3.5",
+        "--target-success",
+        "0.97",
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    let trained = start.elapsed().as_secs_f64();
+    assert!(trained < 240.0, "took {trained:.0} s: {s}");
+    let ckpt = dir.join("latest.safetensors");
+    let (ok, out, err) = common::sitecrew(&[
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--policy",
+        "greedy",
+        "--episodes",
+        "100",
+        "--seed",
+        "900000",
+        "--json",
+    ]);
+    assert!(ok, "eval failed: {err}");
+    let rows: Vec<serde_json::Value> =
+        out.lines().filter(|l| l.starts_with('{')).map(|l| serde_json::from_str(l).unwrap()).collect();
+    let row = |p: &str| rows.iter().find(|r| r["policy"] == p).unwrap_or_else(|| panic!("no {p} row: {out}"));
+    let (learned, greedy) = (row("learned"), row("greedy"));
+    let success = learned["success_rate"].as_f64().unwrap();
+    assert!(success >= 0.8, "unseen-seed success {success} after {trained:.0} s: {learned}");
+    let (mk, mk_greedy) =
+        (learned["makespan_ratio_to_oracle"].as_f64().unwrap(), greedy["makespan_ratio_to_oracle"].as_f64().unwrap());
+    assert!(mk < mk_greedy, "makespan {mk}× the oracle's, greedy {mk_greedy}×: {learned}");
+    assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
+    std::fs::remove_dir_all(dir).ok();
+}
 
 #[test]
 fn paper_simplified_schedule_is_learned_within_five_minutes() {
+    let _turn = CORES.lock().unwrap_or_else(|p| p.into_inner());
     let dir = common::run_dir("learns");
     let start = Instant::now();
     let s = common::train(&[

@@ -6,7 +6,11 @@
 //! diagonal, distance over the diagonal, cos and sin of the heading error) · `phase[2]` (serving,
 //! carrying a brick) · `role[3]` one-hot · `agent_id[n_robots]` one-hot · `candidates[K × 8]`
 //! (exists, Δx, Δy in the robot frame, distance, role match, ready, blocked, taken) ·
-//! `time[2]` (idle fraction, elapsed / max duration).
+//! `time[2]` (idle fraction, elapsed / max duration) · `neighbours[M × 6]`, with the scan on:
+//! the M nearest other robots and moving obstacles within the scan's range, nearest first (seen,
+//! Δx, Δy in the robot frame over the range, distance over the range, and their velocity
+//! relative to the robot's, in the robot frame, over the robot's top speed). A single scan shows
+//! where things are, not where they are going: this block is how the policy sees motion.
 //!
 //! Global state of an environment (for the centralized critic): per robot `[14]` (x, y, cos θ,
 //! sin θ, v, ω, role one-hot, has task, goal x, goal y, serving, idle fraction), per task `[3]`
@@ -20,6 +24,10 @@ pub const CANDIDATE_FEATURES: usize = 8;
 pub const STATE_ROBOT_FEATURES: usize = 14;
 /// State features per task.
 pub const STATE_TASK_FEATURES: usize = 3;
+/// Features per neighbour.
+pub const NEIGHBOUR_FEATURES: usize = 6;
+/// Neighbours shown at most, M.
+pub const MAX_NEIGHBOURS: usize = 3;
 
 /// Offsets into one robot's observation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -46,6 +54,10 @@ pub struct ObsLayout {
     pub candidate: usize,
     /// Offset of the time block.
     pub time: usize,
+    /// Neighbours shown, M (0 without the scan).
+    pub neighbours: usize,
+    /// Offset of the first neighbour's features.
+    pub neighbour: usize,
     /// Total length.
     pub len: usize,
 }
@@ -64,8 +76,26 @@ impl ObsLayout {
         let agent_id = role + 3;
         let candidate = agent_id + n_robots;
         let time = candidate + candidates * CANDIDATE_FEATURES;
-        let len = time + 2;
-        Self { rays, n_robots, candidates, velocity, pose, goal, phase, role, agent_id, candidate, time, len }
+        let movers = n_robots - 1 + scenario.site.moving_obstacles.len();
+        let neighbours = if rays > 0 { movers.min(MAX_NEIGHBOURS) } else { 0 };
+        let neighbour = time + 2;
+        let len = neighbour + neighbours * NEIGHBOUR_FEATURES;
+        Self {
+            rays,
+            n_robots,
+            candidates,
+            velocity,
+            pose,
+            goal,
+            phase,
+            role,
+            agent_id,
+            candidate,
+            time,
+            neighbours,
+            neighbour,
+            len,
+        }
     }
 }
 

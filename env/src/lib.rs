@@ -17,6 +17,7 @@
 
 pub mod config;
 pub mod error;
+pub mod generate;
 pub mod grid;
 pub mod layout;
 pub mod metrics;

@@ -22,7 +22,9 @@ use rapier2d::math::Vector;
 use crate::config::{ActionMode, OnCollision, Role, Scenario};
 use crate::error::EnvError;
 use crate::grid::{DistanceField, FieldScratch, OccupancyGrid};
-use crate::layout::{CANDIDATE_FEATURES, Dims, ObsLayout, STATE_ROBOT_FEATURES, STATE_TASK_FEATURES};
+use crate::layout::{
+    CANDIDATE_FEATURES, Dims, MAX_NEIGHBOURS, NEIGHBOUR_FEATURES, ObsLayout, STATE_ROBOT_FEATURES, STATE_TASK_FEATURES,
+};
 use crate::metrics::{EndReason, EpisodeMetrics};
 use crate::physics::{BodyKind, Physics};
 use crate::reward::{self, Arrival, LogicEvent, N_TERMS, RewardTerms};
@@ -1082,7 +1084,61 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
         mask[k] = 1;
         o[lay.time] = if env.t > 0.0 { r.idle_s / env.t } else { 0.0 };
         o[lay.time + 1] = tf;
+        if lay.neighbours > 0 {
+            write_neighbours(site, env, i, &mut o[lay.neighbour..lay.neighbour + lay.neighbours * NEIGHBOUR_FEATURES]);
+        }
         env.robots[i].clearance = clearance;
+    }
+}
+
+/// Writes robot `i`'s neighbours block: the nearest other robots and moving obstacles within the
+/// scan's range, nearest first, with their velocity relative to robot `i`'s, in its frame.
+fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
+    let sc = &site.scenario;
+    let range = sc.scan.max_range;
+    let me = &env.robots[i];
+    let my_vel = me.facing * me.v;
+    // (distance, position, velocity) of the nearest, kept sorted.
+    let mut near: [(f32, Vector, Vector); MAX_NEIGHBOURS] =
+        [(f32::INFINITY, Vector::ZERO, Vector::ZERO); MAX_NEIGHBOURS];
+    let mut consider = |p: Vector, v: Vector| {
+        let d = (p - me.pos).length();
+        if d > range || d >= near[MAX_NEIGHBOURS - 1].0 {
+            return;
+        }
+        let mut k = MAX_NEIGHBOURS - 1;
+        while k > 0 && near[k - 1].0 > d {
+            near[k] = near[k - 1];
+            k -= 1;
+        }
+        near[k] = (d, p, v);
+    };
+    for (j, r) in env.robots.iter().enumerate() {
+        if j != i {
+            consider(r.pos, r.facing * r.v);
+        }
+    }
+    for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
+        let (p, h) = site.mover_pose(m, env.movers[m]);
+        consider(p, Vector::new(h.cos(), h.sin()) * mo.speed);
+    }
+    let (c, s) = (me.facing.x, me.facing.y);
+    let to_local = |d: Vector| Vector::new(c * d.x + s * d.y, -s * d.x + c * d.y);
+    for (f, &(d, p, v)) in out.chunks_exact_mut(NEIGHBOUR_FEATURES).zip(&near) {
+        if !d.is_finite() {
+            f.fill(0.0);
+            continue;
+        }
+        let rel = to_local(p - me.pos);
+        let vel = to_local(v - my_vel);
+        f.copy_from_slice(&[
+            1.0,
+            rel.x / range,
+            rel.y / range,
+            d / range,
+            vel.x / sc.robot.max_speed,
+            vel.y / sc.robot.max_speed,
+        ]);
     }
 }
 

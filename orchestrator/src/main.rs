@@ -32,8 +32,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// List the embedded scenarios.
-    Scenarios,
+    /// List the embedded scenarios, or draw a new random site (`scenarios new`).
+    Scenarios {
+        #[command(subcommand)]
+        what: Option<ScenariosWhat>,
+    },
     /// Evaluate baselines, or a training checkpoint beside them, on fixed seeds.
     Eval(eval::EvalArgs),
     /// Run one episode (of a baseline or a checkpoint) and draw it as an SVG picture.
@@ -76,9 +79,55 @@ fn main() {
     }
 }
 
+/// `sitecrew scenarios` subcommands.
+#[derive(Subcommand)]
+enum ScenariosWhat {
+    /// Write a random valid site that the oracle solves (≥ 99% of 200 seeded episodes).
+    New(NewSiteArgs),
+}
+
+/// Arguments of `sitecrew scenarios new`.
+#[derive(clap::Args)]
+struct NewSiteArgs {
+    /// Seed of the drawing (the next seeds are tried until the oracle solves the site).
+    #[arg(long)]
+    seed: u64,
+    /// Robots: one of each role, then deliverymen, bricklayers and inspectors in turn (3..=12).
+    #[arg(long, default_value_t = 4)]
+    robots: usize,
+    /// Bricks (1..=16).
+    #[arg(long, default_value_t = 2)]
+    bricks: u32,
+    /// Moving obstacles: a walking worker, then forklifts (0..=3).
+    #[arg(long, default_value_t = 1)]
+    moving: usize,
+    /// Where to write the TOML (stdout without it).
+    #[arg(long)]
+    out: Option<std::path::PathBuf>,
+}
+
+fn new_site(args: NewSiteArgs) -> Result<()> {
+    use anyhow::Context;
+    let spec = sitecrew_env::generate::SiteSpec { robots: args.robots, bricks: args.bricks, moving: args.moving };
+    let (text, seed, rate) = sitecrew_env::generate::solvable_site(args.seed, spec, 200, 0.99, 50)?;
+    match &args.out {
+        Some(path) => {
+            std::fs::write(path, &text).with_context(|| format!("cannot write {}", path.display()))?;
+            eprintln!(
+                "wrote {} (drawn from seed {seed}; the oracle solves {:.0}% of 200 episodes)",
+                path.display(),
+                100.0 * rate
+            );
+        }
+        None => print!("{text}"),
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Scenarios => {
+        Command::Scenarios { what: Some(ScenariosWhat::New(args)) } => new_site(args),
+        Command::Scenarios { what: None } => {
             for (name, _) in sitecrew_env::config::EMBEDDED {
                 let s = sitecrew_env::Scenario::embedded(name)?;
                 let obstacles = s.site.obstacles.len();

@@ -32,6 +32,9 @@ pub struct PlotArgs {
     /// Output directory (default: RUN/plots).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Reward terms Fig. 3 draws, one panel each (any of the reward's term names).
+    #[arg(long, value_delimiter = ',', default_value = "logic,idle")]
+    fig3_terms: Vec<String>,
 }
 
 /// Picture formats of `sitecrew plot`.
@@ -62,9 +65,17 @@ pub fn run(args: PlotArgs) -> Result<()> {
     if !run.is_dir() {
         bail!("{} is not a directory (give the run directory of `sitecrew train` with --run)", run.display());
     }
+    for t in &args.fig3_terms {
+        if !sitecrew_env::TERM_NAMES.contains(&t.as_str()) {
+            bail!("--fig3-terms: no reward term `{t}` (the terms: {})", sitecrew_env::TERM_NAMES.join(", "));
+        }
+    }
+    if args.fig3_terms.is_empty() {
+        bail!("--fig3-terms: name at least one reward term");
+    }
     let title = run_title(run)?;
     let (panels, updates) = read_metrics(&run.join("metrics.jsonl"))?;
-    let episodes = read_episodes(&run.join("episodes.jsonl"))?;
+    let episodes = read_episodes(&run.join("episodes.jsonl"), &args.fig3_terms)?;
     let out = args.out.clone().unwrap_or_else(|| run.join("plots"));
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let path = out.join(TRAINING_FILE);
@@ -74,8 +85,8 @@ pub fn run(args: PlotArgs) -> Result<()> {
         eprintln!("no finished episode in {} yet: {FIG3_FILE} not drawn", run.join("episodes.jsonl").display());
     } else {
         let path = out.join(FIG3_FILE);
-        draw_fig3(&episodes, &title, &path)?;
-        println!("wrote {} ({} episodes)", path.display(), episodes.first().map_or(0, |r| r.logic.len()));
+        draw_fig3(&episodes, &args.fig3_terms, &title, &path)?;
+        println!("wrote {} ({} episodes)", path.display(), episodes.first().map_or(0, |r| r.terms[0].len()));
     }
     Ok(())
 }
@@ -220,15 +231,16 @@ fn read_metrics(path: &Path) -> Result<(Vec<Panel>, usize)> {
     Ok((panels, updates))
 }
 
-/// One robot's returns of r_logic and r_idle, per episode in arrival order.
+/// One robot's returns of some reward terms, per episode in arrival order.
 struct RobotCurves {
     label: String,
-    logic: Vec<(f64, f64)>,
-    idle: Vec<(f64, f64)>,
+    /// One curve per term asked for.
+    terms: Vec<Points>,
 }
 
-/// The robots' r_logic and r_idle returns from `episodes.jsonl`.
-fn read_episodes(path: &Path) -> Result<Vec<RobotCurves>> {
+/// The robots' returns of `terms` (r_logic and r_idle for the paper's Fig. 3) from
+/// `episodes.jsonl`.
+fn read_episodes(path: &Path, terms: &[String]) -> Result<Vec<RobotCurves>> {
     let lines = read_jsonl(path)?;
     let mut robots: Vec<RobotCurves> = Vec::new();
     for (k, (n, v)) in lines.iter().enumerate() {
@@ -241,17 +253,18 @@ fn read_episodes(path: &Path) -> Result<Vec<RobotCurves>> {
                 number(r, &format!("returns.{term}"), path, *n)?
                     .ok_or_else(|| anyhow!("{}:{n}: no number `robots.{i}.returns.{term}`", path.display()))
             };
-            let (logic, idle) = (get("logic")?, get("idle")?);
+            let values = terms.iter().map(|t| get(t)).collect::<Result<Vec<f64>>>()?;
             if robots.len() <= i {
                 let label = match r.get("role").and_then(Value::as_str) {
                     Some(role) => format!("R{i} {role}"),
                     None => format!("R{i}"),
                 };
-                robots.push(RobotCurves { label, logic: Vec::new(), idle: Vec::new() });
+                robots.push(RobotCurves { label, terms: vec![Vec::new(); terms.len()] });
             }
             let x = (k + 1) as f64;
-            robots[i].logic.push((x, logic));
-            robots[i].idle.push((x, idle));
+            for (curve, v) in robots[i].terms.iter_mut().zip(values) {
+                curve.push((x, v));
+            }
         }
     }
     Ok(robots)
@@ -444,9 +457,6 @@ fn moving_mean(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
-/// Which of a robot's curves a panel shows.
-type Pick = fn(&RobotCurves) -> &[(f64, f64)];
-
 /// Points of a curve, `(x, y)`.
 type Points = Vec<(f64, f64)>;
 
@@ -465,14 +475,15 @@ fn moving_band(points: &[(f64, f64)], w: usize, lo: f64, hi: f64) -> (Points, Po
     (lower, upper)
 }
 
-/// The paper's Fig. 3: r_logic and r_idle per robot against episodes, side by side, under one
-/// legend of the robots.
-fn draw_fig3(robots: &[RobotCurves], title: &str, path: &Path) -> Result<()> {
-    let n = robots.first().map_or(0, |r| r.logic.len());
+/// The paper's Fig. 3: r_logic and r_idle (or the `terms` asked for) per robot against
+/// episodes, side by side, under one legend of the robots.
+fn draw_fig3(robots: &[RobotCurves], terms: &[String], title: &str, path: &Path) -> Result<()> {
+    let n = robots.first().map_or(0, |r| r.terms[0].len());
     let w = (n / 25).clamp(1, 200);
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, (1400, 600)).into_drawing_area();
+        let width = 700 * terms.len().max(2) as u32;
+        let root = SVGBackend::with_string(&mut svg, (width, 600)).into_drawing_area();
         let draw = || -> Result<(), DrawingAreaErrorKind<std::io::Error>> {
             root.fill(&WHITE)?;
             let head = format!("Fig. 3 · cumulative reward of each robot per episode · {title}");
@@ -494,10 +505,10 @@ fn draw_fig3(robots: &[RobotCurves], title: &str, path: &Path) -> Result<()> {
                 format!("{n} episodes in arrival order")
             };
             key.draw(&Text::new(note, (x + 20, 6), ("sans-serif", 14).into_font().color(&RGBColor(110, 110, 110))))?;
-            let areas = panels.split_evenly((1, 2));
-            let pick: [(&str, Pick); 2] = [("r_logic", |r| r.logic.as_slice()), ("r_idle", |r| r.idle.as_slice())];
-            for (area, (name, pick)) in areas.iter().zip(pick) {
-                let smooth: Vec<Vec<(f64, f64)>> = robots.iter().map(|r| moving_mean(pick(r), w)).collect();
+            let areas = panels.split_evenly((1, terms.len()));
+            for (k, (area, term)) in areas.iter().zip(terms).enumerate() {
+                let name = format!("r_{term}");
+                let smooth: Vec<Vec<(f64, f64)>> = robots.iter().map(|r| moving_mean(&r.terms[k], w)).collect();
                 let color = |i: usize| COLORS[i % COLORS.len()];
                 let lines: Vec<Line<'_>> = robots
                     .iter()
@@ -509,7 +520,7 @@ fn draw_fig3(robots: &[RobotCurves], title: &str, path: &Path) -> Result<()> {
                         .iter()
                         .enumerate()
                         .map(|(i, r)| {
-                            let (lower, upper) = moving_band(pick(r), w, 0.25, 0.75);
+                            let (lower, upper) = moving_band(&r.terms[k], w, 0.25, 0.75);
                             Band { color: color(i), lower, upper }
                         })
                         .collect()

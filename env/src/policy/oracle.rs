@@ -7,7 +7,9 @@
 //!   blocked task of its role and waits there, so it starts the moment the task becomes ready.
 //! - **Paths**: A* on the occupancy grid, planned around the other robots and replanned often.
 //! - **Yield**: a robot stops when another robot with priority (serving, or a lower index while
-//!   both move) is close ahead, and waits for a robot serving at its own goal.
+//!   both move) is close ahead, and waits for a robot serving at its own goal; it waits for a
+//!   moving obstacle to pass when driving on would meet it within the next seconds and standing
+//!   still would not.
 
 use pathfinding::kuhn_munkres::kuhn_munkres_min;
 use pathfinding::matrix::Matrix;
@@ -23,6 +25,9 @@ use crate::vec_env::{Buffers, NO_TASK, Phase, VecEnv};
 const UNREACHABLE: i64 = 1 << 40;
 /// Work spots closer than two radii plus this are taken as one, metres.
 const SPOT_MARGIN: f32 = 0.08;
+/// How far ahead a robot checks whether driving on meets a moving obstacle: this many half
+/// seconds.
+const MOVER_HORIZON_STEPS: usize = 6;
 
 /// Hungarian assignment over task waves, look-ahead positioning, A* paths and yielding.
 #[derive(Default)]
@@ -156,6 +161,9 @@ impl Policy for OraclePolicy {
                 if cmd[0] > 0.0 && must_yield(env, e, i, target) {
                     cmd[0] = 0.0;
                 }
+                if let Some(v) = clear_of_movers(env, e, i, cmd[0]) {
+                    cmd[0] = v;
+                }
                 for (dst, c) in drive[a * d.drive..(a + 1) * d.drive].iter_mut().zip(cmd) {
                     *dst = c;
                 }
@@ -164,34 +172,58 @@ impl Policy for OraclePolicy {
     }
 }
 
+/// A speed command for robot `i` that keeps it out of every moving obstacle's way over the next
+/// seconds, when the commanded `v` (normalized, along its heading) would not: stand still and
+/// let it pass, or, when it is coming this way, back off. `None` keeps `v`.
+fn clear_of_movers(env: &VecEnv, e: usize, i: usize, v: f32) -> Option<f32> {
+    let site = env.site();
+    let sc = &site.scenario;
+    if sc.site.moving_obstacles.is_empty() || sc.action.mode != crate::config::ActionMode::Drive {
+        return None;
+    }
+    let me = env.robot(e, i);
+    if matches!(me.phase, Phase::Serving(_)) {
+        return None;
+    }
+    let ahead = Vector::new(me.heading.cos(), me.heading.sin());
+    let meets = |v: f32| {
+        sc.site.moving_obstacles.iter().enumerate().any(|(m, mo)| {
+            let keep = super::nav::mover_bound(mo) + sc.robot.radius + 0.15;
+            (0..=MOVER_HORIZON_STEPS).any(|k| {
+                let t = 0.5 * k as f32;
+                let me_then = me.pos + ahead * (v * sc.robot.max_speed * t);
+                (env.mover_ahead(e, m, mo.speed * t).0 - me_then).length() < keep
+            })
+        })
+    };
+    if !meets(v) {
+        return None;
+    }
+    [0.0, -1.0, 1.0].into_iter().find(|&alt| alt != v && !meets(alt))
+}
+
 /// Whether robot `i` should hold still this step to let another robot pass or finish.
 fn must_yield(env: &VecEnv, e: usize, i: usize, target: Option<Vector>) -> bool {
     let site = env.site();
     let radius = site.scenario.robot.radius;
     let me = env.robot(e, i);
     let ahead = Vector::new(me.heading.cos(), me.heading.sin());
-    let mover_ahead = site.scenario.site.moving_obstacles.iter().enumerate().any(|(m, mo)| {
-        let rel = env.mover(e, m).0 - me.pos;
+    (0..site.scenario.robots.len()).filter(|&j| j != i).any(|j| {
+        let other = env.robot(e, j);
+        let rel = other.pos - me.pos;
         let dist = rel.length();
-        dist > 1e-6 && rel.dot(ahead) / dist > 0.3 && dist < super::nav::mover_bound(mo) + radius + 0.3
-    });
-    mover_ahead
-        || (0..site.scenario.robots.len()).filter(|&j| j != i).any(|j| {
-            let other = env.robot(e, j);
-            let rel = other.pos - me.pos;
-            let dist = rel.length();
-            let in_front = dist > 1e-6 && rel.dot(ahead) / dist > 0.4;
-            let serving = matches!(other.phase, Phase::Serving(_));
-            // Someone serving at (or next to) my goal: wait for them to finish.
-            if serving
-                && target.is_some_and(|t| (other.pos - t).length() < 2.0 * radius + 0.05)
-                && dist < 2.0 * radius + 0.5
-            {
-                return true;
-            }
-            let moving = other.v.abs() > 1e-3;
-            let priority = serving || (moving && j < i);
-            let close = if priority { 2.0 * radius + 0.2 } else { 2.0 * radius + 0.06 };
-            in_front && dist < close
-        })
+        let in_front = dist > 1e-6 && rel.dot(ahead) / dist > 0.4;
+        let serving = matches!(other.phase, Phase::Serving(_));
+        // Someone serving at (or next to) my goal: wait for them to finish.
+        if serving
+            && target.is_some_and(|t| (other.pos - t).length() < 2.0 * radius + 0.05)
+            && dist < 2.0 * radius + 0.5
+        {
+            return true;
+        }
+        let moving = other.v.abs() > 1e-3;
+        let priority = serving || (moving && j < i);
+        let close = if priority { 2.0 * radius + 0.2 } else { 2.0 * radius + 0.06 };
+        in_front && dist < close
+    })
 }
