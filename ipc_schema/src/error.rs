@@ -58,6 +58,16 @@ pub enum IpcError {
         /// What arrived.
         got: u64,
     },
+    /// A received message with a value no sender of ours writes (a NaN, a negative duration):
+    /// the field is named, with the value.
+    InvalidValue {
+        /// `"episode stat"`, ...
+        message: &'static str,
+        /// The field.
+        field: &'static str,
+        /// What arrived, printed.
+        value: String,
+    },
     /// Dimensions that cannot describe a message (e.g. more robots than the stats record holds).
     InvalidDims {
         /// What is wrong.
@@ -96,6 +106,7 @@ impl fmt::Display for IpcError {
             IpcError::InvalidMessage { message, field, expected, got } => {
                 write!(f, "invalid {message}: {field} is {got}, expected {expected}")
             }
+            IpcError::InvalidValue { message, field, value } => write!(f, "invalid {message}: {field} is {value}"),
             IpcError::InvalidDims { reason } => write!(f, "invalid dims: {reason}"),
             IpcError::Iceoryx { op, detail } => write!(f, "iceoryx2: could not {op}: {detail}"),
             IpcError::BorrowLimit => write!(f, "every waiting connection has lent its most chunks; release one first"),

@@ -31,7 +31,7 @@ pub const END_COLLISION: u32 = 2;
 /// `end_reason`: the maximum duration ran out (truncated).
 pub const END_TIMEOUT: u32 = 3;
 
-/// Metrics of one finished episode of one environment of one actor. `#[repr(C)]`, 624 bytes.
+/// Metrics of one finished episode of one environment of one actor. `#[repr(C)]`, 752 bytes.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 pub struct EpisodeStat {
@@ -147,6 +147,32 @@ impl EpisodeStat {
         if self.end_reason > END_TIMEOUT {
             return Err(bad("end_reason (at most)", END_TIMEOUT as u64, self.end_reason as u64));
         }
+        let done = (self.end_reason == END_DONE) as u64;
+        if self.success as u64 != done {
+            return Err(bad("success (1 exactly when end_reason is done)", done, self.success as u64));
+        }
+        if self.tasks_done > self.tasks_total {
+            return Err(bad("tasks_done (at most tasks_total)", self.tasks_total as u64, self.tasks_done as u64));
+        }
+        let non_negative = [
+            ("makespan_s", self.makespan_s),
+            ("duration_s", self.duration_s),
+            ("distance_m", self.distance_m),
+            ("distance_ratio", self.distance_ratio),
+            ("idle_fraction", self.idle_fraction),
+        ];
+        for (field, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(IpcError::InvalidValue { message: "episode stat", field, value: v.to_string() });
+            }
+        }
+        if !self.team_return.is_finite() {
+            let value = self.team_return.to_string();
+            return Err(IpcError::InvalidValue { message: "episode stat", field: "team_return", value });
+        }
+        if let Some(&v) = self.returns.iter().find(|v| !v.is_finite()) {
+            return Err(IpcError::InvalidValue { message: "episode stat", field: "returns", value: v.to_string() });
+        }
         Ok(())
     }
 }
@@ -226,13 +252,21 @@ impl EpisodeSubscriber {
         Ok(Some(stat))
     }
 
-    /// Every record waiting, appended to `out`; returns how many. Stops at the first invalid one.
-    pub fn drain_into(&self, out: &mut Vec<EpisodeStat>) -> Result<usize> {
-        let before = out.len();
-        while let Some(stat) = self.receive()? {
-            out.push(stat);
+    /// Every record waiting: the valid ones appended to `out`, the invalid ones dropped; returns
+    /// `(appended, dropped)`. Only a failure of the bus itself is an error.
+    pub fn drain_into(&self, out: &mut Vec<EpisodeStat>) -> Result<(usize, usize)> {
+        let (before, mut dropped) = (out.len(), 0);
+        loop {
+            match self.receive() {
+                Ok(Some(stat)) => out.push(stat),
+                Ok(None) => break,
+                Err(IpcError::Schema { .. } | IpcError::InvalidMessage { .. } | IpcError::InvalidValue { .. }) => {
+                    dropped += 1
+                }
+                Err(e) => return Err(e),
+            }
         }
-        Ok(out.len() - before)
+        Ok((out.len() - before, dropped))
     }
 }
 
@@ -243,14 +277,33 @@ mod tests {
     #[test]
     fn size_and_validation() {
         assert_eq!(size_of::<EpisodeStat>(), 752);
-        let mut s =
-            EpisodeStat { schema_version: 1, n_robots: 3, n_terms: 8, end_reason: END_DONE, ..Default::default() };
+        let mut s = EpisodeStat {
+            schema_version: 1,
+            n_robots: 3,
+            n_terms: 8,
+            end_reason: END_DONE,
+            success: 1,
+            ..Default::default()
+        };
         s.set_robot_return(2, 7, 1.5);
         assert_eq!(s.robot_return(2, 7), 1.5);
         assert_eq!(s.returns[2 * MAX_TERMS + 7], 1.5);
         assert!(s.validate(1).is_ok());
         let e = EpisodeStat { n_robots: 17, ..s }.validate(1).unwrap_err();
         assert!(e.to_string().contains("n_robots"), "{e}");
+        for (bad, field) in [
+            (EpisodeStat { success: 0, ..s }, "success"),
+            (EpisodeStat { tasks_done: 4, tasks_total: 3, ..s }, "tasks_done"),
+            (EpisodeStat { makespan_s: f32::NAN, ..s }, "makespan_s"),
+            (EpisodeStat { duration_s: -1.0, ..s }, "duration_s"),
+            (EpisodeStat { team_return: f32::INFINITY, ..s }, "team_return"),
+        ] {
+            let e = bad.validate(1).unwrap_err().to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
+        let mut nan = s;
+        nan.returns[5] = f32::NAN;
+        assert!(nan.validate(1).unwrap_err().to_string().contains("returns"));
         let e = s.validate(2).unwrap_err().to_string();
         assert!(e.contains("schema version 2") && e.contains("schema version 1"), "{e}");
     }

@@ -344,7 +344,16 @@ fn episodes_and_control_round_trip() {
     let sub = EpisodeSubscriber::new(&ctx).unwrap();
     let publisher = EpisodePublisher::new(&ctx).unwrap();
     for env in 0..300u32 {
-        let mut s = EpisodeStat { actor_id: 2, env, n_robots: 3, n_terms: 8, success: env % 2, ..Default::default() };
+        let end_reason = if env % 2 == 1 { stats::END_DONE } else { stats::END_TIMEOUT };
+        let mut s = EpisodeStat {
+            actor_id: 2,
+            env,
+            n_robots: 3,
+            n_terms: 8,
+            success: env % 2,
+            end_reason,
+            ..Default::default()
+        };
         s.set_robot_return(2, 7, env as f32);
         assert_eq!(publisher.send(&s).unwrap(), 1);
         if env % 100 == 99 {

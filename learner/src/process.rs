@@ -134,8 +134,20 @@ pub struct Accounting {
     pub used: u64,
     /// Chunks dropped for policy lag.
     pub dropped_lag: u64,
-    /// Chunks refused as invalid (header, layout or non-finite values).
+    /// Chunks refused as invalid: the sum of the `rejected_*` reasons.
     pub rejected: u64,
+    /// … of them refused by the bus check (schema, layout, size, header).
+    pub rejected_header: u64,
+    /// … of them with a NaN or infinity anywhere.
+    pub rejected_non_finite: u64,
+    /// … of them with a task choice out of range or forbidden by its own mask, or a mask or
+    /// done/truncated flag other than 0 or 1.
+    pub rejected_action: u64,
+    /// … of them with a per-step policy version that is not a whole number within the header's
+    /// range.
+    pub rejected_version: u64,
+    /// Episode stats refused as invalid (schema, counts out of range, non-finite values).
+    pub episodes_rejected: u64,
     /// Chunks received twice.
     pub duplicates: u64,
     /// Chunks missing in a sequence (sum of gap sizes).
@@ -171,6 +183,11 @@ impl Accounting {
             "received": self.received, "used": self.used, "dropped_lag": self.dropped_lag,
             "rejected": self.rejected, "duplicates": self.duplicates, "missing": self.missing,
             "incarnations": self.incarnations, "unused_at_stop": self.unused_at_stop, "ahead": self.ahead,
+            "rejected_by_reason": {
+                "header": self.rejected_header, "non_finite": self.rejected_non_finite,
+                "action": self.rejected_action, "version": self.rejected_version,
+            },
+            "episodes_rejected": self.episodes_rejected,
         })
     }
 }
@@ -390,7 +407,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
                 continue;
             }
             weights.update_connections().map_err(ipc)?;
-            drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log)?;
+            drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut acct)?;
             beat.tick(ppo.version(), updates, acct.used, samples_total, last_lag)?;
             let chunk = match rollouts.receive() {
                 Ok(Some(c)) => c,
@@ -405,6 +422,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
                 }
                 Err(e) => {
                     acct.rejected += 1;
+                    acct.rejected_header += 1;
                     tracing::warn!(error = %e, "rejected a rollout chunk");
                     continue;
                 }
@@ -414,9 +432,14 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             if !acct.observe(&mut seqs, &h) {
                 continue;
             }
-            if !chunk.payload().iter().all(|v| v.is_finite()) {
+            if let Err(why) = check_chunk(&chunk.arrays(), &h) {
                 acct.rejected += 1;
-                tracing::warn!(actor = h.actor_id, seq = h.seq, "rejected a chunk with a non-finite value");
+                match why {
+                    Invalid::NonFinite => acct.rejected_non_finite += 1,
+                    Invalid::Action(_) => acct.rejected_action += 1,
+                    Invalid::Version(_) => acct.rejected_version += 1,
+                }
+                tracing::warn!(actor = h.actor_id, seq = h.seq, "rejected a rollout chunk with {why}");
                 continue;
             }
             held.push(chunk);
@@ -435,7 +458,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         if !lags.is_empty() {
             last_lag = (lags.iter().sum::<u64>() / lags.len() as u64, *lags.iter().max().unwrap_or(&0));
         }
-        drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log)?;
+        drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut acct)?;
         beat.tick(ppo.version(), updates, acct.used, samples_total, last_lag)?;
         let elapsed = elapsed_before + start.elapsed().as_secs_f64();
         let line = json!({
@@ -480,7 +503,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     let elapsed = elapsed_before + start.elapsed().as_secs_f64();
     let counters = counters(updates, samples_total, elapsed, window.total, acct, 0, &seqs);
     checkpoint::save_in(&args.run_dir, &ppo.to_checkpoint(counters)?)?;
-    drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log)?;
+    drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut acct)?;
     episode_log.flush()?;
     let line = json!({ "final": true, "policy_version": ppo.version(), "chunks": acct.json() });
     writeln!(metrics, "{line}").map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
@@ -654,7 +677,7 @@ pub fn sink(args: &LearnerArgs) -> Result<(), LearnerError> {
         }
         weights.update_connections().map_err(ipc)?;
         stat_buf.clear();
-        n_episodes += episodes.drain_into(&mut stat_buf).map_err(ipc)? as u64;
+        n_episodes += episodes.drain_into(&mut stat_buf).map_err(ipc)?.0 as u64;
         if !receive(&mut acct, &mut arrivals)? {
             let wait = next_publish
                 .map_or(Duration::from_millis(10), |at| at.saturating_duration_since(Instant::now()))
@@ -740,9 +763,14 @@ fn drain_episodes(
     buf: &mut Vec<EpisodeStat>,
     window: &mut EpisodeWindow,
     log: &mut EpisodeLog,
+    acct: &mut Accounting,
 ) -> Result<(), LearnerError> {
     buf.clear();
-    sub.drain_into(buf).map_err(ipc)?;
+    let (_, dropped) = sub.drain_into(buf).map_err(ipc)?;
+    if dropped > 0 {
+        acct.episodes_rejected += dropped as u64;
+        tracing::warn!(dropped, "rejected invalid episode stats");
+    }
     for s in buf.drain(..) {
         log.append(&s)?;
         window.push(s);
@@ -908,6 +936,81 @@ fn counters(
     }
 }
 
+/// Why a chunk's payload was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Invalid {
+    /// A NaN or an infinity somewhere.
+    NonFinite,
+    /// A task choice, mask entry or done/truncated flag that an actor cannot have written
+    /// (the field named).
+    Action(&'static str),
+    /// A per-step policy version that is fractional or outside the header's range (the field).
+    Version(&'static str),
+}
+
+impl std::fmt::Display for Invalid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Invalid::NonFinite => write!(f, "a non-finite value"),
+            Invalid::Action(field) => write!(f, "an impossible {field}"),
+            Invalid::Version(field) => write!(f, "a {field} outside the header's range"),
+        }
+    }
+}
+
+/// Checks everything in a chunk's payload that a batch and an update rely on, so that a chunk
+/// that passes can never fail later: every value finite; every task choice a whole number
+/// within the choices that its own mask allows; masks and flags 0 or 1; every step's policy
+/// version a whole number within the header's `[policy_version_min, policy_version_max]`.
+pub fn check_chunk(a: &RolloutArrays<'_>, h: &ChunkHeader) -> Result<(), Invalid> {
+    let flag = |v: f32| v == 0.0 || v == 1.0;
+    let all = [
+        a.obs,
+        a.state,
+        a.mask,
+        a.choice,
+        a.drive,
+        a.logp,
+        a.value,
+        a.reward,
+        a.terms,
+        a.done,
+        a.truncated,
+        a.active,
+        a.policy_version,
+        a.next_value,
+        a.next_state,
+    ];
+    for x in all {
+        if !all_finite(x) {
+            return Err(Invalid::NonFinite);
+        }
+    }
+    if !a.mask.iter().all(|&m| flag(m)) {
+        return Err(Invalid::Action("mask"));
+    }
+    if !a.done.iter().chain(a.truncated).all(|&f| flag(f)) {
+        return Err(Invalid::Action("done/truncated"));
+    }
+    let c = h.dims.choices as usize;
+    for (row, &ch) in a.choice.iter().enumerate() {
+        if ch < 0.0 || ch.fract() != 0.0 || ch as usize >= c {
+            return Err(Invalid::Action("choice"));
+        }
+        if a.mask[row * c + ch as usize] == 0.0 {
+            return Err(Invalid::Action("choice (masked)"));
+        }
+    }
+    let (lo, hi) = (h.policy_version_min as f64, h.policy_version_max as f64);
+    for &v in a.policy_version {
+        let v = v as f64;
+        if v.fract() != 0.0 || v < lo || v > hi {
+            return Err(Invalid::Version("policy_version"));
+        }
+    }
+    Ok(())
+}
+
 /// An empty time-major batch for `chunks` chunks of `d`: column `c` of chunk `k` is column
 /// `k·E·R + c`.
 pub fn empty_batch(d: &RolloutDims, chunks: usize) -> Batch {
@@ -978,6 +1081,53 @@ pub fn fill_batch(b: &mut Batch, k: usize, chunks: usize, a: &RolloutArrays<'_>,
 mod tests {
     use super::{all_finite, empty_batch, fill_batch};
     use sitecrew_ipc_schema::{RolloutDims, RolloutLayout};
+
+    #[test]
+    fn chunks_an_actor_cannot_have_written_are_refused_whole() {
+        use super::{Invalid, check_chunk};
+        use sitecrew_ipc_schema::ChunkHeader;
+        let d = RolloutDims { steps: 2, envs: 1, robots: 2, obs: 2, state: 2, choices: 3, drive: 1, terms: 1 };
+        let layout = RolloutLayout::new(d).unwrap();
+        let h = ChunkHeader {
+            schema_version: 0,
+            actor_id: 0,
+            incarnation: 0,
+            flags: 0,
+            seq: 0,
+            policy_version_min: 4,
+            policy_version_max: 5,
+            payload_len: layout.len() as u64,
+            layout_hash: 0,
+            dims: d,
+        };
+        let good = |buf: &mut Vec<f32>| {
+            buf.iter_mut().for_each(|x| *x = 0.0);
+            let a = layout.arrays_mut(buf);
+            a.mask.fill(1.0);
+            a.choice.copy_from_slice(&[0.0, 2.0, 1.0, 2.0]);
+            a.policy_version.copy_from_slice(&[4.0, 5.0]);
+        };
+        let mut buf = vec![0.0; layout.len()];
+        good(&mut buf);
+        assert_eq!(check_chunk(&layout.arrays(&buf), &h), Ok(()));
+        type Spoil = fn(&mut sitecrew_ipc_schema::RolloutArraysMut<'_>);
+        let cases: [(Spoil, Invalid); 9] = [
+            (|a| a.value[0] = f32::NAN, Invalid::NonFinite),
+            (|a| a.reward[3] = f32::INFINITY, Invalid::NonFinite),
+            (|a| a.choice[1] = 3.0, Invalid::Action("choice")),
+            (|a| a.choice[1] = -1.0, Invalid::Action("choice")),
+            (|a| a.choice[1] = 0.5, Invalid::Action("choice")),
+            (|a| a.mask[3 + 2] = 0.0, Invalid::Action("choice (masked)")),
+            (|a| a.truncated[1] = 2.0, Invalid::Action("done/truncated")),
+            (|a| a.policy_version[1] = 6.0, Invalid::Version("policy_version")),
+            (|a| a.policy_version[0] = 4.5, Invalid::Version("policy_version")),
+        ];
+        for (k, (spoil, want)) in cases.into_iter().enumerate() {
+            good(&mut buf);
+            spoil(&mut layout.arrays_mut(&mut buf));
+            assert_eq!(check_chunk(&layout.arrays(&buf), &h), Err(want), "case {k}");
+        }
+    }
 
     #[test]
     fn a_timeout_ends_the_return_like_a_termination() {
