@@ -11,9 +11,10 @@
 //! r^h is potential-based shaping (Ng, Harada & Russell 1999): Φ = −w·(the path the robot has
 //! left to drive for the work in front of it: to its current goal and through the legs after
 //! it, or, without a task, to the nearest open task of its role), Φ = 0 when no work is left for
-//! it and in every terminal state, and r^h = Φ(s′) − Φ(s), every jump included. Its sum over an
-//! episode is Φ(end) − Φ(start) = −Φ(start), the same for every policy from the same start, so
-//! it guides without changing which schedule earns the most.
+//! it, and r^h = Φ(s′) − Φ(s), every jump included. Over an episode that gets the work done it
+//! sums to Φ(end) − Φ(start) = −Φ(start), the same for every policy from the same start, so it
+//! guides without changing which schedule earns the most; an episode that fails keeps the Φ of
+//! the work it left undone, and earns that much less.
 //!
 //! Names used here for the paper's symbols: r_logic → `logic` (a, b, c), r_idle → `idle` (d, e),
 //! r^h → `heading`, r^o → `same_goal`, r^ob → `obstacle`, f/g → `goal`, h → `collision`,

@@ -872,8 +872,10 @@ fn post_step(
     let time_left = if end == EndReason::Collision { (sc.max_duration_s - env.t).max(0.0) } else { 0.0 };
     let k_terms = N_TERMS;
     for i in 0..n {
-        // Φ is 0 in every terminal state, so r^h sums to 0 over every episode.
-        let phi = if end == EndReason::Running { reward::potential(work_left(site, env, i), w) } else { 0.0 };
+        // Φ drops to 0 only with the work done. An episode that fails keeps the Φ of where it
+        // failed: were Φ 0 in every terminal state, a crash would pay every robot its whole
+        // remaining potential at once, sooner than driving there would.
+        let phi = reward::potential(work_left(site, env, i), w);
         let r = &mut env.robots[i];
         env.terms[i].heading += reward::heading(r.phi, phi);
         r.phi = phi;

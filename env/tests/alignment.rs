@@ -3,8 +3,9 @@
 //! return over 200 seeds must rank the behaviours the way that goal does: the oracle above the
 //! greedy rule above random; the oracle with a detour (a robot driving loops while it waits, or
 //! the whole team starting late) below the plain oracle; and doing nothing below every policy
-//! that gets the work done. r^h must sum to the same over every policy's episode from the same
-//! start (it is potential-based shaping, so it cannot change which schedule is best).
+//! that gets the work done. r^h must sum to the same over every episode from the same start that
+//! gets the work done (it is potential-based shaping, so it cannot change which schedule is
+//! best), and to less over one that fails.
 
 use sitecrew_env::policy::{self, Policy, oracle::OraclePolicy};
 use sitecrew_env::vec_env::{Buffers, VecEnv};
@@ -75,6 +76,8 @@ struct Outcome {
     name: &'static str,
     /// Σ r^h of each seed's episode.
     shaping: Vec<f32>,
+    /// Whether each seed's episode got the work done.
+    solved: Vec<bool>,
     mean_return: f64,
     success: f64,
     makespan: f64,
@@ -89,6 +92,7 @@ fn evaluate(scenario: &Scenario, name: &'static str, make: &(dyn Fn(u64) -> Box<
     Outcome {
         name,
         shaping: runs.iter().map(|m| m.robot_terms.iter().map(|t| t[heading]).sum()).collect(),
+        solved: runs.iter().map(|m| m.success()).collect(),
         mean_return: runs.iter().map(|m| m.team_return() as f64).sum::<f64>() / n,
         success: runs.iter().filter(|m| m.success()).count() as f64 / n,
         makespan: runs.iter().map(|m| m.makespan_s as f64).sum::<f64>() / n,
@@ -129,13 +133,27 @@ fn check(scenario_name: &str) {
         .collect();
     let ctx = format!("{scenario_name}, {} seeds:{table}", SEEDS.end - SEEDS.start);
     eprintln!("{ctx}");
+    // Σ r^h = Φ(end) − Φ(start): the same for every episode that gets the work done from the
+    // same start (Φ(end) = 0), less for one that fails with work left.
     for o in &all {
-        for (seed, (a, b)) in o.shaping.iter().zip(&oracle.shaping).enumerate() {
-            assert!(
-                (a - b).abs() < 2e-3,
-                "{scenario_name} seed {seed}: Σ r^h {a} under {}, {b} under the oracle",
-                o.name
-            );
+        let runs = o.shaping.iter().zip(&o.solved).zip(oracle.shaping.iter().zip(&oracle.solved));
+        for (seed, ((a, ok), (b, oracle_ok))) in runs.enumerate() {
+            if !oracle_ok {
+                continue;
+            }
+            if *ok {
+                assert!(
+                    (a - b).abs() < 2e-3,
+                    "{scenario_name} seed {seed}: Σ r^h {a} under {}, {b} under the oracle",
+                    o.name
+                );
+            } else {
+                assert!(
+                    *a <= b + 2e-3,
+                    "{scenario_name} seed {seed}: a failure earned Σ r^h {a} under {}, above {b}",
+                    o.name
+                );
+            }
         }
     }
 
