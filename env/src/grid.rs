@@ -215,24 +215,22 @@ impl OccupancyGrid {
         Some(length)
     }
 
-    /// Whether the site has any static obstacle (without one, path distance is straight-line
-    /// distance).
-    pub fn has_obstacles(&self) -> bool {
-        self.obstacles
+    /// A distance field sized for this grid.
+    pub fn new_field(&self) -> DistanceField {
+        DistanceField { goal: Vector::ZERO, dist: vec![f32::INFINITY; (self.nx * self.ny) as usize] }
     }
 
-    /// A distance field and its scratch sized for this grid.
-    pub fn new_field(&self) -> (DistanceField, FieldScratch) {
+    /// Scratch for [`OccupancyGrid::fill_field`] on this grid.
+    pub fn new_field_scratch(&self) -> FieldScratch {
         let cells = (self.nx * self.ny) as usize;
-        let field = DistanceField { goal: Vector::ZERO, dist: vec![f32::INFINITY; cells] };
         // Every cell is settled once and relaxes at most 8 neighbours: pushes ≤ 8·cells + 1.
-        let scratch = FieldScratch { heap: BinaryHeap::with_capacity(8 * cells + 1), cost: vec![u32::MAX; cells] };
-        (field, scratch)
+        FieldScratch { heap: BinaryHeap::with_capacity(8 * cells + 1), cost: vec![u32::MAX; cells] }
     }
 
     /// Fills `field` with path distances to `goal`: Dijkstra over 8-connected free cells (no
     /// corner cutting, as [`OccupancyGrid::shortest_path`]) from the free cell nearest the goal.
-    /// Allocates nothing with a field and scratch from [`OccupancyGrid::new_field`].
+    /// Allocates nothing with a field and scratch from [`OccupancyGrid::new_field`] and
+    /// [`OccupancyGrid::new_field_scratch`].
     pub fn fill_field(&self, goal: Vector, field: &mut DistanceField, scratch: &mut FieldScratch) {
         field.goal = goal;
         if !self.obstacles {

@@ -133,7 +133,7 @@ pub struct Robot {
     pub phase: Phase,
     /// Euclidean distance to the current goal after the last step.
     pub goal_dist: f32,
-    /// Φ of r^h after the last step: −w·(path distance to the current goal), 0 without one.
+    /// Φ of r^h after the last step: −w·(the path left to drive for its work), 0 when none is left.
     pub phi: f32,
     /// Metres driven on the current leg.
     pub leg_travel: f32,
@@ -362,13 +362,13 @@ impl VecEnv {
                 last: EpisodeMetrics::new(n, site.topology.len()),
                 dyn_shapes: Vec::with_capacity(n + sc.site.moving_obstacles.len()),
                 path: Vec::with_capacity(256),
-                fields: vec![site.grid.new_field().0; n],
+                fields: vec![site.grid.new_field(); n],
                 leg_gap: vec![0.0; site.topology.len()],
-                gap_field: site.grid.new_field().0,
+                gap_field: site.grid.new_field(),
                 rays: vec![Vector::ZERO; site.scanner.rays()],
             })
             .collect();
-        let field_scratch = site.grid.new_field().1;
+        let field_scratch = site.grid.new_field_scratch();
         Self {
             site,
             dims,
@@ -651,6 +651,7 @@ fn pre_step(
     let n = env.robots.len();
     let k = site.obs.candidates;
     let w = &sc.rewards;
+    let dr = crate::layout::drive_len(sc.action.mode);
     for i in 0..n {
         env.terms[i] = RewardTerms::default();
         let a = e * n + i;
@@ -691,7 +692,6 @@ fn pre_step(
         }
         let r = &mut env.robots[i];
         let clip = |x: f32| if x.is_finite() { x.clamp(-1.0, 1.0) } else { 0.0 };
-        let dr = crate::layout::drive_len(sc.action.mode);
         let a0 = clip(act.drive[dr * a]);
         let a1 = if dr > 1 { clip(act.drive[dr * a + 1]) } else { 0.0 };
         let serving = matches!(r.phase, Phase::Serving(_));
