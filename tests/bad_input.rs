@@ -3,10 +3,11 @@
 //! IPC schema version is refused naming both versions while the run goes on; two runs at once on
 //! one machine never see each other.
 
-mod common;
+use crate::common;
 
 #[test]
 fn a_nan_in_a_chunk_is_rejected_counted_and_training_goes_on() {
+    let _cores = common::beside();
     let dir = common::run_dir("nan");
     let s = common::train(&[
         "--scenario",
@@ -39,6 +40,7 @@ fn a_nan_in_a_chunk_is_rejected_counted_and_training_goes_on() {
 
 #[test]
 fn a_peer_of_another_schema_version_is_refused_and_the_run_goes_on() {
+    let _cores = common::beside();
     let dir = common::run_dir("schema");
     let (child, s) = common::start_run(&dir, 1, &["--minutes", "2"]);
     let run = s["run"].as_str().unwrap().to_string();
@@ -79,6 +81,7 @@ fn sitecrew_ipc_schema_version() -> u32 {
 
 #[test]
 fn two_runs_at_once_never_see_each_other() {
+    let _cores = common::beside();
     let (a, b) = (common::run_dir("twin-a"), common::run_dir("twin-b"));
     let args = |d: &std::path::Path| {
         vec![

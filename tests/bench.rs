@@ -7,7 +7,7 @@ use std::process::Command;
 
 use serde_json::Value;
 
-mod common;
+use crate::common;
 
 fn bench(args: &[&str]) -> Value {
     let out = Command::new(env!("CARGO_BIN_EXE_sitecrew")).arg("bench").args(args).output().expect("sitecrew runs");
@@ -36,6 +36,7 @@ fn no_chunk_lost(v: &Value) {
 
 #[test]
 fn bench_collect_reports_a_ratio_of_two_throughputs() {
+    let _cores = common::beside();
     let v = bench(&["collect", "--envs-per-actor", "8", "--steps", "8", "--seconds", "2", "--windows", "2", "--json"]);
     let ratio = num(&v, "ratio");
     assert!(ratio.is_finite() && ratio > 0.0, "{v}");
@@ -52,6 +53,7 @@ fn bench_collect_reports_a_ratio_of_two_throughputs() {
 
 #[test]
 fn bench_swap_reports_latency_percentiles() {
+    let _cores = common::beside();
     let v = bench(&["swap", "--envs-per-actor", "8", "--steps", "8", "--seconds", "2.5", "--json"]);
     let (p50, p99, step) = (num(&v, "p50_ms"), num(&v, "p99_ms"), num(&v, "env_step_ms"));
     assert!(p50.is_finite() && p50 >= 0.0 && p99 >= p50 && num(&v, "max_ms") >= p99, "{v}");
@@ -59,4 +61,66 @@ fn bench_swap_reports_latency_percentiles() {
     // 1.4 s of publishing every 20 ms after the warm-up: dozens of versions, each acted on.
     assert!(num(&v, "versions") >= 10.0, "{v}");
     no_chunk_lost(&v);
+}
+
+/// The pids of the processes whose parent is `pid`.
+fn children_of(pid: u32) -> Vec<u32> {
+    let mut found = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Some(child) = e.file_name().to_str().and_then(|n| n.parse::<u32>().ok()) else { continue };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{child}/stat")) else { continue };
+        // pid (comm) state ppid …: the command may hold spaces, so read after the last ')'.
+        let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
+        if ppid == Some(pid) {
+            found.push(child);
+        }
+    }
+    found
+}
+
+fn alive(pid: u32) -> bool {
+    // SAFETY: signal 0 only asks whether the process exists.
+    unsafe { libc::kill(pid as i32, 0) == 0 }
+}
+
+#[test]
+fn a_killed_bench_takes_its_processes_with_it() {
+    // Alone: any other run starting meanwhile would remove the killed run's files first.
+    let _cores = common::alone();
+    use std::time::{Duration, Instant};
+    let mut bench = Command::new(env!("CARGO_BIN_EXE_sitecrew"))
+        .args(["bench", "collect", "--envs-per-actor", "8", "--steps", "8", "--seconds", "30", "--json"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("sitecrew runs");
+    // The sink and both actors.
+    let start = Instant::now();
+    let mut kids = Vec::new();
+    while kids.len() < 3 && start.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(50));
+        kids = children_of(bench.id());
+    }
+    assert_eq!(kids.len(), 3, "expected the sink and two actors under the bench: {kids:?}");
+    std::thread::sleep(Duration::from_millis(500));
+    bench.kill().unwrap();
+    bench.wait().unwrap();
+    let start = Instant::now();
+    while kids.iter().any(|&p| alive(p)) && start.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(kids.iter().all(|&p| !alive(p)), "processes outlived the killed bench: {kids:?}");
+    // Its run id ends in its pid.
+    let left = || common::shm_files_matching(&format!("-{}_", bench.id()));
+    assert!(!left().is_empty(), "expected the killed bench's files to be left");
+
+    // The next bench removes what the killed one left.
+    let out = Command::new(env!("CARGO_BIN_EXE_sitecrew"))
+        .args(["bench", "collect", "--envs-per-actor", "8", "--steps", "8", "--seconds", "1", "--windows", "1"])
+        .arg("--json")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(left().is_empty(), "{:?}\n{err}", left());
 }

@@ -3,7 +3,7 @@
 //! the learner never waits more than 1 s for its chunks, no torn or duplicated chunk is accepted,
 //! and the policy ends as good as in a run with the same budget and no kills (tolerance below).
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 
@@ -19,6 +19,7 @@ fn logic_rate(summary: &serde_json::Value) -> f64 {
 
 #[test]
 fn killing_actors_costs_nothing() {
+    let _cores = common::alone();
     // The quiet run.
     let quiet_dir = common::run_dir("quiet");
     let quiet = common::train(&[
@@ -81,6 +82,7 @@ fn killing_actors_costs_nothing() {
     assert!(stall < 1.0, "the learner waited {stall:.2} s for chunks");
     let c = &summary["chunks"];
     assert_eq!(c["duplicates"], 0, "{c}");
+    assert_eq!(c["missing"], 0, "{c}");
     assert_eq!(c["rejected"], 0, "{c}");
     assert!(c["incarnations"].as_u64().unwrap() >= kills, "{c}");
     let (q, x) = (logic_rate(&quiet), logic_rate(&summary));

@@ -1,7 +1,7 @@
 //! End-to-end tests of the `sitecrew` binary: scenarios, evaluation of the baselines (the
 //! acceptance bar of the simulator issue), rendering, benchmarking and clear errors on bad input.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
@@ -43,6 +43,7 @@ fn eval_json(policy: &str, scenario: &str, episodes: u32) -> Value {
 
 #[test]
 fn scenarios_lists_every_embedded_scenario() {
+    let _cores = common::beside();
     let out = ok(&["scenarios"]);
     for name in ["default", "paper-simplified", "site-large", "vmas-equal"] {
         assert!(out.lines().any(|l| l.starts_with(name)), "`{name}` missing from:\n{out}");
@@ -53,6 +54,7 @@ fn scenarios_lists_every_embedded_scenario() {
 /// episodes without collisions, greedy in ≥ 90%, and the oracle's mean makespan is below greedy's.
 #[test]
 fn oracle_and_greedy_meet_the_bar_on_the_default_site() {
+    let _cores = common::beside();
     let oracle = eval_json("oracle", "default", 100);
     let greedy = eval_json("greedy", "default", 100);
     for (v, policy) in [(&oracle, "oracle"), (&greedy, "greedy")] {
@@ -74,12 +76,14 @@ fn oracle_and_greedy_meet_the_bar_on_the_default_site() {
 
 #[test]
 fn random_policy_fails_where_the_oracle_succeeds() {
+    let _cores = common::beside();
     let random = eval_json("random", "default", 20);
     assert!(random["success_rate"].as_f64().unwrap() < 0.5, "random: {random}");
 }
 
 #[test]
 fn eval_table_shows_every_policy() {
+    let _cores = common::beside();
     let out = ok(&["eval", "--policy", "all", "--episodes", "3"]);
     for p in ["random", "greedy", "oracle"] {
         assert!(out.lines().any(|l| l.starts_with(p)), "`{p}` missing from:\n{out}");
@@ -88,12 +92,14 @@ fn eval_table_shows_every_policy() {
 
 #[test]
 fn paper_simplified_is_solved_by_the_oracle() {
+    let _cores = common::beside();
     let v = eval_json("oracle", "paper-simplified", 20);
     assert_eq!(v["success_rate"].as_f64().unwrap(), 1.0, "{v}");
 }
 
 #[test]
 fn render_writes_an_svg_picture() {
+    let _cores = common::beside();
     let dir = temp_dir("render");
     let path = dir.join("episode.svg");
     ok(&["render", "--policy", "oracle", "--scenario", "default", "--seed", "3", "--out", path.to_str().unwrap()]);
@@ -104,6 +110,7 @@ fn render_writes_an_svg_picture() {
 
 #[test]
 fn bench_env_reports_agent_steps_per_second() {
+    let _cores = common::beside();
     let out = ok(&[
         "bench",
         "env",
@@ -123,6 +130,7 @@ fn bench_env_reports_agent_steps_per_second() {
 
 #[test]
 fn bad_scenarios_are_refused_with_the_key_named() {
+    let _cores = common::beside();
     let dir = temp_dir("bad");
     let base = sitecrew_default_toml();
     let cases = [
@@ -159,6 +167,7 @@ fn sitecrew_default_toml() -> String {
 
 #[test]
 fn bench_learner_reports_sample_passes_per_second() {
+    let _cores = common::beside();
     let out =
         ok(&["bench", "learner", "--batch", "512", "--epochs", "2", "--minibatches", "2", "--runs", "1", "--json"]);
     let v: Value = serde_json::from_str(out.trim()).expect("valid JSON");
@@ -167,6 +176,7 @@ fn bench_learner_reports_sample_passes_per_second() {
 
 #[test]
 fn bench_train_reports_frames_per_second() {
+    let _cores = common::beside();
     let out = ok(&["bench", "train", "--scenario", "paper-simplified", "--seconds", "4", "--json"]);
     let v: Value = serde_json::from_str(out.lines().last().unwrap()).expect("valid JSON");
     assert!(v["frames_per_s"].as_f64().unwrap() > 100.0, "{v}");
@@ -204,6 +214,7 @@ fn with_header(bytes: &[u8], header: &Value) -> Vec<u8> {
 /// file and what is wrong, never a panic; a good one evaluates as the learned policy.
 #[test]
 fn eval_refuses_bad_checkpoints_clearly() {
+    let _cores = common::beside();
     let dir = temp_dir("ckpt");
     let good = dir.join("good.safetensors");
     fresh_checkpoint("default", &good);

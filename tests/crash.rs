@@ -1,8 +1,8 @@
-//! Crashes of the whole run: a SIGKILLed `sitecrew train` takes its processes with it (they die
-//! with their parent) and leaves only shared-memory files, which the next `sitecrew train` on the
-//! machine removes.
+//! Crashes: a SIGKILLed `sitecrew train` takes its processes with it (they die with their parent)
+//! and leaves only shared-memory files, which the next `sitecrew train` on the machine removes; a
+//! SIGKILLed learner comes back from its checkpoint with exact chunk accounting.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 
@@ -13,6 +13,8 @@ fn alive(pid: u64) -> bool {
 
 #[test]
 fn a_killed_orchestrator_leaves_nothing_the_next_start_does_not_remove() {
+    // Alone: any other run starting meanwhile would remove the killed run's files first.
+    let _cores = common::alone();
     let dir = common::run_dir("sigkill");
     let (mut child, s) = common::start_run(&dir, 2, &["--minutes", "2"]);
     let run = s["run"].as_str().unwrap().to_string();
@@ -44,6 +46,7 @@ fn a_killed_orchestrator_leaves_nothing_the_next_start_does_not_remove() {
 
 #[test]
 fn a_killed_learner_comes_back_from_its_checkpoint_and_versions_go_on() {
+    let _cores = common::beside();
     let dir = common::run_dir("learner-kill");
     let (child, _) = common::start_run(&dir, 2, &["--checkpoint-every", "5", "--minutes", "2"]);
     let s = common::wait_status(&dir, 60.0, "a checkpoint and two running actors", |s| {
@@ -69,6 +72,10 @@ fn a_killed_learner_comes_back_from_its_checkpoint_and_versions_go_on() {
     assert!(restart.is_none(), "versions went back: {versions:?}");
     let c = &summary["chunks"];
     assert_eq!(c["duplicates"], 0, "a chunk counted twice: {c}");
+    // What the dead learner had received since its checkpoint is reported as lost with it; no
+    // chunk was sent while no learner was there to take it.
+    assert_eq!(c["missing"], 0, "chunks lost on the bus: {c}");
+    assert!(c["lost_with_learner"].is_u64(), "{c}");
     assert!(common::leftovers(summary["run"].as_str().unwrap()).is_empty());
     std::fs::remove_dir_all(dir).ok();
 }

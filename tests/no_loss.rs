@@ -3,10 +3,11 @@
 //! none twice, none missing, and each was used in an update or (sent last, during shutdown)
 //! counted as unused at stop. The run leaves no shared-memory file behind.
 
-mod common;
+use crate::common;
 
 #[test]
 fn every_chunk_sent_is_received_once_and_accounted() {
+    let _cores = common::beside();
     let dir = common::run_dir("noloss");
     let s = common::train(&[
         "--scenario",

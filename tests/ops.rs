@@ -2,10 +2,11 @@
 //! actor, `scale` adds and removes actors while the learner goes on, bad requests are refused
 //! with a reason, and SIGTERM stops the whole run cleanly. Plus the training config file.
 
-mod common;
+use crate::common;
 
 #[test]
 fn status_and_scale_while_training() {
+    let _cores = common::beside();
     let dir = common::run_dir("ops");
     let d = dir.to_str().unwrap();
     let (child, _) = common::start_run(&dir, 2, &["--envs-per-actor", "8", "--minutes", "3"]);
@@ -21,6 +22,21 @@ fn status_and_scale_while_training() {
     }
     let (ok, out, err) = common::sitecrew(&["status", "--run", d]);
     assert!(ok && out.contains("learner") && out.contains("actor"), "{out}{err}");
+
+    // The run's shared memory is its user's alone: every file owner-only, no folder above it
+    // writable by others.
+    use std::os::unix::fs::PermissionsExt;
+    let files = common::leftovers(s["run"].as_str().unwrap());
+    assert!(files.iter().any(|f| f.starts_with("/dev/shm")) && files.len() > 5, "{files:?}");
+    for f in &files {
+        let mode = std::fs::metadata(f).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode & 0o077, 0, "{} has mode {mode:o}", f.display());
+        let parent = f.parent().unwrap();
+        if parent != std::path::Path::new("/dev/shm") {
+            let mode = std::fs::metadata(parent).unwrap().permissions().mode() & 0o777;
+            assert_eq!(mode & 0o002, 0, "{} has mode {mode:o}", parent.display());
+        }
+    }
 
     // Scale up: a third actor joins and acts on the current policy.
     let (ok, _, err) = common::sitecrew(&["scale", "--run", d, "--actors", "3"]);
@@ -53,6 +69,7 @@ fn status_and_scale_while_training() {
 
 #[test]
 fn print_config_is_a_valid_config_and_bad_files_name_the_key() {
+    let _cores = common::beside();
     let dir = common::run_dir("config");
     std::fs::create_dir_all(&dir).unwrap();
     let (ok, printed, err) = common::sitecrew(&["train", "--print-config", "--actors", "3", "--updates", "5"]);
@@ -91,6 +108,7 @@ fn print_config_is_a_valid_config_and_bad_files_name_the_key() {
 
 #[test]
 fn swap_publishes_a_checkpoint_and_refuses_one_that_does_not_fit() {
+    let _cores = common::beside();
     // Two finished runs to take checkpoints from: one of the same networks, one of another site.
     let same = common::run_dir("swap-src");
     common::train(&[

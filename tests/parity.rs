@@ -43,9 +43,8 @@ fn actor_kernel_matches_the_learner_model() {
 
         let (c, dr) = (d.choices, d.drive);
         let mut scratch = Scratch::new();
-        let (mut logits, mut mean, mut value) = (vec![0.0; n * c], vec![0.0; n * dr], vec![0.0; n]);
+        let (mut logits, mut mean) = (vec![0.0; n * c], vec![0.0; n * dr]);
         kernel::forward(&dims, &w, &buf.obs, n, &mut scratch, &mut logits, &mut mean).unwrap();
-        kernel::value(&dims, &w, &state, n, &mut scratch, &mut value).unwrap();
         let log_std = &w[dims.tensors()[8].range()];
         for (&ours, &theirs) in log_std.iter().zip(&learner.log_std) {
             close(ours as f64, theirs as f64, "log_std");
@@ -59,7 +58,6 @@ fn actor_kernel_matches_the_learner_model() {
             for k in 0..dr {
                 close(mean[r * dr + k] as f64, learner.drive_mean[r * dr + k] as f64, &format!("{name} mean {r},{k}"));
             }
-            close(value[r] as f64, learner.value[r] as f64, &format!("{name} value {r}"));
         }
         // Log-probabilities of sampled actions: the kernel's against the learner's loss head.
         let (mut choice, mut act, mut logp) = (vec![0u32; n], vec![0.0; n * dr], vec![0.0; n]);

@@ -4,7 +4,7 @@
 //! episode of the learned policy; `eval --checkpoint --json` sets it beside the baselines with
 //! ratios to the oracle. A bad run directory is refused with the file and line named.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -43,6 +43,7 @@ fn keys(v: &Value) -> BTreeSet<String> {
 
 #[test]
 fn a_short_run_is_plotted_rendered_and_evaluated() {
+    let _cores = common::beside();
     let dir = common::run_dir("plot");
     let d = dir.to_str().unwrap();
     // 4 environments stepping 128 steps per update: episodes (≤ 600 steps) finish within the run.
@@ -155,6 +156,7 @@ fn a_short_run_is_plotted_rendered_and_evaluated() {
 
 #[test]
 fn bad_run_directories_are_refused_by_name() {
+    let _cores = common::beside();
     let dir = common::run_dir("plot-bad");
     std::fs::create_dir_all(&dir).unwrap();
     let d = dir.to_str().unwrap();

@@ -5,10 +5,11 @@
 //! N, save, load, M is shown for the learner state in `learner/tests/resume.rs`; see
 //! docs/architecture.md#checkpoints for why whole runs are compared by continuity instead.
 
-mod common;
+use crate::common;
 
 #[test]
 fn a_resumed_run_continues_where_it_stopped() {
+    let _cores = common::beside();
     let dir = common::run_dir("resume");
     let d = dir.to_str().unwrap();
     let first = common::train(&[

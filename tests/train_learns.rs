@@ -7,16 +7,13 @@
 //!
 //! The two share the two cores, so they take turns.
 
-mod common;
+use crate::common;
 
-use std::sync::Mutex;
 use std::time::Instant;
-
-static CORES: Mutex<()> = Mutex::new(());
 
 #[test]
 fn default_site_is_learned_within_four_minutes_on_unseen_seeds() {
-    let _turn = CORES.lock().unwrap_or_else(|p| p.into_inner());
+    let _cores = common::alone();
     let dir = common::run_dir("learns-default");
     let start = Instant::now();
     let s = common::train(&[
@@ -60,7 +57,7 @@ fn default_site_is_learned_within_four_minutes_on_unseen_seeds() {
 
 #[test]
 fn paper_simplified_schedule_is_learned_within_five_minutes() {
-    let _turn = CORES.lock().unwrap_or_else(|p| p.into_inner());
+    let _cores = common::alone();
     let dir = common::run_dir("learns");
     let start = Instant::now();
     let s = common::train(&[

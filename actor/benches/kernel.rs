@@ -1,7 +1,7 @@
 //! The actor's inference kernel on the typical batch: 256 envs × 3 robots = 768 rows, obs 78,
-//! state 55, hidden 64, choices 5, drive 2. Compares the reference triple loop ("naive") with
-//! every tile version this CPU runs, and times sampling and a whole step (forward + value +
-//! sample). Throughput is in rows, so criterion's "elem/s" is rows per second (ns/row = 1e9 / it).
+//! hidden 64, choices 5, drive 2. Compares the reference triple loop ("naive") with every tile
+//! version this CPU runs, and times sampling and a whole step (forward + sample). Throughput is
+//! in rows, so criterion's "elem/s" is rows per second (ns/row = 1e9 / it).
 //!
 //! `CARGO_TARGET_DIR=/work/target-actor cargo bench -p sitecrew-actor --bench kernel`
 
@@ -19,11 +19,9 @@ const N: usize = 768;
 struct Batch {
     weights: Vec<f32>,
     obs: Vec<f32>,
-    state: Vec<f32>,
     mask: Vec<u8>,
     logits: Vec<f32>,
     mean: Vec<f32>,
-    value: Vec<f32>,
     choice: Vec<u32>,
     drive: Vec<f32>,
     logp: Vec<f32>,
@@ -35,17 +33,14 @@ impl Batch {
         let mut uniform = |len: usize, a: f32| -> Vec<f32> { (0..len).map(|_| rng.random_range(-a..a)).collect() };
         let weights = uniform(DIMS.total_len(), 0.2);
         let obs = uniform(N * DIMS.obs as usize, 1.0);
-        let state = uniform(N * DIMS.state as usize, 1.0);
         let (c, d) = (DIMS.choices as usize, DIMS.drive as usize);
         let mask = (0..N * c).map(|i| u8::from(i % 3 != 1 || i % c == c - 1)).collect();
         Self {
             weights,
             obs,
-            state,
             mask,
             logits: vec![0.0; N * c],
             mean: vec![0.0; N * d],
-            value: vec![0.0; N],
             choice: vec![0; N],
             drive: vec![0.0; N * d],
             logp: vec![0.0; N],
@@ -76,19 +71,6 @@ fn bench(c: &mut Criterion) {
             bench.iter(|| {
                 kernel::forward(&DIMS, &b.weights, black_box(&b.obs), N, &mut s, &mut b.logits, &mut b.mean).unwrap()
             })
-        });
-    }
-    g.finish();
-
-    let mut g = c.benchmark_group("value");
-    g.throughput(Throughput::Elements(N as u64));
-    g.bench_function("naive", |bench| {
-        bench.iter(|| reference::value(&DIMS, &b.weights, black_box(&b.state), N, &mut s, &mut b.value).unwrap())
-    });
-    for &isa in &isas {
-        let mut s = Scratch::with_isa(isa);
-        g.bench_function(BenchmarkId::new("tiled", format!("{isa:?}")), |bench| {
-            bench.iter(|| kernel::value(&DIMS, &b.weights, black_box(&b.state), N, &mut s, &mut b.value).unwrap())
         });
     }
     g.finish();
@@ -132,7 +114,7 @@ fn bench(c: &mut Criterion) {
     });
     g.finish();
 
-    // One actor step: policy forward, critic value, sample.
+    // One actor step: policy forward, sample.
     let mut g = c.benchmark_group("step");
     g.throughput(Throughput::Elements(N as u64));
     for (name, naive, isa) in [("naive", true, Isa::Portable), ("tiled", false, best)] {
@@ -140,13 +122,11 @@ fn bench(c: &mut Criterion) {
         let id = if naive { name.to_string() } else { format!("{name}/{isa:?}") };
         g.bench_function(id, |bench| {
             bench.iter(|| {
-                let Batch { weights, obs, state, mask, logits, mean, value, choice, drive, logp } = &mut b;
+                let Batch { weights, obs, mask, logits, mean, choice, drive, logp } = &mut b;
                 if naive {
                     reference::forward(&DIMS, weights, black_box(obs), N, &mut s, logits, mean).unwrap();
-                    reference::value(&DIMS, weights, black_box(state), N, &mut s, value).unwrap();
                 } else {
                     kernel::forward(&DIMS, weights, black_box(obs), N, &mut s, logits, mean).unwrap();
-                    kernel::value(&DIMS, weights, black_box(state), N, &mut s, value).unwrap();
                 }
                 kernel::sample(&DIMS, logits, mean, &log_std, mask, &mut rng, choice, drive, logp).unwrap();
             })

@@ -1,5 +1,5 @@
-//! The actor's batched inference kernel: the policy MLP (task logits and drive mean), the critic
-//! MLP (value), and action sampling, all read straight from a flat weights message.
+//! The actor's batched inference kernel: the policy MLP (task logits and drive mean) and action
+//! sampling, read straight from a flat weights message. (The critic is the learner's alone.)
 //!
 //! The weights are the `[f32]` of a weights message in [`ModelDims::tensors`] order (the actor
 //! reads them in place from the received shared-memory sample). Every linear layer is `[d_in,
@@ -205,39 +205,6 @@ pub fn forward(
         for (i, row) in y.chunks_exact(padded).enumerate() {
             out_logits[(r0 + i) * c..][..c].copy_from_slice(&row[..c]);
             out_mean[(r0 + i) * d..][..d].copy_from_slice(&row[c..c + d]);
-        }
-    }
-    Ok(())
-}
-
-/// Batched critic forward over `n` rows: `state` is `[n, dims.state]`, `weights` a whole weights
-/// message. Writes the values `[n]`.
-pub fn value(
-    dims: &ModelDims,
-    weights: &[f32],
-    state: &[f32],
-    n: usize,
-    scratch: &mut Scratch,
-    out: &mut [f32],
-) -> Result<(), KernelError> {
-    let (s, h) = (dims.state as usize, dims.hidden as usize);
-    check("weights", dims.total_len(), weights.len())?;
-    check("state", n * s, state.len())?;
-    check("out", n, out.len())?;
-    let t = dims.tensors();
-    let w = |i: usize| &weights[t[i].range()];
-    let Scratch { isa, h1, h2, head_w, head_b, head_y } = scratch;
-    let (padded, pw, pb) = pack_heads(&[(w(13), w(14), 1)], h, head_w, head_b);
-    let rows = n.min(CHUNK);
-    let (h1, h2, y) = (grow(h1, rows * h), grow(h2, rows * h), grow(head_y, rows * padded));
-    for r0 in (0..n).step_by(CHUNK) {
-        let m = CHUNK.min(n - r0);
-        let (h1, h2, y) = (&mut h1[..m * h], &mut h2[..m * h], &mut y[..m * padded]);
-        dense(*isa, &state[r0 * s..(r0 + m) * s], m, s, w(9), w(10), h, h1, true);
-        dense(*isa, h1, m, h, w(11), w(12), h, h2, true);
-        dense(*isa, h2, m, h, pw, pb, padded, y, false);
-        for (v, row) in out[r0..r0 + m].iter_mut().zip(y.chunks_exact(padded)) {
-            *v = row[0];
         }
     }
     Ok(())
@@ -461,29 +428,6 @@ pub mod reference {
         dense(h1, n, h, w(2), w(3), h, h2, true);
         dense(h2, n, h, w(4), w(5), c, out_logits, false);
         dense(h2, n, h, w(6), w(7), d, out_mean, false);
-        Ok(())
-    }
-
-    /// Like [`super::value`].
-    pub fn value(
-        dims: &ModelDims,
-        weights: &[f32],
-        state: &[f32],
-        n: usize,
-        scratch: &mut Scratch,
-        out: &mut [f32],
-    ) -> Result<(), KernelError> {
-        let (s, h) = (dims.state as usize, dims.hidden as usize);
-        check("weights", dims.total_len(), weights.len())?;
-        check("state", n * s, state.len())?;
-        check("out", n, out.len())?;
-        let t = dims.tensors();
-        let w = |i: usize| &weights[t[i].range()];
-        let h1 = super::grow(&mut scratch.h1, n * h);
-        dense(state, n, s, w(9), w(10), h, h1, true);
-        let h2 = super::grow(&mut scratch.h2, n * h);
-        dense(h1, n, h, w(11), w(12), h, h2, true);
-        dense(h2, n, h, w(13), w(14), 1, out, false);
         Ok(())
     }
 }

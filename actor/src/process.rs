@@ -5,16 +5,17 @@
 //! 1. if newer weights have arrived, switch to them (hot swap) — steps are tagged with the version
 //!    that acted;
 //! 2. one batched forward pass of the policy over every robot reads `obs[t]` in place from the
-//!    chunk, one of the critic reads `state[t]`; the kernel samples the task choice and drive
-//!    action and writes them, their log-probability and the value into the chunk;
+//!    chunk; the kernel samples the task choice and drive action and writes them and their
+//!    log-probability into the chunk;
 //! 3. the environments step and write the next observation into `obs[t + 1]` of the same chunk
 //!    (no intermediate copy; only the observation after the last step goes to a local buffer, it
-//!    becomes `obs[0]` of the next chunk), the rewards and reward terms into `reward[t]` and
-//!    `terms[t]`;
-//! 4. finished episodes are published as [`EpisodeStat`]s.
+//!    becomes `obs[0]` of the next chunk), the critic input into `state[t + 1]` and the rewards
+//!    into `reward[t]`;
+//! 4. finished episodes are published as [`EpisodeStat`]s (with every robot's return per term).
 //!
-//! After `T` steps the critic input after the last step goes into `next_state` and its value
-//! under the actor's critic copy into `next_value` (the GAE bootstrap), and the chunk is sent. The critic input of a robot is its environment's global
+//! After `T` steps the critic input after the last step goes into `next_state` (the GAE
+//! bootstrap's), and the chunk is sent. The actor never runs the critic: the learner computes
+//! every value with its current one. The critic input of a robot is its environment's global
 //! state followed by the robot's one-hot index (agent-specific global state, as MAPPO does).
 //!
 //! The stepping of one chunk is [`Stepper::fill`]; it writes into any payload of the chunk
@@ -118,14 +119,17 @@ pub struct ActorReport {
     pub episodes: u64,
     /// Weight versions switched to after the first.
     pub swaps: u64,
+    /// Chunks that reached no learner (it died while the send waited for room): discarded,
+    /// their sequence number reused.
+    pub undelivered: u64,
 }
 
 impl ActorReport {
     /// One JSON line for the actor's log: what it sent, for the run's accounting.
     pub fn json(&self, args: &ActorArgs) -> String {
         format!(
-            "{{\"actor\":{},\"incarnation\":{},\"chunks_sent\":{},\"steps\":{},\"episodes\":{},\"swaps\":{}}}",
-            args.actor_id, args.incarnation, self.chunks, self.steps, self.episodes, self.swaps
+            "{{\"actor\":{},\"incarnation\":{},\"chunks_sent\":{},\"undelivered\":{},\"steps\":{},\"episodes\":{},\"swaps\":{}}}",
+            args.actor_id, args.incarnation, self.chunks, self.undelivered, self.steps, self.episodes, self.swaps
         )
     }
 }
@@ -176,6 +180,10 @@ pub fn critic_inputs(env_state: &[f32], envs: usize, robots: usize, out: &mut [f
     }
 }
 
+// Every robot's every return fits an episode stat: a scenario has at most the env's MAX_ROBOTS
+// robots and N_TERMS terms, so none is cut off.
+const _: () = assert!(sitecrew_env::MAX_ROBOTS <= MAX_ROBOTS && N_TERMS <= MAX_TERMS);
+
 /// Fills an [`EpisodeStat`] from an episode's metrics.
 pub fn episode_stat(
     m: &EpisodeMetrics,
@@ -195,8 +203,8 @@ pub fn episode_stat(
             EndReason::Collision => END_COLLISION,
             _ => END_TIMEOUT,
         },
-        n_robots: m.robot_terms.len().min(MAX_ROBOTS) as u32,
-        n_terms: N_TERMS.min(MAX_TERMS) as u32,
+        n_robots: m.robot_terms.len() as u32,
+        n_terms: N_TERMS as u32,
         steps: m.steps,
         tasks_done: m.tasks_done,
         tasks_total: m.tasks_total,
@@ -213,8 +221,8 @@ pub fn episode_stat(
         team_return: m.team_return(),
         ..EpisodeStat::default()
     };
-    for (i, terms) in m.robot_terms.iter().enumerate().take(MAX_ROBOTS) {
-        for (k, v) in terms.iter().enumerate().take(MAX_TERMS) {
+    for (i, terms) in m.robot_terms.iter().enumerate() {
+        for (k, v) in terms.iter().enumerate() {
             s.set_robot_return(i, k, *v);
         }
     }
@@ -291,9 +299,30 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
             chunk.arrays_mut().reward[0] = f32::NAN;
             tracing::warn!(actor = args.actor_id, chunk = report.chunks, "injected a NaN reward (test flag)");
         }
-        chunk.send()?;
+        // Never to nobody: with no learner connected (it died, and the supervisor is starting
+        // the next one), hold the chunk and wait, as under backpressure.
+        let mut stop = false;
+        while chunk.connected_subscribers()? == 0 {
+            if control.latest_for(args.actor_id)? == Some(Command::Stop) {
+                stop = true;
+                break;
+            }
+            beat.tick(status::STATE_RUNNING, acting.current.version(), &report)?;
+            match chunk.wait_for_subscribers(1, Duration::from_millis(100)) {
+                Ok(()) | Err(IpcError::Timeout { .. }) => {}
+                Err(e) => return Err(e.into()),
+            }
+        }
+        if stop {
+            break;
+        }
+        if chunk.send()? == 0 {
+            report.undelivered += 1;
+            tracing::warn!(actor = args.actor_id, "a chunk reached no learner (it went away during the send)");
+        } else {
+            report.chunks += 1;
+        }
         acting_s += chunk_start.elapsed().as_secs_f64();
-        report.chunks += 1;
     }
     report.steps = stepper.steps;
     report.episodes = stepper.episodes;
@@ -407,6 +436,8 @@ pub struct Stepper {
     obs_last: Vec<f32>,
     env_state: Vec<f32>,
     crit_last: Vec<f32>,
+    /// Reward terms of the last step (the episode stats carry their sums).
+    terms: Vec<f32>,
     mask: Vec<u8>,
     terminated: Vec<u8>,
     truncated: Vec<u8>,
@@ -466,6 +497,7 @@ impl Stepper {
             obs_last,
             env_state,
             crit_last,
+            terms: vec![0.0; n * N_TERMS],
             mask,
             terminated,
             truncated,
@@ -499,7 +531,9 @@ impl Stepper {
         let (n, e_n, t_n) = (d.agents(), d.num_envs, self.rdims.steps as usize);
         let (o, si, c, dr) = (d.obs, self.model.state as usize, d.choices, d.drive);
         let log_std_range = self.model.tensors()[8].range();
-        let Self { model, env, rng, scratch, obs_last, env_state, crit_last, mask, terminated, truncated, .. } = self;
+        let Self {
+            model, env, rng, scratch, obs_last, env_state, crit_last, terms, mask, terminated, truncated, ..
+        } = self;
         a.obs[..n * o].copy_from_slice(obs_last);
         a.state[..n * si].copy_from_slice(crit_last);
         for (dst, &m) in a.mask[..n * c].iter_mut().zip(mask.iter()) {
@@ -519,7 +553,6 @@ impl Stepper {
                 &mut self.logits,
                 &mut self.mean,
             )?;
-            kernel::value(model, w, &a.state[t * n * si..(t + 1) * n * si], n, scratch, &mut a.value[rows.clone()])?;
             kernel::sample(
                 model,
                 &self.logits,
@@ -534,7 +567,6 @@ impl Stepper {
             for (dst, &ch) in a.choice[rows.clone()].iter_mut().zip(&self.choice) {
                 *dst = ch as f32;
             }
-            a.active[rows.clone()].fill(1.0);
             let next_obs: &mut [f32] =
                 if t + 1 < t_n { &mut a.obs[(t + 1) * n * o..(t + 2) * n * o] } else { &mut obs_last[..] };
             env.step(
@@ -544,7 +576,7 @@ impl Stepper {
                     state: env_state,
                     mask,
                     reward: &mut a.reward[rows.clone()],
-                    terms: &mut a.terms[t * n * N_TERMS..(t + 1) * n * N_TERMS],
+                    terms,
                     terminated,
                     truncated,
                 },
@@ -578,7 +610,6 @@ impl Stepper {
             self.steps += 1;
         }
         a.next_state.copy_from_slice(crit_last);
-        kernel::value(model, acting.weights(), crit_last, n, scratch, a.next_value)?;
         Ok(())
     }
 }
@@ -695,7 +726,6 @@ mod tests {
                 .collect();
             assert!(left.is_empty(), "round {round}: fields not written: {left:?}");
             assert!(buf[layout.range(Field::PolicyVersion)].iter().all(|&v| v == 7.0));
-            assert!(buf[layout.range(Field::Active)].iter().all(|&v| v == 1.0));
         }
         // One refresh per step (hot swaps only between steps), steps counted.
         assert_eq!((acting.refreshes, st.steps), (12, 12));

@@ -45,17 +45,9 @@ fn tiny_weights() -> Vec<f32> {
 const TINY_OBS: [[f32; 2]; 2] = [[1.0, 2.0], [-1.0, 0.0]];
 const TINY_LOGITS: [[f32; 3]; 2] = [[3.75, 1.5, -1.75], [0.25, 0.0, 1.0]];
 const TINY_MEAN: [f32; 2] = [4.5, 0.5];
-// Critic, state [3, 1]:
-//   l1: [0 + 3·1 + 1·(−1), 0.5 + 3·2 + 1·1] = [2, 7.5]
-//   l2: [−1 + 2·1 + 7.5·0.5, 0 + 2·0 + 7.5·(−1)] = [4.75, −7.5] → [4.75, 0]
-//   value: 0.125 + 4.75·2 + 0·10 = 9.625
-// Critic, state [0, 0]: l1 [0, 0.5]; l2 [−1 + 0.25, −0.5] → [0, 0]; value 0.125
-const TINY_STATE: [[f32; 2]; 2] = [[3.0, 1.0], [0.0, 0.0]];
-const TINY_VALUE: [f32; 2] = [9.625, 0.125];
 
 /// `(dims, weights, input, n, outputs...)`, panicking on error.
 type ForwardFn = Box<dyn Fn(&ModelDims, &[f32], &[f32], usize, &mut [f32], &mut [f32])>;
-type ValueFn = Box<dyn Fn(&ModelDims, &[f32], &[f32], usize, &mut [f32])>;
 
 /// Every kernel version this CPU runs, plus the reference.
 fn forwards() -> Vec<(String, ForwardFn)> {
@@ -72,40 +64,18 @@ fn forwards() -> Vec<(String, ForwardFn)> {
     v
 }
 
-fn values() -> Vec<(String, ValueFn)> {
-    let mut v: Vec<(String, ValueFn)> = vec![(
-        "reference".into(),
-        Box::new(|d, w, s, n, out| reference::value(d, w, s, n, &mut Scratch::new(), out).unwrap()),
-    )];
-    for isa in Isa::all_available() {
-        v.push((
-            format!("{isa:?}"),
-            Box::new(move |d, w, s, n, out| kernel::value(d, w, s, n, &mut Scratch::with_isa(isa), out).unwrap()),
-        ));
-    }
-    v
-}
-
 #[test]
 fn tiny_network_matches_hand_arithmetic() {
     let w = tiny_weights();
     // 2 rows (single-row paths) and 13 rows alternating them (6-row and 4-row tiles plus leftovers).
     for n in [2usize, 13] {
         let obs: Vec<f32> = (0..n).flat_map(|r| TINY_OBS[r % 2]).collect();
-        let state: Vec<f32> = (0..n).flat_map(|r| TINY_STATE[r % 2]).collect();
         for (name, f) in forwards() {
             let (mut logits, mut mean) = (vec![f32::NAN; n * 3], vec![f32::NAN; n]);
             f(&TINY, &w, &obs, n, &mut logits, &mut mean);
             for r in 0..n {
                 assert_eq!(&logits[r * 3..r * 3 + 3], &TINY_LOGITS[r % 2], "{name} n={n} row {r} logits");
                 assert_eq!(mean[r], TINY_MEAN[r % 2], "{name} n={n} row {r} mean");
-            }
-        }
-        for (name, f) in values() {
-            let mut v = vec![f32::NAN; n];
-            f(&TINY, &w, &state, n, &mut v);
-            for r in 0..n {
-                assert_eq!(v[r], TINY_VALUE[r % 2], "{name} n={n} row {r} value");
             }
         }
     }
@@ -137,19 +107,16 @@ fn every_version_matches_the_reference_triple_loop() {
     for (dims, n) in cases {
         let w = random_weights(&dims, 1);
         let obs = random_inputs(n * dims.obs as usize, 2);
-        let state = random_inputs(n * dims.state as usize, 3);
         let (c, d) = (dims.choices as usize, dims.drive as usize);
-        let (mut l0, mut m0, mut v0) = (vec![0.0; n * c], vec![0.0; n * d], vec![0.0; n]);
+        let (mut l0, mut m0) = (vec![0.0; n * c], vec![0.0; n * d]);
         reference::forward(&dims, &w, &obs, n, &mut Scratch::new(), &mut l0, &mut m0).unwrap();
-        reference::value(&dims, &w, &state, n, &mut Scratch::new(), &mut v0).unwrap();
         for isa in Isa::all_available() {
-            // one Scratch for both calls and a second round: buffers reused across sizes and nets
+            // one Scratch for two rounds: buffers reused across sizes and nets
             let mut scratch = Scratch::with_isa(isa);
             for _ in 0..2 {
-                let (mut l, mut m, mut v) = (vec![0.0; n * c], vec![0.0; n * d], vec![0.0; n]);
+                let (mut l, mut m) = (vec![0.0; n * c], vec![0.0; n * d]);
                 kernel::forward(&dims, &w, &obs, n, &mut scratch, &mut l, &mut m).unwrap();
-                kernel::value(&dims, &w, &state, n, &mut scratch, &mut v).unwrap();
-                for (what, got, want) in [("logits", &l, &l0), ("mean", &m, &m0), ("value", &v, &v0)] {
+                for (what, got, want) in [("logits", &l, &l0), ("mean", &m, &m0)] {
                     for (i, (g, e)) in got.iter().zip(want.iter()).enumerate() {
                         if isa == Isa::Portable {
                             assert_eq!(g.to_bits(), e.to_bits(), "{isa:?} {dims:?} {what}[{i}]: {g} vs {e}");
@@ -300,15 +267,13 @@ fn deterministic_takes_the_allowed_argmax_and_the_mean() {
 fn wrong_slice_lengths_are_errors() {
     let w = tiny_weights();
     let mut s = Scratch::new();
-    let (mut logits, mut mean, mut v) = ([0.0f32; 6], [0.0f32; 2], [0.0f32; 2]);
+    let (mut logits, mut mean) = ([0.0f32; 6], [0.0f32; 2]);
     let obs = [0.0f32; 4];
     let len = |buffer, expected, got| Err(KernelError::Length { buffer, expected, got });
     assert_eq!(kernel::forward(&TINY, &w, &obs[..3], 2, &mut s, &mut logits, &mut mean), len("obs", 4, 3));
     assert_eq!(kernel::forward(&TINY, &w[..30], &obs, 2, &mut s, &mut logits, &mut mean), len("weights", 40, 30));
     assert_eq!(kernel::forward(&TINY, &w, &obs, 2, &mut s, &mut logits[..5], &mut mean), len("out_logits", 6, 5));
     assert_eq!(kernel::forward(&TINY, &w, &obs, 2, &mut s, &mut logits, &mut mean[..1]), len("out_mean", 2, 1));
-    assert_eq!(kernel::value(&TINY, &w, &obs, 3, &mut s, &mut v), len("state", 6, 4));
-    assert_eq!(kernel::value(&TINY, &w, &obs, 2, &mut s, &mut v[..1]), len("out", 2, 1));
     assert_eq!(reference::forward(&TINY, &w, &obs[..3], 2, &mut s, &mut logits, &mut mean), len("obs", 4, 3));
 
     let err = kernel::forward(&TINY, &w, &obs[..3], 2, &mut s, &mut logits, &mut mean).unwrap_err();

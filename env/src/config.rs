@@ -146,6 +146,9 @@ pub struct MovingObstacleConfig {
     pub waypoints: Vec<[f32; 2]>,
 }
 
+/// The most robots a scenario may have (every robot's returns are reported per episode).
+pub const MAX_ROBOTS: usize = 16;
+
 /// The differential-drive robot model (TurtleBot3 Waffle Pi-like by default).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -622,8 +625,8 @@ impl Scenario {
         if self.robots.is_empty() {
             return bad("robots", "needs at least one robot".into());
         }
-        if self.robots.len() > 64 {
-            return bad("robots", format!("at most 64 robots, got {}", self.robots.len()));
+        if self.robots.len() > MAX_ROBOTS {
+            return bad("robots", format!("at most {MAX_ROBOTS} robots, got {}", self.robots.len()));
         }
         for (i, rb) in self.robots.iter().enumerate() {
             let key = format!("robots[{i}].start");

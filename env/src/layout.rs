@@ -6,15 +6,19 @@
 //! diagonal, distance over the diagonal, cos and sin of the heading error) · `phase[2]` (serving,
 //! carrying a brick) · `role[3]` one-hot · `agent_id[n_robots]` one-hot · `candidates[K × 8]`
 //! (exists, Δx, Δy in the robot frame, distance, role match, ready, blocked, taken) ·
-//! `time[2]` (idle fraction, elapsed / max duration) · `neighbours[M × 6]`, with the scan on:
-//! the M nearest other robots and moving obstacles within the scan's range, nearest first (seen,
-//! Δx, Δy in the robot frame over the range, distance over the range, and their velocity
-//! relative to the robot's, in the robot frame, over the robot's top speed). A single scan shows
-//! where things are, not where they are going: this block is how the policy sees motion.
+//! `time[2]` (idle fraction, elapsed / max duration) · `neighbours[M × 7]`, with the scan on:
+//! the moving obstacles within the scan's range, nearest first, then the other robots within it,
+//! nearest first, M of them at most (seen, is a moving obstacle, Δx, Δy in the robot frame over
+//! the range, distance over the range, and their velocity relative to the robot's, in the robot
+//! frame, over the robot's top speed). A single scan shows where things are, not where they are
+//! going, and its rays can pass beside a small thing: this block is how the policy sees motion.
+//! Moving obstacles come first because they do not give way: a worker is never crowded out of
+//! the block by robots nearer than it.
 //!
 //! Global state of an environment (for the centralized critic): per robot `[14]` (x, y, cos θ,
-//! sin θ, v, ω, role one-hot, has task, goal x, goal y, serving, idle fraction), per task `[3]`
-//! (done, held, ready), then the elapsed fraction `[1]`.
+//! sin θ, v, ω, role one-hot, has task, goal x, goal y, serving, idle fraction), per moving
+//! obstacle `[5]` (x, y, cos and sin of its heading, speed over the robots' top speed), per task
+//! `[3]` (done, held, ready), then the elapsed fraction `[1]`.
 
 use crate::config::Scenario;
 
@@ -24,10 +28,12 @@ pub const CANDIDATE_FEATURES: usize = 8;
 pub const STATE_ROBOT_FEATURES: usize = 14;
 /// State features per task.
 pub const STATE_TASK_FEATURES: usize = 3;
+/// State features per moving obstacle.
+pub const STATE_MOVER_FEATURES: usize = 5;
 /// Features per neighbour.
-pub const NEIGHBOUR_FEATURES: usize = 6;
+pub const NEIGHBOUR_FEATURES: usize = 7;
 /// Neighbours shown at most, M.
-pub const MAX_NEIGHBOURS: usize = 3;
+pub const MAX_NEIGHBOURS: usize = 6;
 
 /// Offsets into one robot's observation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -127,7 +133,7 @@ impl Dims {
             n_robots,
             n_tasks,
             obs: ObsLayout::new(scenario).len,
-            state: n_robots * STATE_ROBOT_FEATURES + n_tasks * STATE_TASK_FEATURES + 1,
+            state: state_len(scenario, n_tasks),
             choices: scenario.candidates() + 1,
             drive: drive_len(scenario.action.mode),
         }
@@ -137,6 +143,14 @@ impl Dims {
     pub fn agents(&self) -> usize {
         self.num_envs * self.n_robots
     }
+}
+
+/// Global state length of an environment of `scenario` with `n_tasks` tasks.
+pub fn state_len(scenario: &Scenario, n_tasks: usize) -> usize {
+    scenario.robots.len() * STATE_ROBOT_FEATURES
+        + scenario.site.moving_obstacles.len() * STATE_MOVER_FEATURES
+        + n_tasks * STATE_TASK_FEATURES
+        + 1
 }
 
 /// Drive action length per robot in `mode`: `[v, ω]` to drive, `[v]` in the paper mode (whose

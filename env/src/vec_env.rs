@@ -23,7 +23,8 @@ use crate::config::{ActionMode, OnCollision, Role, Scenario};
 use crate::error::EnvError;
 use crate::grid::{DistanceField, FieldScratch, OccupancyGrid};
 use crate::layout::{
-    CANDIDATE_FEATURES, Dims, MAX_NEIGHBOURS, NEIGHBOUR_FEATURES, ObsLayout, STATE_ROBOT_FEATURES, STATE_TASK_FEATURES,
+    CANDIDATE_FEATURES, Dims, MAX_NEIGHBOURS, NEIGHBOUR_FEATURES, ObsLayout, STATE_MOVER_FEATURES,
+    STATE_ROBOT_FEATURES, STATE_TASK_FEATURES,
 };
 use crate::metrics::{EndReason, EpisodeMetrics};
 use crate::physics::{BodyKind, Physics};
@@ -1093,40 +1094,45 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
     }
 }
 
-/// Writes robot `i`'s neighbours block: the nearest other robots and moving obstacles within the
-/// scan's range, nearest first, with their velocity relative to robot `i`'s, in its frame.
+/// Writes robot `i`'s neighbours block: the moving obstacles within the scan's range, then the
+/// other robots within it, each nearest first, with their velocity relative to robot `i`'s, in
+/// its frame (see [`crate::layout`]).
 fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
     let sc = &site.scenario;
     let range = sc.scan.max_range;
     let me = &env.robots[i];
     let my_vel = me.facing * me.v;
-    // (distance, position, velocity) of the nearest, kept sorted.
-    let mut near: [(f32, Vector, Vector); MAX_NEIGHBOURS] =
-        [(f32::INFINITY, Vector::ZERO, Vector::ZERO); MAX_NEIGHBOURS];
-    let mut consider = |p: Vector, v: Vector| {
+    // (rank, distance, position, velocity, is a mover) of the first M, kept sorted by rank: the
+    // distance, plus a constant above any distance for a robot, so that movers come first.
+    let robot_rank = 2.0 * range + 1.0;
+    let mut near: [(f32, f32, Vector, Vector, bool); MAX_NEIGHBOURS] =
+        [(f32::INFINITY, f32::INFINITY, Vector::ZERO, Vector::ZERO, false); MAX_NEIGHBOURS];
+    let slots = out.len() / NEIGHBOUR_FEATURES;
+    let mut consider = |p: Vector, v: Vector, mover: bool| {
         let d = (p - me.pos).length();
-        if d > range || d >= near[MAX_NEIGHBOURS - 1].0 {
+        let rank = if mover { d } else { d + robot_rank };
+        if d > range || slots == 0 || rank >= near[slots - 1].0 {
             return;
         }
-        let mut k = MAX_NEIGHBOURS - 1;
-        while k > 0 && near[k - 1].0 > d {
+        let mut k = slots - 1;
+        while k > 0 && near[k - 1].0 > rank {
             near[k] = near[k - 1];
             k -= 1;
         }
-        near[k] = (d, p, v);
+        near[k] = (rank, d, p, v, mover);
     };
     for (j, r) in env.robots.iter().enumerate() {
         if j != i {
-            consider(r.pos, r.facing * r.v);
+            consider(r.pos, r.facing * r.v, false);
         }
     }
     for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
         let (p, h) = site.mover_pose(m, env.movers[m]);
-        consider(p, Vector::new(h.cos(), h.sin()) * mo.speed);
+        consider(p, Vector::new(h.cos(), h.sin()) * mo.speed, true);
     }
     let (c, s) = (me.facing.x, me.facing.y);
     let to_local = |d: Vector| Vector::new(c * d.x + s * d.y, -s * d.x + c * d.y);
-    for (f, &(d, p, v)) in out.chunks_exact_mut(NEIGHBOUR_FEATURES).zip(&near) {
+    for (f, &(_, d, p, v, mover)) in out.chunks_exact_mut(NEIGHBOUR_FEATURES).zip(&near) {
         if !d.is_finite() {
             f.fill(0.0);
             continue;
@@ -1135,6 +1141,7 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
         let vel = to_local(v - my_vel);
         f.copy_from_slice(&[
             1.0,
+            mover as u8 as f32,
             rel.x / range,
             rel.y / range,
             d / range,
@@ -1149,7 +1156,7 @@ fn write_state(site: &Site, env: &EnvState, e: usize, out: &mut StepOut<'_>) {
     let sc = &site.scenario;
     let n = env.robots.len();
     let n_tasks = env.schedule.tasks.len();
-    let len = n * STATE_ROBOT_FEATURES + n_tasks * STATE_TASK_FEATURES + 1;
+    let len = crate::layout::state_len(sc, n_tasks);
     let s = &mut out.state[e * len..(e + 1) * len];
     for (i, r) in env.robots.iter().enumerate() {
         let f = &mut s[i * STATE_ROBOT_FEATURES..(i + 1) * STATE_ROBOT_FEATURES];
@@ -1172,7 +1179,19 @@ fn write_state(site: &Site, env: &EnvState, e: usize, out: &mut StepOut<'_>) {
         f[12] = matches!(r.phase, Phase::Serving(_)) as u8 as f32;
         f[13] = if env.t > 0.0 { r.idle_s / env.t } else { 0.0 };
     }
-    let base = n * STATE_ROBOT_FEATURES;
+    let mut base = n * STATE_ROBOT_FEATURES;
+    for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
+        let (p, h) = site.mover_pose(m, env.movers[m]);
+        let f = &mut s[base + m * STATE_MOVER_FEATURES..base + (m + 1) * STATE_MOVER_FEATURES];
+        f.copy_from_slice(&[
+            p.x / sc.site.width,
+            p.y / sc.site.height,
+            h.cos(),
+            h.sin(),
+            mo.speed / sc.robot.max_speed,
+        ]);
+    }
+    base += sc.site.moving_obstacles.len() * STATE_MOVER_FEATURES;
     for (t, task) in env.schedule.tasks.iter().enumerate() {
         let f = &mut s[base + t * STATE_TASK_FEATURES..base + (t + 1) * STATE_TASK_FEATURES];
         f[0] = (task.status == TaskStatus::Done) as u8 as f32;

@@ -54,7 +54,7 @@ pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscri
 pub use iceoryx2;
 
 /// Version of the shared-memory message layouts. A process refuses a peer whose version differs.
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 
 #[cfg(test)]
 mod tests {

@@ -12,15 +12,14 @@
 //! | `choice` | T×E×R | task choice index taken |
 //! | `drive` | T×E×R×drive | drive action taken (pre-squash sample) |
 //! | `logp` | T×E×R | log π(choice, drive) under the behaviour policy |
-//! | `value` | T×E×R | V(state) under the behaviour critic |
 //! | `reward` | T×E×R | total reward of the step |
-//! | `terms` | T×E×R×terms | reward per term |
 //! | `done` | T×E | terminated after the step, 0/1 |
 //! | `truncated` | T×E | truncated after the step, 0/1 |
-//! | `active` | T×E×R | robot takes part, 0/1 |
 //! | `policy_version` | T | weights version that acted at the step |
-//! | `next_value` | E×R | V of the observation after step T (GAE bootstrap) |
-//! | `next_state` | E×R×state | critic input after step T (for a learner that recomputes values) |
+//! | `next_state` | E×R×state | critic input after step T (the GAE bootstrap's) |
+//!
+//! No values: the learner computes them with its current critic (from `state` and `next_state`),
+//! so the actor never runs the critic.
 //!
 //! **Everything is f32.** Choice indices, 0/1 flags and policy versions are small integers, which
 //! f32 holds exactly up to 2²⁴ = 16 777 216 (choices and flags never come near; policy versions
@@ -81,7 +80,7 @@ pub struct RolloutDims {
     pub choices: u32,
     /// Drive action dimensions.
     pub drive: u32,
-    /// Reward terms.
+    /// Reward terms of the env (in the episode stats; no chunk array holds them).
     pub terms: u32,
 }
 
@@ -116,43 +115,31 @@ pub enum Field {
     Drive,
     /// Log-probabilities of the actions taken, T×E×R.
     LogProb,
-    /// Critic values, T×E×R.
-    Value,
     /// Total rewards, T×E×R.
     Reward,
-    /// Rewards per term, T×E×R×terms.
-    Terms,
     /// Terminated flags, T×E.
     Done,
     /// Truncated flags, T×E.
     Truncated,
-    /// Active-robot mask, T×E×R.
-    Active,
     /// Policy version per step, T.
     PolicyVersion,
-    /// Bootstrap values after the last step, E×R.
-    NextValue,
     /// Critic inputs after the last step, E×R×state.
     NextState,
 }
 
 impl Field {
     /// Every field, in payload order.
-    pub const ALL: [Field; 15] = [
+    pub const ALL: [Field; 11] = [
         Field::Obs,
         Field::State,
         Field::Mask,
         Field::Choice,
         Field::Drive,
         Field::LogProb,
-        Field::Value,
         Field::Reward,
-        Field::Terms,
         Field::Done,
         Field::Truncated,
-        Field::Active,
         Field::PolicyVersion,
-        Field::NextValue,
         Field::NextState,
     ];
 
@@ -165,14 +152,10 @@ impl Field {
             Field::Choice => "choice",
             Field::Drive => "drive",
             Field::LogProb => "logp",
-            Field::Value => "value",
             Field::Reward => "reward",
-            Field::Terms => "terms",
             Field::Done => "done",
             Field::Truncated => "truncated",
-            Field::Active => "active",
             Field::PolicyVersion => "policy_version",
-            Field::NextValue => "next_value",
             Field::NextState => "next_state",
         }
     }
@@ -189,12 +172,12 @@ pub const MAX_CHUNK_FLOATS: usize = 1 << 30;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RolloutLayout {
     dims: RolloutDims,
-    /// Rows (steps) of each field: T, or 1 for `next_value`.
-    rows: [usize; 15],
+    /// Rows (steps) of each field: T, or 1 for `next_state`.
+    rows: [usize; 11],
     /// Elements per row of each field.
-    per_row: [usize; 15],
+    per_row: [usize; 11],
     /// Start of each field, and the total at the end.
-    offsets: [usize; 16],
+    offsets: [usize; 12],
 }
 
 impl RolloutLayout {
@@ -214,19 +197,17 @@ impl RolloutLayout {
                 Field::Obs => (t, er * d(dims.obs)),
                 Field::State => (t, er * d(dims.state)),
                 Field::Mask => (t, er * d(dims.choices)),
-                Field::Choice | Field::LogProb | Field::Value | Field::Reward | Field::Active => (t, er),
+                Field::Choice | Field::LogProb | Field::Reward => (t, er),
                 Field::Drive => (t, er * d(dims.drive)),
-                Field::Terms => (t, er * d(dims.terms)),
                 Field::Done | Field::Truncated => (t, e),
                 Field::PolicyVersion => (t, 1),
-                Field::NextValue => (1, er),
                 Field::NextState => (1, er * d(dims.state)),
             }
         };
         let mut total: u64 = 0;
-        let mut rows = [0; 15];
-        let mut per_row = [0; 15];
-        let mut offsets = [0; 16];
+        let mut rows = [0; 11];
+        let mut per_row = [0; 11];
+        let mut offsets = [0; 12];
         for f in Field::ALL {
             let (nr, np) = rows_per(f);
             offsets[f.index()] = total as usize;
@@ -239,7 +220,7 @@ impl RolloutLayout {
             rows[f.index()] = nr as usize;
             per_row[f.index()] = np as usize;
         }
-        offsets[15] = total as usize;
+        offsets[11] = total as usize;
         Ok(Self { dims, rows, per_row, offsets })
     }
 
@@ -250,7 +231,7 @@ impl RolloutLayout {
 
     /// Floats in the payload.
     pub fn len(&self) -> usize {
-        self.offsets[15]
+        self.offsets[11]
     }
 
     /// Whether the payload is empty (never, for valid dims).
@@ -269,7 +250,7 @@ impl RolloutLayout {
         self.offsets[i]..self.offsets[i + 1]
     }
 
-    /// Rows of `field`: T, or 1 for [`Field::NextValue`] and [`Field::NextState`].
+    /// Rows of `field`: T, or 1 for [`Field::NextState`].
     pub fn rows(&self, field: Field) -> usize {
         self.rows[field.index()]
     }
@@ -320,14 +301,10 @@ impl RolloutLayout {
             choice: take(Field::Choice),
             drive: take(Field::Drive),
             logp: take(Field::LogProb),
-            value: take(Field::Value),
             reward: take(Field::Reward),
-            terms: take(Field::Terms),
             done: take(Field::Done),
             truncated: take(Field::Truncated),
-            active: take(Field::Active),
             policy_version: take(Field::PolicyVersion),
-            next_value: take(Field::NextValue),
             next_state: take(Field::NextState),
         }
     }
@@ -349,14 +326,10 @@ impl RolloutLayout {
             choice: take(Field::Choice),
             drive: take(Field::Drive),
             logp: take(Field::LogProb),
-            value: take(Field::Value),
             reward: take(Field::Reward),
-            terms: take(Field::Terms),
             done: take(Field::Done),
             truncated: take(Field::Truncated),
-            active: take(Field::Active),
             policy_version: take(Field::PolicyVersion),
-            next_value: take(Field::NextValue),
             next_state: take(Field::NextState),
         }
     }
@@ -403,14 +376,10 @@ pub struct RolloutArrays<'a> {
     pub choice: &'a [f32],
     pub drive: &'a [f32],
     pub logp: &'a [f32],
-    pub value: &'a [f32],
     pub reward: &'a [f32],
-    pub terms: &'a [f32],
     pub done: &'a [f32],
     pub truncated: &'a [f32],
-    pub active: &'a [f32],
     pub policy_version: &'a [f32],
-    pub next_value: &'a [f32],
     pub next_state: &'a [f32],
 }
 
@@ -425,14 +394,10 @@ pub struct RolloutArraysMut<'a> {
     pub choice: &'a mut [f32],
     pub drive: &'a mut [f32],
     pub logp: &'a mut [f32],
-    pub value: &'a mut [f32],
     pub reward: &'a mut [f32],
-    pub terms: &'a mut [f32],
     pub done: &'a mut [f32],
     pub truncated: &'a mut [f32],
-    pub active: &'a mut [f32],
     pub policy_version: &'a mut [f32],
-    pub next_value: &'a mut [f32],
     pub next_state: &'a mut [f32],
 }
 
@@ -447,12 +412,9 @@ pub struct StepMut<'s> {
     pub choice: &'s mut [f32],
     pub drive: &'s mut [f32],
     pub logp: &'s mut [f32],
-    pub value: &'s mut [f32],
     pub reward: &'s mut [f32],
-    pub terms: &'s mut [f32],
     pub done: &'s mut [f32],
     pub truncated: &'s mut [f32],
-    pub active: &'s mut [f32],
     pub policy_version: &'s mut f32,
 }
 
@@ -471,12 +433,9 @@ impl RolloutArraysMut<'_> {
             choice: &mut self.choice[at(Field::Choice)],
             drive: &mut self.drive[at(Field::Drive)],
             logp: &mut self.logp[at(Field::LogProb)],
-            value: &mut self.value[at(Field::Value)],
             reward: &mut self.reward[at(Field::Reward)],
-            terms: &mut self.terms[at(Field::Terms)],
             done: &mut self.done[at(Field::Done)],
             truncated: &mut self.truncated[at(Field::Truncated)],
-            active: &mut self.active[at(Field::Active)],
             policy_version: &mut self.policy_version[t],
         }
     }
@@ -789,9 +748,24 @@ impl RolloutChunkMut<'_> {
         layout.arrays_mut(self.sample.payload_mut())
     }
 
+    /// Rollout subscribers connected to this publisher now (see
+    /// [`RolloutPublisher::connected_subscribers`]).
+    pub fn connected_subscribers(&mut self) -> Result<usize> {
+        self.owner.connected_subscribers()
+    }
+
+    /// Waits for `n` connected subscribers, as [`RolloutPublisher::wait_for_subscribers`] does,
+    /// holding this chunk meanwhile: a chunk filled while the learner was away is sent to the
+    /// next one.
+    pub fn wait_for_subscribers(&mut self, n: usize, timeout: Duration) -> Result<()> {
+        self.owner.wait_for_subscribers(n, timeout)
+    }
+
     /// Sends it: sets `policy_version_min/max` from the per-step `policy_version` array, passes
     /// the chunk to every subscriber (waiting while a lossless subscriber's buffer is full), wakes
-    /// the learner, and returns how many subscribers got it.
+    /// the learner, and returns how many subscribers got it. A chunk that reached nobody (the
+    /// learner went away while `send` waited for room) uses no sequence number: the next chunk
+    /// takes it, so the learner's sequence shows no gap for what it never received.
     pub fn send(mut self) -> Result<usize> {
         let layout = self.owner.layout;
         let versions = &self.sample.payload()[layout.range(Field::PolicyVersion)];
@@ -801,7 +775,9 @@ impl RolloutChunkMut<'_> {
         header.policy_version_max = hi;
         let seq = header.seq;
         let receivers = self.sample.send().map_err(|e| IpcError::ipc(format!("send rollout chunk {seq}"), e))?;
-        self.owner.next_seq = seq + 1;
+        if receivers > 0 {
+            self.owner.next_seq = seq + 1;
+        }
         self.owner.wake.notify()?;
         Ok(receivers)
     }
@@ -1049,33 +1025,29 @@ mod tests {
     fn layout_offsets_by_hand() {
         let l = RolloutLayout::new(small()).unwrap();
         // T=2, E=3, R=2: E·R = 6, T·E·R = 12.
-        let expect: [(Field, usize, usize); 15] = [
+        let expect: [(Field, usize, usize); 11] = [
             (Field::Obs, 0, 60),            // 12·5
             (Field::State, 60, 84),         // 12·7
             (Field::Mask, 144, 48),         // 12·4
             (Field::Choice, 192, 12),       // 12
             (Field::Drive, 204, 24),        // 12·2
             (Field::LogProb, 228, 12),      // 12
-            (Field::Value, 240, 12),        // 12
-            (Field::Reward, 252, 12),       // 12
-            (Field::Terms, 264, 36),        // 12·3
-            (Field::Done, 300, 6),          // T·E
-            (Field::Truncated, 306, 6),     // T·E
-            (Field::Active, 312, 12),       // 12
-            (Field::PolicyVersion, 324, 2), // T
-            (Field::NextValue, 326, 6),     // E·R
-            (Field::NextState, 332, 42),    // E·R·7
+            (Field::Reward, 240, 12),       // 12
+            (Field::Done, 252, 6),          // T·E
+            (Field::Truncated, 258, 6),     // T·E
+            (Field::PolicyVersion, 264, 2), // T
+            (Field::NextState, 266, 42),    // E·R·7
         ];
         for (f, off, len) in expect {
             assert_eq!(l.range(f), off..off + len, "{}", f.name());
         }
-        assert_eq!(l.len(), 374);
-        assert_eq!(l.bytes(), 374 * 4);
+        assert_eq!(l.len(), 308);
+        assert_eq!(l.bytes(), 308 * 4);
         assert_eq!(l.per_step(Field::Obs), 30);
         assert_eq!(l.step_range(Field::Obs, 1), 30..60);
-        assert_eq!(l.step_range(Field::Done, 1), 303..306);
-        assert_eq!(l.rows(Field::NextValue), 1);
-        assert_eq!(l.step_range(Field::PolicyVersion, 1), 325..326);
+        assert_eq!(l.step_range(Field::Done, 1), 255..258);
+        assert_eq!(l.rows(Field::NextState), 1);
+        assert_eq!(l.step_range(Field::PolicyVersion, 1), 265..266);
     }
 
     #[test]
@@ -1085,15 +1057,15 @@ mod tests {
         {
             let mut a = l.arrays_mut(&mut buf);
             assert_eq!(a.obs.len(), 60);
-            assert_eq!(a.next_value.len(), 6);
+            assert_eq!(a.next_state.len(), 42);
             let s = a.step(1);
             assert_eq!(s.done.len(), 3);
-            assert_eq!(s.done[0], 303.0);
+            assert_eq!(s.done[0], 255.0);
             *s.policy_version = -1.0;
-            s.terms[0] = -2.0;
+            s.reward[0] = -2.0;
         }
-        assert_eq!(buf[325], -1.0);
-        assert_eq!(buf[l.step_range(Field::Terms, 1).start], -2.0);
+        assert_eq!(buf[265], -1.0);
+        assert_eq!(buf[l.step_range(Field::Reward, 1).start], -2.0);
         let a = l.arrays(&buf);
         for f in Field::ALL {
             let got = match f {
@@ -1103,14 +1075,10 @@ mod tests {
                 Field::Choice => a.choice,
                 Field::Drive => a.drive,
                 Field::LogProb => a.logp,
-                Field::Value => a.value,
                 Field::Reward => a.reward,
-                Field::Terms => a.terms,
                 Field::Done => a.done,
                 Field::Truncated => a.truncated,
-                Field::Active => a.active,
                 Field::PolicyVersion => a.policy_version,
-                Field::NextValue => a.next_value,
                 Field::NextState => a.next_state,
             };
             assert_eq!(got, &buf[l.range(f)], "{}", f.name());

@@ -155,6 +155,7 @@ impl IpcContext {
             .signal_handling_mode(mode)
             .create::<ipc::Service>()
             .map_err(|e| IpcError::ipc(format!("create a node for run {run}"), e))?;
+        restrict_to_owner(run);
         Ok(Self { run: run.to_string(), config, node, schema_version: SCHEMA_VERSION })
     }
 
@@ -328,6 +329,22 @@ pub fn leftover_files(run: &str) -> Result<Vec<PathBuf>> {
     out.extend(files_with_prefix(&iceoryx2_root(run)?, &prefix, true));
     out.sort();
     Ok(out)
+}
+
+/// Makes the run's `/dev/shm` files owner-only (0600). iceoryx2 0.10 creates them so, except the
+/// node's global management segment (`…node.<version>.global_mgmt`), which it creates 0666: any
+/// user could write it. Every process of a run is the same user's, so owner-only costs nothing.
+/// A file that vanishes meanwhile (another process's cleanup) or is another user's is left alone.
+fn restrict_to_owner(run: &str) {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    // The process's own user: the owner of its /proc entry.
+    let Ok(me) = std::fs::metadata("/proc/self").map(|m| m.uid()) else { return };
+    for path in files_with_prefix(Path::new(SHM_DIR), &format!("sc_{run}_"), false) {
+        let Ok(meta) = std::fs::metadata(&path) else { continue };
+        if meta.uid() == me && meta.permissions().mode() & 0o077 != 0 {
+            let _ = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600));
+        }
+    }
 }
 
 fn files_with_prefix(dir: &Path, prefix: &str, recurse: bool) -> Vec<PathBuf> {

@@ -108,7 +108,7 @@ pub struct SeqEntry {
 /// be counted again: actors never resend a chunk, and [`Counters::seqs`] restores every actor's
 /// place in its sequence, so the resumed learner would see a resent one as a duplicate. Chunks the
 /// old learner received after its last checkpoint are gone with it; the resumed learner counts
-/// them as `missing` (the gap in the sequence) when the actor's next chunk arrives.
+/// them as `lost_with_learner` (the gap before the actor's next chunk) when that chunk arrives.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Counters {
@@ -213,8 +213,16 @@ fn io(path: &Path, e: std::io::Error) -> LearnerError {
 // Reading
 // ------------------------------------------------------------------------------------------------
 
+/// The largest checkpoint file read: weights and both Adam moments of the largest model the
+/// config allows (`hidden` ≤ 4096) are well under it.
+pub const MAX_FILE_BYTES: u64 = 1 << 30;
+
 /// Reads and validates a checkpoint file (see the module documentation for what is checked).
 pub fn read(path: &Path) -> Result<Checkpoint, LearnerError> {
+    let size = std::fs::metadata(path).map_err(|e| io(path, e))?.len();
+    if size > MAX_FILE_BYTES {
+        return Err(fail(path, format!("{size} bytes, more than a checkpoint can be ({MAX_FILE_BYTES})")));
+    }
     let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
     decode(&bytes).map_err(|what| fail(path, what))
 }
@@ -391,9 +399,23 @@ fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
         return Err(format!("metadata key `counters`: actor {} has next sequence number 0", s.actor));
     }
 
-    // Tensors: exactly the expected ones, F32, layout shapes, finite.
+    // Tensors: exactly the expected ones, F32, layout shapes, finite. The dims are the file's
+    // word until the tensors are checked, so nothing is allocated for them beyond what the file
+    // itself holds.
     let specs = dims.tensors();
     let n = dims.total_len();
+    let needed = (n as u128) * 3 * 4;
+    if needed > bytes.len() as u128 {
+        return Err(format!(
+            "the dims (obs {}, state {}, hidden {}, choices {}, drive {}) need {needed} bytes of tensors; the file has {}",
+            dims.obs,
+            dims.state,
+            dims.hidden,
+            dims.choices,
+            dims.drive,
+            bytes.len()
+        ));
+    }
     let mut expected: Vec<String> = Vec::with_capacity(3 * specs.len());
     for prefix in ["", MOMENT_1, MOMENT_2] {
         for spec in &specs {

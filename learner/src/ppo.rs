@@ -20,7 +20,8 @@
 //!    * **advantage normalization** once over the whole (fresh) batch, as MAPPO does (not per
 //!      minibatch as CleanRL does; at 2048-row minibatches the two hardly differ);
 //!    * `epochs` × `minibatches` shuffled minibatch steps: clipped surrogate, clipped value loss (Huber
-//!      or squared, the larger of clipped and unclipped), entropy bonus; one Adam over both networks;
+//!      or squared, the larger of clipped and unclipped), entropy bonus on the task choice; one Adam
+//!      over both networks;
 //!      one global-norm gradient clip.
 //! 5. [`Ppo::to_checkpoint`] / [`Ppo::from_checkpoint`]: exact resume (weights, Adam moments and
 //!    step counts per tensor, value-norm statistics, version, seed; [`crate::checkpoint`] writes
@@ -93,7 +94,7 @@ pub struct PpoConfig {
     pub gamma: f32,
     /// GAE λ.
     pub gae_lambda: f32,
-    /// Entropy bonus coefficient.
+    /// Entropy bonus coefficient, on the task choice (the drive Gaussian gets none).
     pub entropy_coef: f32,
     /// Value loss coefficient.
     pub value_coef: f32,
@@ -128,7 +129,7 @@ impl Default for PpoConfig {
             // with 0.01 the entropy bonus keeps the task head choosing out of order now and then
             // (the drive head's std grows unchecked since the env clips), and the share of
             // episodes with the schedule fully followed wanders between 0.76 and 0.96; with 0.001
-            // it stays at 0.89–0.99 from the first 30 s on.
+            // it stays at 0.89–0.99 from the first 30 s on. (It applies to the task choice only.)
             entropy_coef: 0.001,
             value_coef: 1.0,
             huber_delta: Some(10.0),
@@ -491,14 +492,20 @@ pub struct HeadTargets<'a> {
 /// The loss and its parts (means over the minibatch).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct LossParts {
-    /// `policy_loss − entropy_coef · entropy + value_coef · value_loss`.
+    /// `policy_loss − entropy_coef · entropy_choice + value_coef · value_loss`.
     pub total: f64,
     /// −E[min(r A, clip(r, 1 ± ε) A)].
     pub policy_loss: f64,
     /// E[max(h(R − V), h(R − V_clipped))], h Huber or ½ e².
     pub value_loss: f64,
-    /// E[H(categorical)] + H(Gaussian).
+    /// E[H(categorical)] + H(Gaussian): the joint action distribution's entropy (reported).
     pub entropy: f64,
+    /// E[H(categorical)]: what the entropy bonus rewards. The drive's Gaussian gets no bonus, as
+    /// in CleanRL's continuous-action PPO: the env clips drive actions to [−1, 1], and a bonus
+    /// on log σ is a constant push that Adam turns into a steady climb wherever the surrogate's
+    /// own pull on σ is weak (on a generated site, the joint entropy rose from 2.8 to 7.6 in
+    /// 15 minutes with it, to 5.7 without it).
+    pub entropy_choice: f64,
     /// E[(r − 1) − log r].
     pub approx_kl: f64,
     /// E[|r − 1| > ε].
@@ -523,7 +530,8 @@ pub struct HeadGrads {
 /// Per row j (m rows, means carry 1/m): log π = log p_k + log N(a; μ, σ); r = exp(log π − log π_old);
 /// * surrogate: ∂/∂log π of −min(rA, clip(r)A) is −rA where the unclipped term is the minimum, else 0;
 ///   ∂log p_k/∂z_i = 1[i = k] − p_i; ∂log N/∂μ_d = u_d/σ_d, ∂log N/∂log σ_d = u_d² − 1 (u = (a − μ)/σ);
-/// * entropy bonus −β H: ∂H_cat/∂z_i = −p_i (log p_i + H_cat), ∂H_gauss/∂log σ_d = 1;
+/// * entropy bonus −β H_cat on the task choice: ∂H_cat/∂z_i = −p_i (log p_i + H_cat) (none on
+///   the drive, see [`LossParts::entropy_choice`]);
 /// * value: the larger of h(R − v) and h(R − v_c), v_c = V₀ + clip(v − V₀, ±c); h′(e) = clip(e, ±δ)
 ///   (Huber) or e; ∂v_c/∂v = 1 inside the clip range, else 0.
 ///
@@ -559,9 +567,9 @@ pub fn ppo_head(cfg: &PpoConfig, out: HeadOutputs<'_>, tgt: HeadTargets<'_>) -> 
     (parts, g)
 }
 
-/// `policy_loss − entropy_coef · entropy + value_coef · value_loss`.
+/// `policy_loss − entropy_coef · entropy_choice + value_coef · value_loss`.
 fn total_loss(cfg: &PpoConfig, parts: &LossParts) -> f64 {
-    parts.policy_loss - cfg.entropy_coef as f64 * parts.entropy + cfg.value_coef as f64 * parts.value_loss
+    parts.policy_loss - cfg.entropy_coef as f64 * parts.entropy_choice + cfg.value_coef as f64 * parts.value_loss
 }
 
 /// The policy part of [`ppo_head`] (surrogate and entropy bonus) on the actor's fused head output
@@ -613,7 +621,7 @@ pub fn policy_head(
         if (ratio - 1.0).abs() > clip {
             lp.clip_fraction += inv_m;
         }
-        lp.entropy += h_cat * inv_m;
+        lp.entropy_choice += h_cat * inv_m;
         // ∂L/∂log π (the unclipped term is the minimum, or both are equal inside the clip range).
         let g_logp = if s1 <= s2 || (ratio - 1.0).abs() <= clip { -s1 * inv_m } else { 0.0 };
         for i in 0..c {
@@ -630,8 +638,8 @@ pub fn policy_head(
             g_log_std[q] += g_logp * (u * u - 1.0);
         }
     }
-    lp.entropy += gaussian_entropy(log_std);
-    let g_log_std = g_log_std.iter().map(|&x| (x - beta) as f32).collect();
+    lp.entropy = lp.entropy_choice + gaussian_entropy(log_std);
+    let g_log_std = g_log_std.iter().map(|&x| x as f32).collect();
     (lp, g_heads, g_log_std)
 }
 
@@ -1623,7 +1631,6 @@ mod tests {
         let ls = log_std.clone().unsqueeze::<2>();
         let z = (drive - mean) * ls.clone().neg().exp();
         let logp_drive = (z.square().mul_scalar(-0.5) - ls).sum_dim(1).sub_scalar(0.5 * LN_2PI * d);
-        let ent = ent_cat.mean() + log_std.sum().add_scalar(0.5 * (1.0 + LN_2PI) * d);
         let ratio = (logp_task + logp_drive - old_logp).exp();
         let s1 = ratio.clone() * adv.clone();
         let s2 = ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip) * adv;
@@ -1637,7 +1644,7 @@ mod tests {
         let vc = cfg.value_clip.unwrap_or(1.0);
         let clipped = old_v.clone() + (value.clone() - old_v).clamp(-vc, vc);
         let vl = h(ret.clone() - value).max_pair(h(ret - clipped)).mean();
-        pg - ent.mul_scalar(cfg.entropy_coef) + vl.mul_scalar(cfg.value_coef)
+        pg - ent_cat.mean().mul_scalar(cfg.entropy_coef) + vl.mul_scalar(cfg.value_coef)
     }
 
     #[test]

@@ -14,7 +14,7 @@
 //! counters and every actor's place in its chunk sequence, and appends to `metrics.jsonl`. No
 //! chunk is counted twice: actors never resend one, and a resent one would be a duplicate of the
 //! restored sequence. Chunks the previous learner received after its last checkpoint are lost with
-//! it and show up as `missing`; chunks it held unused at the checkpoint, as `unused_at_stop`; steps
+//! it and show up as `lost_with_learner`, not as `missing`; chunks it held unused at the checkpoint, as `unused_at_stop`; steps
 //! acted with weights it published after the checkpoint (versions the resumed learner has not
 //! reached) are dropped and counted as `ahead`. Actor processes started anew for a resumed run
 //! must get a new incarnation ([`crate::checkpoint::Counters::next_incarnation`]): one that reuses
@@ -152,6 +152,11 @@ pub struct Accounting {
     pub duplicates: u64,
     /// Chunks missing in a sequence (sum of gap sizes).
     pub missing: u64,
+    /// Chunks a previous learner received after its last checkpoint and died with: the gap
+    /// between the checkpoint's place in an actor's sequence and that actor's first chunk to
+    /// the learner resumed from it. They were delivered (an actor sends only to a connected
+    /// learner); their update died with the process.
+    pub lost_with_learner: u64,
     /// Restarts of actors seen (new incarnations).
     pub incarnations: u64,
     /// Chunks received after the stop command, or gathered for an update that never ran.
@@ -165,12 +170,16 @@ impl Accounting {
     /// Counts a received chunk by its `(actor, incarnation, seq)`; false for a duplicate, which
     /// must not be used.
     fn observe(&mut self, seqs: &mut Seqs, header: &ChunkHeader) -> bool {
-        match seqs.observe(header) {
+        let (check, first_since_restore) = seqs.observe(header);
+        match check {
             SeqCheck::InOrder => {}
             SeqCheck::NewIncarnation => self.incarnations += 1,
             SeqCheck::Duplicate { .. } => {
                 self.duplicates += 1;
                 return false;
+            }
+            SeqCheck::Gap { expected, got } if first_since_restore => {
+                self.lost_with_learner += got.saturating_sub(expected)
             }
             SeqCheck::Gap { expected, got } => self.missing += got.saturating_sub(expected),
         }
@@ -183,6 +192,7 @@ impl Accounting {
             "received": self.received, "used": self.used, "dropped_lag": self.dropped_lag,
             "rejected": self.rejected, "duplicates": self.duplicates, "missing": self.missing,
             "incarnations": self.incarnations, "unused_at_stop": self.unused_at_stop, "ahead": self.ahead,
+            "lost_with_learner": self.lost_with_learner,
             "rejected_by_reason": {
                 "header": self.rejected_header, "non_finite": self.rejected_non_finite,
                 "action": self.rejected_action, "version": self.rejected_version,
@@ -198,15 +208,30 @@ struct Seqs {
     tracker: SeqTracker,
     /// What the tracker holds: actor → (incarnation, next seq).
     next: BTreeMap<u32, (u32, u64)>,
+    /// Actor incarnations restored from a checkpoint whose first chunk since has not come yet.
+    restored: BTreeMap<u32, u32>,
 }
 
 impl Seqs {
-    fn observe(&mut self, header: &ChunkHeader) -> SeqCheck {
+    /// The check of `header`'s place in its sequence, and whether it is the first chunk of an
+    /// actor incarnation restored from a checkpoint.
+    fn observe(&mut self, header: &ChunkHeader) -> (SeqCheck, bool) {
         let check = self.tracker.observe(header);
         if !matches!(check, SeqCheck::Duplicate { .. }) {
             self.next.insert(header.actor_id, (header.incarnation, header.seq + 1));
         }
-        check
+        let first = match self.restored.get(&header.actor_id) {
+            Some(&inc) if inc == header.incarnation && !matches!(check, SeqCheck::Duplicate { .. }) => {
+                self.restored.remove(&header.actor_id);
+                true
+            }
+            Some(&inc) if inc < header.incarnation => {
+                self.restored.remove(&header.actor_id);
+                false
+            }
+            _ => false,
+        };
+        (check, first)
     }
 
     fn entries(&self) -> Vec<SeqEntry> {
@@ -224,6 +249,7 @@ impl Seqs {
                 ..ChunkHeader::default()
             };
             seqs.observe(&last);
+            seqs.restored.insert(e.actor, e.incarnation);
         }
         seqs
     }
@@ -971,14 +997,10 @@ pub fn check_chunk(a: &RolloutArrays<'_>, h: &ChunkHeader) -> Result<(), Invalid
         a.choice,
         a.drive,
         a.logp,
-        a.value,
         a.reward,
-        a.terms,
         a.done,
         a.truncated,
-        a.active,
         a.policy_version,
-        a.next_value,
         a.next_state,
     ];
     for x in all {
@@ -1112,7 +1134,7 @@ mod tests {
         assert_eq!(check_chunk(&layout.arrays(&buf), &h), Ok(()));
         type Spoil = fn(&mut sitecrew_ipc_schema::RolloutArraysMut<'_>);
         let cases: [(Spoil, Invalid); 9] = [
-            (|a| a.value[0] = f32::NAN, Invalid::NonFinite),
+            (|a| a.state[0] = f32::NAN, Invalid::NonFinite),
             (|a| a.reward[3] = f32::INFINITY, Invalid::NonFinite),
             (|a| a.choice[1] = 3.0, Invalid::Action("choice")),
             (|a| a.choice[1] = -1.0, Invalid::Action("choice")),

@@ -65,7 +65,6 @@ fn send(p: &mut RolloutPublisher, version: u64, seq: Option<u64>) {
     for (i, r) in a.reward.iter_mut().enumerate() {
         *r = (i % 5) as f32 * 0.1;
     }
-    a.active.fill(1.0);
     a.policy_version.fill(version as f32);
     c.send().unwrap();
 }

@@ -15,6 +15,7 @@
 
 use std::time::{Duration, Instant};
 
+use crate::spawn::{self, RunShape, actor_seed};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use serde_json::json;
@@ -367,25 +368,18 @@ impl Bus {
         publish_every_ms: Option<f64>,
         swap_logs: bool,
     ) -> Result<Self> {
-        use std::os::unix::process::CommandExt;
+        // A bench SIGKILLed before it could clean up left its run's files behind.
+        if let Ok(runs) = sitecrew_ipc_schema::run::cleanup_stale_runs()
+            && !runs.is_empty()
+        {
+            eprintln!("sitecrew bench: removed the shared memory of dead runs {runs:?}");
+        }
         let run_id = format!("{name}{:x}-{}", unix_ns() / 1_000_000 % (1 << 32), std::process::id());
         let dir = std::env::temp_dir().join(format!("sitecrew-bench-{run_id}"));
         std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let ctx = IpcContext::new(&run_id)?;
         let control = ControlPublisher::new(&ctx)?;
-        let exe = std::env::current_exe().context("cannot find the sitecrew executable")?;
-        let spawn = |args: Vec<String>, log: &str| -> Result<std::process::Child> {
-            let path = dir.join(log);
-            let file = std::fs::File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-            std::process::Command::new(&exe)
-                .args(&args)
-                .stdin(std::process::Stdio::null())
-                .stdout(file.try_clone()?)
-                .stderr(file)
-                .process_group(0)
-                .spawn()
-                .with_context(|| format!("cannot start `sitecrew {}`", args[0]))
-        };
+        let shape = RunShape { run_id: &run_id, model, rdims, seed };
         let mut bus = Self {
             run_id: run_id.clone(),
             dir: dir.clone(),
@@ -393,36 +387,18 @@ impl Bus {
             actors: Vec::new(),
             ipc: Some((control, ctx)),
         };
-        let s = |v: &dyn ToString| v.to_string();
-        let mut sink_args: Vec<String> = vec!["learner".into(), "--sink".into(), "--run".into(), run_id.clone()];
-        sink_args.extend(["--run-dir".into(), dir.display().to_string(), "--seed".into(), s(&seed)]);
-        for (k, v) in [
-            ("--obs", model.obs),
-            ("--state", model.state),
-            ("--hidden", model.hidden),
-            ("--choices", model.choices),
-            ("--drive", model.drive),
-            ("--steps", rdims.steps),
-            ("--envs", rdims.envs),
-            ("--robots", rdims.robots),
-            ("--terms", rdims.terms),
-        ] {
-            sink_args.extend([k.to_string(), s(&v)]);
-        }
+        let mut sink_args = spawn::learner_args(&shape, &dir);
+        sink_args.push("--sink".into());
         if let Some(ms) = publish_every_ms {
-            sink_args.extend(["--publish-every-ms".into(), s(&ms)]);
+            sink_args.extend(["--publish-every-ms".into(), ms.to_string()]);
         }
-        bus.sink = Some(spawn(sink_args, "learner.log")?);
-        for i in 0..actors {
-            let mut a: Vec<String> = vec!["actor".into(), "--run".into(), run_id.clone(), "--actor-id".into(), s(&i)];
-            a.extend(["--scenario".into(), scenario.to_string(), "--envs".into(), s(&rdims.envs)]);
-            a.extend(["--steps".into(), s(&rdims.steps), "--hidden".into(), s(&model.hidden)]);
-            a.extend(["--seed".into(), s(&actor_seed(seed, i))]);
+        bus.sink = Some(spawn::start("sink", &sink_args, &dir.join("learner.log"))?);
+        for i in 0..actors as u32 {
+            let mut a = spawn::actor_args(&shape, i, scenario);
             if swap_logs {
                 a.extend(["--swap-log".into(), dir.join(format!("swap-{i}.json")).display().to_string()]);
             }
-            let child = spawn(a, &format!("actor-{i}.log"))?;
-            bus.actors.push(child);
+            bus.actors.push(spawn::start(&format!("actor {i}"), &a, &dir.join(format!("actor-{i}.log")))?);
         }
         Ok(bus)
     }
@@ -570,10 +546,6 @@ fn log_tail(path: &std::path::Path) -> Option<String> {
 }
 
 /// The seed `sitecrew train` gives actor `i`.
-fn actor_seed(seed: u64, i: usize) -> u64 {
-    seed.wrapping_mul(1000) + i as u64
-}
-
 /// [`Acting`] without IPC: the initial weights in a local buffer, never swapped; episodes counted.
 struct LocalActing {
     weights: Vec<f32>,
@@ -689,7 +661,7 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
                 args.bus.envs_per_actor,
                 args.bus.steps,
                 model.hidden,
-                actor_seed(args.bus.seed, i),
+                actor_seed(args.bus.seed, i as u32),
                 i as u32,
                 0,
             )?;

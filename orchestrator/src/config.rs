@@ -129,9 +129,19 @@ impl TrainConfig {
                 bail!("config `{key}`: must be at least 1");
             }
         }
-        if self.actors > MAX_ACTORS {
-            bail!("config `actors`: at most {MAX_ACTORS}, got {}", self.actors);
+        let at_most = [
+            ("actors", self.actors, MAX_ACTORS),
+            ("envs_per_actor", self.envs_per_actor, 4096),
+            ("steps_per_chunk", self.steps_per_chunk, 4096),
+            ("samples_per_update", self.samples_per_update, 1 << 24),
+            ("hidden", self.hidden as usize, 4096),
+        ];
+        for (key, v, max) in at_most {
+            if v > max {
+                bail!("config `{key}`: at most {max}, got {v}");
+            }
         }
+
         let b = &self.budget;
         if let Some(m) = b.minutes
             && !(m.is_finite() && m > 0.0)

@@ -16,6 +16,7 @@ mod learned;
 mod ops;
 mod plot;
 mod render;
+mod spawn;
 mod train;
 
 use anyhow::Result;

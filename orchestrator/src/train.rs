@@ -15,9 +15,8 @@
 
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader};
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -37,6 +36,7 @@ use sitecrew_ipc_schema::{
 use sitecrew_learner::checkpoint;
 
 use crate::config::{MAX_ACTORS, TrainConfig, write_atomic};
+use crate::spawn::{self, RunShape};
 
 /// Arguments of `sitecrew train`. Every flag overrides the same key of `--config`.
 #[derive(Args, Debug, Clone, Default)]
@@ -433,37 +433,21 @@ impl Supervisor {
         Ok(me)
     }
 
+    fn shape(&self) -> RunShape<'_> {
+        RunShape { run_id: &self.run_id, model: self.model, rdims: self.rdims, seed: self.cfg.seed }
+    }
+
     fn learner_args(&self, resume: Option<&Path>) -> Vec<String> {
         let s = |v: &dyn ToString| v.to_string();
-        let (m, r) = (&self.model, &self.rdims);
-        let mut a: Vec<String> = [
-            "learner",
-            "--run",
-            &self.run_id,
-            "--run-dir",
-            &self.run_dir.display().to_string(),
-            "--ppo-config",
-            &self.run_dir.join("ppo.toml").display().to_string(),
-        ]
-        .map(String::from)
-        .to_vec();
-        let nums = [
-            ("--samples-per-update", s(&self.cfg.samples_per_update)),
-            ("--checkpoint-every", s(&self.cfg.checkpoint_every)),
-            ("--seed", s(&self.cfg.seed)),
-            ("--obs", s(&m.obs)),
-            ("--state", s(&m.state)),
-            ("--hidden", s(&m.hidden)),
-            ("--choices", s(&m.choices)),
-            ("--drive", s(&m.drive)),
-            ("--steps", s(&r.steps)),
-            ("--envs", s(&r.envs)),
-            ("--robots", s(&r.robots)),
-            ("--terms", s(&r.terms)),
-        ];
-        for (k, v) in nums {
-            a.extend([k.to_string(), v]);
-        }
+        let mut a = spawn::learner_args(&self.shape(), &self.run_dir);
+        a.extend([
+            "--ppo-config".into(),
+            self.run_dir.join("ppo.toml").display().to_string(),
+            "--samples-per-update".into(),
+            s(&self.cfg.samples_per_update),
+            "--checkpoint-every".into(),
+            s(&self.cfg.checkpoint_every),
+        ]);
         a.extend(self.learner_labels.iter().cloned());
         if let Some(p) = resume {
             a.extend(["--resume".into(), p.display().to_string()]);
@@ -477,36 +461,19 @@ impl Supervisor {
     }
 
     fn spawn_learner(&self, resume: Option<&Path>) -> Result<Child> {
-        spawn("learner", &self.learner_args(resume), &self.run_dir.join("learner.log"))
+        spawn::start("learner", &self.learner_args(resume), &self.run_dir.join("learner.log"))
     }
 
     fn spawn_actor(&self, id: u32, incarnation: u32) -> Result<Child> {
         let s = |v: &dyn ToString| v.to_string();
-        let mut a: Vec<String> = vec![
-            "actor".into(),
-            "--run".into(),
-            self.run_id.clone(),
-            "--actor-id".into(),
-            s(&id),
-            "--incarnation".into(),
-            s(&incarnation),
-            "--scenario".into(),
-            self.cfg.scenario.clone(),
-            "--envs".into(),
-            s(&self.cfg.envs_per_actor),
-            "--steps".into(),
-            s(&self.cfg.steps_per_chunk),
-            "--hidden".into(),
-            s(&self.cfg.hidden),
-            "--seed".into(),
-            s(&(self.cfg.seed.wrapping_mul(1000) + id as u64)),
-        ];
+        let mut a = spawn::actor_args(&self.shape(), id, &self.cfg.scenario);
+        a.extend(["--incarnation".into(), s(&incarnation)]);
         if id == 0
             && let Some(k) = self.inject_nan_every
         {
             a.extend(["--inject-nan-every".into(), s(&k)]);
         }
-        spawn(&format!("actor {id}"), &a, &self.run_dir.join(format!("actor-{id}.log")))
+        spawn::start(&format!("actor {id}"), &a, &self.run_dir.join(format!("actor-{id}.log")))
     }
 
     fn add_actor(&mut self) -> Result<()> {
@@ -899,27 +866,4 @@ fn progress_bar(budget: &crate::config::Budget) -> ProgressBar {
     }
     bar.enable_steady_tick(Duration::from_millis(200));
     bar
-}
-
-fn spawn(name: &str, args: &[String], log: &Path) -> Result<Child> {
-    let exe = std::env::current_exe().context("cannot find the sitecrew executable")?;
-    // Appended: a restarted process writes below its predecessor.
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(log)
-        .with_context(|| format!("cannot open {}", log.display()))?;
-    let mut cmd = Command::new(exe);
-    cmd.args(args).stdin(Stdio::null()).stdout(file.try_clone()?).stderr(file).process_group(0);
-    // SAFETY: `prctl` is async-signal-safe; the closure allocates nothing.
-    unsafe {
-        cmd.pre_exec(|| {
-            // Die with the orchestrator, so a SIGKILLed `sitecrew train` leaves no process behind.
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            Ok(())
-        });
-    }
-    cmd.spawn().with_context(|| format!("cannot start the {name}"))
 }

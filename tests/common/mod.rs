@@ -1,8 +1,22 @@
-//! Helpers shared by the process tests: run `sitecrew train` and read what it left behind.
-#![allow(dead_code)] // each test binary uses a part of these helpers
+//! Helpers shared by the process tests: run `sitecrew train` and read what it left behind, and
+//! share the machine's cores between tests.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
+
+static CORES: RwLock<()> = RwLock::new(());
+
+/// For a test whose bar is a time or a rate: no other process test runs while it holds this.
+pub fn alone() -> RwLockWriteGuard<'static, ()> {
+    CORES.write().unwrap_or_else(|p| p.into_inner())
+}
+
+/// For every other test that starts processes: it runs beside others like it, never beside one
+/// that runs [`alone`].
+pub fn beside() -> RwLockReadGuard<'static, ()> {
+    CORES.read().unwrap_or_else(|p| p.into_inner())
+}
 
 use serde_json::Value;
 
@@ -37,6 +51,15 @@ pub fn json_lines(path: &Path) -> Vec<Value> {
 /// Files of a run's iceoryx2 prefix still in /dev/shm or /tmp/iceoryx2.
 pub fn leftovers(run: &str) -> Vec<PathBuf> {
     let prefix = format!("sc_{run}_");
+    files_where(|name| name.starts_with(&prefix))
+}
+
+/// Files of any run (`sc_` prefix) in /dev/shm or /tmp/iceoryx2 whose name contains `part`.
+pub fn shm_files_matching(part: &str) -> Vec<PathBuf> {
+    files_where(|name| name.starts_with("sc_") && name.contains(part))
+}
+
+fn files_where(keep: impl Fn(&str) -> bool) -> Vec<PathBuf> {
     let mut found = Vec::new();
     let mut stack = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
     while let Some(dir) = stack.pop() {
@@ -45,7 +68,7 @@ pub fn leftovers(run: &str) -> Vec<PathBuf> {
             let p = e.path();
             if p.is_dir() {
                 stack.push(p);
-            } else if e.file_name().to_string_lossy().starts_with(&prefix) {
+            } else if keep(&e.file_name().to_string_lossy()) {
                 found.push(p);
             }
         }
