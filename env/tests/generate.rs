@@ -39,3 +39,19 @@ fn solvable_sites_are_solved_by_the_oracle() {
     let solved = runs.iter().filter(|m| m.success()).count();
     assert!(solved >= 188, "the oracle solved {solved} of 200 fresh episodes");
 }
+
+/// The generated sites the learning benchmarks train on (docs/sites) load and validate.
+#[test]
+fn the_benchmarked_generated_sites_load() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/sites");
+    let mut loaded = 0;
+    for entry in std::fs::read_dir(&dir).expect("docs/sites exists") {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let s = Scenario::load(path.to_str().unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            assert!(s.robots.len() >= 4 && !s.site.moving_obstacles.is_empty(), "{}", path.display());
+            loaded += 1;
+        }
+    }
+    assert!(loaded >= 3, "only {loaded} sites in {}", dir.display());
+}

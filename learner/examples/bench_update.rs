@@ -1,4 +1,4 @@
-//! Times `Ppo::update` for the shapes and prints a JSON line.
+//! Times `Ppo::update` for the benchmark's shapes and prints a JSON line.
 //!
 //! `cargo run --release -p sitecrew-learner --example bench_update [-- RUNS]`
 //!

@@ -39,8 +39,9 @@ use serde::{Deserialize, Serialize};
 use sitecrew_ipc_schema::{ModelDims, TENSOR_NAMES};
 
 use crate::LearnerError;
+use crate::gather::Accounting;
+pub use crate::gather::SeqEntry;
 use crate::ppo::{ADAM_BETA_1, ADAM_BETA_2, AdamState, PpoConfig, RNG_SCHEME, ValueNorm};
-use crate::process::Accounting;
 
 /// The `format` metadata value.
 pub const FORMAT: &str = "sitecrew-checkpoint";
@@ -86,18 +87,6 @@ const KEYS: [&str; 25] = [
 /// The name of the checkpoint of policy version `version`: `checkpoint-NNNNNN.safetensors`.
 pub fn file_name(version: u64) -> String {
     format!("checkpoint-{version:06}.safetensors")
-}
-
-/// Where one actor (incarnation) stood in its chunk sequence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SeqEntry {
-    /// Actor id.
-    pub actor: u32,
-    /// Its incarnation last seen.
-    pub incarnation: u32,
-    /// The next sequence number expected from it (≥ 1: one past the last chunk received).
-    pub next: u64,
 }
 
 /// The learner process's counters, saved so that a resumed learner continues them. All integers:

@@ -17,13 +17,18 @@
 //!   bounded policy lag, exact resume, and the update benchmark.
 //! * [`checkpoint`]: the checkpoint file (safetensors), its validation, and finding the latest
 //!   checkpoint of a run directory.
+//! * [`gather`]: chunk accounting by `(actor, incarnation, seq)`, the check of every chunk's
+//!   payload, and chunk → batch.
 //! * [`process`]: the learner process (rollouts from shared memory, weights back, metrics,
 //!   checkpoints, `--resume`).
+//! * [`sink`]: the learner's end of the bus without PPO, for the bus benchmarks.
 
 pub mod checkpoint;
+pub mod gather;
 pub mod model;
 pub mod ppo;
 pub mod process;
+pub mod sink;
 
 /// Everything that can go wrong in the learner core.
 #[derive(Debug, thiserror::Error)]

@@ -30,7 +30,7 @@
 //!
 //! **One optimizer.** Actor and critic share no parameter and Adam is per-parameter, so one Adam over
 //! both is exactly MAPPO's two Adams (same lr and eps), in one step instead of two. What couples the
-//! networks is the gradient clip: here it is one global norm over every gradient, as the issue asks
+//! networks is the gradient clip: here it is one global norm over every gradient
 //! (MAPPO clips each network separately at 10); actor and critic norms are reported separately.
 //!
 //! **`value_coef` = 1**, MAPPO's value. With disjoint parameters and Adam the coefficient scales only
@@ -47,7 +47,7 @@
 //! wait for both. The two pre-update critic passes run side by side too. In training the task and
 //! drive heads run as one product and the first layers' biases are folded into their products
 //! (inputs gathered with a ones column), which leaves the results bit for bit unchanged on flex.
-//! For the issue's shapes (actor 48→64→64→(8+2), critic 96→64→64→1, batch 8192, 10 epochs × 4
+//! For the benchmark's shapes (actor 48→64→64→(8+2), critic 96→64→64→1, batch 8192, 10 epochs × 4
 //! minibatches) see docs/benchmarks.md; the CPU time of an update is ~150 ms, about 40% of it in
 //! gemm, ~18% in copies (burn's flex zero-fills and then copies every product's output), ~10% in
 //! the host head. `cargo run --release -p sitecrew-learner --example bench_update` prints the
@@ -78,7 +78,7 @@ const LN_2PI: f64 = 1.837_877_066_409_345_5;
 // ------------------------------------------------------------------------------------------------
 
 /// PPO hyperparameters. Defaults: the MAPPO reference implementation (marlbenchmark/on-policy),
-/// except `epochs`/`minibatches` (MAPPO: 15 × 1; 10 on MPE spread), set to the issue's 10 × 4.
+/// except `epochs`/`minibatches` (MAPPO: 15 × 1; 10 on MPE spread), set to 10 × 4.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
@@ -503,8 +503,8 @@ pub struct LossParts {
     /// E[H(categorical)]: what the entropy bonus rewards. The drive's Gaussian gets no bonus, as
     /// in CleanRL's continuous-action PPO: the env clips drive actions to [−1, 1], and a bonus
     /// on log σ is a constant push that Adam turns into a steady climb wherever the surrogate's
-    /// own pull on σ is weak (on a generated site, the joint entropy rose from 2.8 to 7.6 in
-    /// 15 minutes with it, to 5.7 without it).
+    /// own pull on σ is weak (on a generated site, the joint entropy rose from 2.9 to 8.1 in
+    /// 15 minutes with it, to 6.5 without it).
     pub entropy_choice: f64,
     /// E[(r − 1) − log r].
     pub approx_kl: f64,

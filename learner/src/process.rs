@@ -2,10 +2,9 @@
 //! chunks from shared memory, runs a PPO update, publishes the new weights over the same bus,
 //! writes one JSON line of metrics per update and a checkpoint every `checkpoint_every` updates.
 //!
-//! **Accounting.** Every chunk is identified by `(actor id, incarnation, sequence number)`;
-//! [`Accounting`] counts the chunks received, used, dropped for policy lag, rejected as invalid,
-//! duplicated or missing, and the metrics line reports them, so "sent = received = used" can be
-//! checked from outside.
+//! **Accounting** ([`crate::gather`]): every chunk is identified by `(actor id, incarnation,
+//! sequence number)` and counted; the metrics line reports the counts, so "sent = received =
+//! used" can be checked from outside.
 //!
 //! **Resume** (`--resume FILE`, see [`crate::checkpoint`]): the learner starts from a checkpoint
 //! instead of fresh weights — its dims must equal the arguments' (every mismatch is named), and a
@@ -28,23 +27,24 @@
 //! copy as the paper does: the learner's critic is the newest, and with value normalization the
 //! values must be denormalized with the current statistics anyway.
 
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{HashMap, VecDeque};
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use clap::Args;
-use serde::{Deserialize, Serialize};
 use serde_json::json;
 use sitecrew_ipc_schema::{
-    Channel, ChunkHeader, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, IpcError, ModelDims,
-    Reply, RequestKind, RequestServer, RolloutArrays, RolloutChunk, RolloutDims, RolloutSubscriber, SeqCheck,
-    SeqTracker, StatusPublisher, WeightsPublisher, status,
+    Channel, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, IpcError, ModelDims, Reply,
+    RequestKind, RequestServer, RolloutChunk, RolloutDims, RolloutSubscriber, StatusPublisher, WeightsPublisher,
+    status,
 };
 
 use crate::LearnerError;
-use crate::checkpoint::{self, Counters, SeqEntry};
-use crate::ppo::{Batch, Ppo, PpoConfig};
+use crate::checkpoint::{self, Counters};
+use crate::gather::{Accounting, Invalid, Seqs, check_chunk, empty_batch, fill_batch};
+use crate::ppo::{Ppo, PpoConfig};
+use crate::sink::sink;
 
 use sitecrew_ipc_schema::control::LEARNER as LEARNER_TARGET;
 
@@ -121,138 +121,6 @@ pub struct LearnerArgs {
     /// With `--sink`: publish the weights again as a new version every this many milliseconds.
     #[arg(long, hide = true)]
     pub publish_every_ms: Option<f64>,
-}
-
-/// Chunk accounting by `(actor id, incarnation, sequence number)`. Saved in checkpoints (a field
-/// missing from an older checkpoint reads as 0).
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct Accounting {
-    /// Chunks received with a valid header.
-    pub received: u64,
-    /// Chunks that went into an update.
-    pub used: u64,
-    /// Chunks dropped for policy lag.
-    pub dropped_lag: u64,
-    /// Chunks refused as invalid: the sum of the `rejected_*` reasons.
-    pub rejected: u64,
-    /// … of them refused by the bus check (schema, layout, size, header).
-    pub rejected_header: u64,
-    /// … of them with a NaN or infinity anywhere.
-    pub rejected_non_finite: u64,
-    /// … of them with a task choice out of range or forbidden by its own mask, or a mask or
-    /// done/truncated flag other than 0 or 1.
-    pub rejected_action: u64,
-    /// … of them with a per-step policy version that is not a whole number within the header's
-    /// range.
-    pub rejected_version: u64,
-    /// Episode stats refused as invalid (schema, counts out of range, non-finite values).
-    pub episodes_rejected: u64,
-    /// Chunks received twice.
-    pub duplicates: u64,
-    /// Chunks missing in a sequence (sum of gap sizes).
-    pub missing: u64,
-    /// Chunks a previous learner received after its last checkpoint and died with: the gap
-    /// between the checkpoint's place in an actor's sequence and that actor's first chunk to
-    /// the learner resumed from it. They were delivered (an actor sends only to a connected
-    /// learner); their update died with the process.
-    pub lost_with_learner: u64,
-    /// Restarts of actors seen (new incarnations).
-    pub incarnations: u64,
-    /// Chunks received after the stop command, or gathered for an update that never ran.
-    pub unused_at_stop: u64,
-    /// Chunks acted (in part) by a policy version the learner has not reached — weights a
-    /// previous learner published after its last checkpoint: dropped.
-    pub ahead: u64,
-}
-
-impl Accounting {
-    /// Counts a received chunk by its `(actor, incarnation, seq)`; false for a duplicate, which
-    /// must not be used.
-    fn observe(&mut self, seqs: &mut Seqs, header: &ChunkHeader) -> bool {
-        let (check, first_since_restore) = seqs.observe(header);
-        match check {
-            SeqCheck::InOrder => {}
-            SeqCheck::NewIncarnation => self.incarnations += 1,
-            SeqCheck::Duplicate { .. } => {
-                self.duplicates += 1;
-                return false;
-            }
-            SeqCheck::Gap { expected, got } if first_since_restore => {
-                self.lost_with_learner += got.saturating_sub(expected)
-            }
-            SeqCheck::Gap { expected, got } => self.missing += got.saturating_sub(expected),
-        }
-        self.received += 1;
-        true
-    }
-
-    fn json(&self) -> serde_json::Value {
-        json!({
-            "received": self.received, "used": self.used, "dropped_lag": self.dropped_lag,
-            "rejected": self.rejected, "duplicates": self.duplicates, "missing": self.missing,
-            "incarnations": self.incarnations, "unused_at_stop": self.unused_at_stop, "ahead": self.ahead,
-            "lost_with_learner": self.lost_with_learner,
-            "rejected_by_reason": {
-                "header": self.rejected_header, "non_finite": self.rejected_non_finite,
-                "action": self.rejected_action, "version": self.rejected_version,
-            },
-            "episodes_rejected": self.episodes_rejected,
-        })
-    }
-}
-
-/// A [`SeqTracker`] whose state can be saved in a checkpoint and restored from it.
-#[derive(Debug, Default)]
-struct Seqs {
-    tracker: SeqTracker,
-    /// What the tracker holds: actor → (incarnation, next seq).
-    next: BTreeMap<u32, (u32, u64)>,
-    /// Actor incarnations restored from a checkpoint whose first chunk since has not come yet.
-    restored: BTreeMap<u32, u32>,
-}
-
-impl Seqs {
-    /// The check of `header`'s place in its sequence, and whether it is the first chunk of an
-    /// actor incarnation restored from a checkpoint.
-    fn observe(&mut self, header: &ChunkHeader) -> (SeqCheck, bool) {
-        let check = self.tracker.observe(header);
-        if !matches!(check, SeqCheck::Duplicate { .. }) {
-            self.next.insert(header.actor_id, (header.incarnation, header.seq + 1));
-        }
-        let first = match self.restored.get(&header.actor_id) {
-            Some(&inc) if inc == header.incarnation && !matches!(check, SeqCheck::Duplicate { .. }) => {
-                self.restored.remove(&header.actor_id);
-                true
-            }
-            Some(&inc) if inc < header.incarnation => {
-                self.restored.remove(&header.actor_id);
-                false
-            }
-            _ => false,
-        };
-        (check, first)
-    }
-
-    fn entries(&self) -> Vec<SeqEntry> {
-        self.next.iter().map(|(&actor, &(incarnation, next))| SeqEntry { actor, incarnation, next }).collect()
-    }
-
-    /// A tracker that expects `next` from each actor incarnation of `entries`.
-    fn restore(entries: &[SeqEntry]) -> Self {
-        let mut seqs = Self::default();
-        for e in entries {
-            let last = ChunkHeader {
-                actor_id: e.actor,
-                incarnation: e.incarnation,
-                seq: e.next.saturating_sub(1),
-                ..ChunkHeader::default()
-            };
-            seqs.observe(&last);
-            seqs.restored.insert(e.actor, e.incarnation);
-        }
-        seqs
-    }
 }
 
 /// A rolling window of finished episodes, for the metrics line.
@@ -629,158 +497,12 @@ impl LearnerBeat {
     }
 }
 
-/// The benchmark sink (`--sink`): the learner's end of the bus without PPO. It publishes the
-/// initial weights of a fresh [`Ppo`] once (and, with `--publish-every-ms`, the same weights again
-/// as version 1, 2, … on that period), then receives every chunk, validates its header (as
-/// [`RolloutSubscriber::receive`] does), accounts it by `(actor, incarnation, seq)` and checks that
-/// every value is finite, as the learner does, and releases it at once. Episodes are drained.
-/// When told to stop it writes `sink.json` to the run directory: the accounting, the arrival time
-/// (Unix ns) of every chunk by actor and seq, and the publish time of every weights version.
-pub fn sink(args: &LearnerArgs) -> Result<(), LearnerError> {
-    let (model, rdims) = args.dims();
-    let period = match args.publish_every_ms {
-        Some(ms) if !(ms.is_finite() && ms > 0.0) => {
-            return Err(LearnerError::Config { key: "publish-every-ms", reason: format!("{ms} is not positive") });
-        }
-        Some(ms) => Some(Duration::from_secs_f64(ms / 1000.0)),
-        None => None,
-    };
-    std::fs::create_dir_all(&args.run_dir)
-        .map_err(|e| LearnerError::Io { path: args.run_dir.clone(), message: e.to_string() })?;
-    let ctx = IpcContext::new(&args.run).map_err(ipc)?;
-    let initial = Ppo::new(model, PpoConfig::default(), args.seed)?.weights();
-    let mut weights = WeightsPublisher::new(&ctx, model).map_err(ipc)?;
-    let mut version = 0u64;
-    weights.publish(version, &initial).map_err(ipc)?;
-    let mut published = Vec::new();
-    let rollouts = RolloutSubscriber::new(&ctx, rdims, args.buffer).map_err(ipc)?;
-    let episodes = EpisodeSubscriber::new(&ctx).map_err(ipc)?;
-    let control = ControlSubscriber::new(&ctx).map_err(ipc)?;
-    let mut acct = Accounting::default();
-    let mut seqs = Seqs::restore(&[]);
-    let mut arrivals: Vec<(u32, u64, u64)> = Vec::with_capacity(1 << 16);
-    let mut stat_buf = Vec::new();
-    let mut n_episodes = 0u64;
-    let mut next_publish = period.map(|p| Instant::now() + p);
-    tracing::info!(run = %args.run, "sink ready");
-    let mut receive = |acct: &mut Accounting, arrivals: &mut Vec<(u32, u64, u64)>| -> Result<bool, LearnerError> {
-        let chunk = match rollouts.receive() {
-            Ok(Some(c)) => c,
-            Ok(None) => return Ok(false),
-            Err(e) => {
-                acct.rejected += 1;
-                tracing::warn!(error = %e, "rejected a rollout chunk");
-                return Ok(true);
-            }
-        };
-        let now = sitecrew_ipc_schema::weights::unix_ns();
-        let h = *chunk.header();
-        if acct.observe(&mut seqs, &h) {
-            if all_finite(chunk.payload()) {
-                arrivals.push((h.actor_id, h.seq, now));
-            } else {
-                acct.rejected += 1;
-                tracing::warn!(actor = h.actor_id, seq = h.seq, "rejected a chunk with a non-finite value");
-            }
-        }
-        Ok(true)
-    };
-    loop {
-        if control.latest_for(LEARNER_TARGET).map_err(ipc)? == Some(Command::Stop) {
-            break;
-        }
-        if let (Some(p), Some(at)) = (period, next_publish.as_mut())
-            && Instant::now() >= *at
-        {
-            version += 1;
-            weights.publish(version, &initial).map_err(ipc)?;
-            published.push((version, sitecrew_ipc_schema::weights::unix_ns()));
-            *at += p;
-            // Behind by more than a period (the machine was busy): skip the missed slots.
-            if *at < Instant::now() {
-                *at = Instant::now() + p;
-            }
-        }
-        weights.update_connections().map_err(ipc)?;
-        stat_buf.clear();
-        n_episodes += episodes.drain_into(&mut stat_buf).map_err(ipc)?.0 as u64;
-        if !receive(&mut acct, &mut arrivals)? {
-            let wait = next_publish
-                .map_or(Duration::from_millis(10), |at| at.saturating_duration_since(Instant::now()))
-                .min(Duration::from_millis(10));
-            rollouts.wait_timeout(wait).map_err(ipc)?;
-        }
-    }
-    // The actors have stopped: take in what they sent last, so that sent = received holds.
-    let mut quiet = Instant::now();
-    while quiet.elapsed() < Duration::from_millis(200) {
-        if receive(&mut acct, &mut arrivals)? {
-            quiet = Instant::now();
-        } else {
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-    acct.used = arrivals.len() as u64;
-    let out = json!({
-        "sink": true,
-        "chunks": acct.json(),
-        "episodes": n_episodes,
-        "robot_steps_per_chunk": rdims.steps * rdims.envs * rdims.robots,
-        "arrivals": arrivals.iter().map(|&(a, s, t)| [a as u64, s, t]).collect::<Vec<_>>(),
-        "published": published.iter().map(|&(v, t)| [v, t]).collect::<Vec<_>>(),
-    });
-    let path = args.run_dir.join("sink.json");
-    std::fs::write(&path, format!("{out}\n")).map_err(|e| LearnerError::Io { path, message: e.to_string() })?;
-    tracing::info!(chunks = arrivals.len(), versions = version, "sink stopped");
-    Ok(())
-}
-
-/// Whether every value is finite (neither NaN nor ±∞): the same test as `f32::is_finite`,
-/// branch-free so that the compiler vectorizes it, with AVX-512 or AVX2 when the CPU has them
-/// (the sink reads every chunk, 1.9 MB in the default run, right after an actor on another core
-/// wrote it). A value is not finite when its exponent bits are all ones; adding one to such an
-/// exponent carries into the sign bit, and only then.
-pub fn all_finite(xs: &[f32]) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F.
-            return unsafe { all_finite_avx512(xs) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2.
-            return unsafe { all_finite_avx2(xs) };
-        }
-    }
-    all_finite_portable(xs)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn all_finite_avx512(xs: &[f32]) -> bool {
-    all_finite_portable(xs)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn all_finite_avx2(xs: &[f32]) -> bool {
-    all_finite_portable(xs)
-}
-
-#[inline(always)]
-fn all_finite_portable(xs: &[f32]) -> bool {
-    const EXP: u32 = 0x7f80_0000;
-    const ONE: u32 = 0x0080_0000;
-    xs.chunks(8192)
-        .all(|c| c.iter().fold(0u32, |acc, v| acc | (v.to_bits() & EXP).wrapping_add(ONE)) & 0x8000_0000 == 0)
-}
-
 /// Who sent a chunk: `(actor id, incarnation)`.
 fn key(c: &RolloutChunk) -> (u32, u32) {
     (c.header().actor_id, c.header().incarnation)
 }
 
-fn ipc(e: IpcError) -> LearnerError {
+pub(crate) fn ipc(e: IpcError) -> LearnerError {
     LearnerError::Ipc(e.to_string())
 }
 
@@ -959,239 +681,5 @@ fn counters(
         chunks,
         held_chunks: held as u64,
         seqs: seqs.entries(),
-    }
-}
-
-/// Why a chunk's payload was refused.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Invalid {
-    /// A NaN or an infinity somewhere.
-    NonFinite,
-    /// A task choice, mask entry or done/truncated flag that an actor cannot have written
-    /// (the field named).
-    Action(&'static str),
-    /// A per-step policy version that is fractional or outside the header's range (the field).
-    Version(&'static str),
-}
-
-impl std::fmt::Display for Invalid {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Invalid::NonFinite => write!(f, "a non-finite value"),
-            Invalid::Action(field) => write!(f, "an impossible {field}"),
-            Invalid::Version(field) => write!(f, "a {field} outside the header's range"),
-        }
-    }
-}
-
-/// Checks everything in a chunk's payload that a batch and an update rely on, so that a chunk
-/// that passes can never fail later: every value finite; every task choice a whole number
-/// within the choices that its own mask allows; masks and flags 0 or 1; every step's policy
-/// version a whole number within the header's `[policy_version_min, policy_version_max]`.
-pub fn check_chunk(a: &RolloutArrays<'_>, h: &ChunkHeader) -> Result<(), Invalid> {
-    let flag = |v: f32| v == 0.0 || v == 1.0;
-    let all = [
-        a.obs,
-        a.state,
-        a.mask,
-        a.choice,
-        a.drive,
-        a.logp,
-        a.reward,
-        a.done,
-        a.truncated,
-        a.policy_version,
-        a.next_state,
-    ];
-    for x in all {
-        if !all_finite(x) {
-            return Err(Invalid::NonFinite);
-        }
-    }
-    if !a.mask.iter().all(|&m| flag(m)) {
-        return Err(Invalid::Action("mask"));
-    }
-    if !a.done.iter().chain(a.truncated).all(|&f| flag(f)) {
-        return Err(Invalid::Action("done/truncated"));
-    }
-    let c = h.dims.choices as usize;
-    for (row, &ch) in a.choice.iter().enumerate() {
-        if ch < 0.0 || ch.fract() != 0.0 || ch as usize >= c {
-            return Err(Invalid::Action("choice"));
-        }
-        if a.mask[row * c + ch as usize] == 0.0 {
-            return Err(Invalid::Action("choice (masked)"));
-        }
-    }
-    let (lo, hi) = (h.policy_version_min as f64, h.policy_version_max as f64);
-    for &v in a.policy_version {
-        let v = v as f64;
-        if v.fract() != 0.0 || v < lo || v > hi {
-            return Err(Invalid::Version("policy_version"));
-        }
-    }
-    Ok(())
-}
-
-/// An empty time-major batch for `chunks` chunks of `d`: column `c` of chunk `k` is column
-/// `k·E·R + c`.
-pub fn empty_batch(d: &RolloutDims, chunks: usize) -> Batch {
-    let (t_n, per) = (d.steps as usize, (d.envs * d.robots) as usize);
-    let cols = per * chunks;
-    let n = t_n * cols;
-    let (o, s, c, dr) = (d.obs as usize, d.state as usize, d.choices as usize, d.drive as usize);
-    Batch {
-        steps: t_n,
-        envs: cols,
-        obs: vec![0.0; n * o],
-        state: vec![0.0; n * s],
-        next_state: vec![0.0; n * s],
-        mask: vec![0; n * c],
-        task: vec![0; n],
-        drive: vec![0.0; n * dr],
-        logp: vec![0.0; n],
-        reward: vec![0.0; n],
-        done: vec![false; n],
-        truncated: vec![false; n],
-        version: vec![0; n],
-    }
-}
-
-/// Copies chunk `chunk` into column block `k` of a batch made by [`empty_batch`] for `chunks`.
-pub fn fill_batch(b: &mut Batch, k: usize, chunks: usize, a: &RolloutArrays<'_>, d: &RolloutDims) {
-    let (t_n, e_n, r_n) = (d.steps as usize, d.envs as usize, d.robots as usize);
-    let per = e_n * r_n;
-    let cols = per * chunks;
-    let (o, s, c, dr) = (d.obs as usize, d.state as usize, d.choices as usize, d.drive as usize);
-    for t in 0..t_n {
-        let row0 = t * cols + k * per;
-        let src = t * per;
-        b.obs[row0 * o..(row0 + per) * o].copy_from_slice(&a.obs[src * o..(src + per) * o]);
-        b.state[row0 * s..(row0 + per) * s].copy_from_slice(&a.state[src * s..(src + per) * s]);
-        // The state after step t: the next step's, or the chunk's `next_state` after the last.
-        let next = if t + 1 < t_n { &a.state[(src + per) * s..(src + 2 * per) * s] } else { a.next_state };
-        b.next_state[row0 * s..(row0 + per) * s].copy_from_slice(next);
-        for (dst, &m) in b.mask[row0 * c..(row0 + per) * c].iter_mut().zip(&a.mask[src * c..(src + per) * c]) {
-            *dst = (m != 0.0) as u8;
-        }
-        for (dst, &ch) in b.task[row0..row0 + per].iter_mut().zip(&a.choice[src..src + per]) {
-            *dst = ch as u32;
-        }
-        b.drive[row0 * dr..(row0 + per) * dr].copy_from_slice(&a.drive[src * dr..(src + per) * dr]);
-        b.logp[row0..row0 + per].copy_from_slice(&a.logp[src..src + per]);
-        b.reward[row0..row0 + per].copy_from_slice(&a.reward[src..src + per]);
-        let version = a.policy_version[t] as u64;
-        for e in 0..e_n {
-            // The time limit is part of the task, and every observation and state carries the
-            // elapsed fraction of it: an episode that runs out of time has ended, nothing is
-            // earned after it, and its value there is 0 (Pardo et al. 2018, "Time limits in
-            // reinforcement learning"). A timeout is a termination for the return; `truncated`
-            // keeps saying which it was.
-            let done = a.done[t * e_n + e] != 0.0 || a.truncated[t * e_n + e] != 0.0;
-            let trunc = a.truncated[t * e_n + e] != 0.0;
-            for r in 0..r_n {
-                let row = row0 + e * r_n + r;
-                b.done[row] = done;
-                b.truncated[row] = trunc;
-                b.version[row] = version;
-            }
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::{all_finite, empty_batch, fill_batch};
-    use sitecrew_ipc_schema::{RolloutDims, RolloutLayout};
-
-    #[test]
-    fn chunks_an_actor_cannot_have_written_are_refused_whole() {
-        use super::{Invalid, check_chunk};
-        use sitecrew_ipc_schema::ChunkHeader;
-        let d = RolloutDims { steps: 2, envs: 1, robots: 2, obs: 2, state: 2, choices: 3, drive: 1, terms: 1 };
-        let layout = RolloutLayout::new(d).unwrap();
-        let h = ChunkHeader {
-            schema_version: 0,
-            actor_id: 0,
-            incarnation: 0,
-            flags: 0,
-            seq: 0,
-            policy_version_min: 4,
-            policy_version_max: 5,
-            payload_len: layout.len() as u64,
-            layout_hash: 0,
-            dims: d,
-        };
-        let good = |buf: &mut Vec<f32>| {
-            buf.iter_mut().for_each(|x| *x = 0.0);
-            let a = layout.arrays_mut(buf);
-            a.mask.fill(1.0);
-            a.choice.copy_from_slice(&[0.0, 2.0, 1.0, 2.0]);
-            a.policy_version.copy_from_slice(&[4.0, 5.0]);
-        };
-        let mut buf = vec![0.0; layout.len()];
-        good(&mut buf);
-        assert_eq!(check_chunk(&layout.arrays(&buf), &h), Ok(()));
-        type Spoil = fn(&mut sitecrew_ipc_schema::RolloutArraysMut<'_>);
-        let cases: [(Spoil, Invalid); 9] = [
-            (|a| a.state[0] = f32::NAN, Invalid::NonFinite),
-            (|a| a.reward[3] = f32::INFINITY, Invalid::NonFinite),
-            (|a| a.choice[1] = 3.0, Invalid::Action("choice")),
-            (|a| a.choice[1] = -1.0, Invalid::Action("choice")),
-            (|a| a.choice[1] = 0.5, Invalid::Action("choice")),
-            (|a| a.mask[3 + 2] = 0.0, Invalid::Action("choice (masked)")),
-            (|a| a.truncated[1] = 2.0, Invalid::Action("done/truncated")),
-            (|a| a.policy_version[1] = 6.0, Invalid::Version("policy_version")),
-            (|a| a.policy_version[0] = 4.5, Invalid::Version("policy_version")),
-        ];
-        for (k, (spoil, want)) in cases.into_iter().enumerate() {
-            good(&mut buf);
-            spoil(&mut layout.arrays_mut(&mut buf));
-            assert_eq!(check_chunk(&layout.arrays(&buf), &h), Err(want), "case {k}");
-        }
-    }
-
-    #[test]
-    fn a_timeout_ends_the_return_like_a_termination() {
-        // 3 steps, 2 envs of 1 robot: env 0 times out at step 1, env 1 terminates at step 2.
-        let d = RolloutDims { steps: 3, envs: 2, robots: 1, obs: 2, state: 2, choices: 2, drive: 1, terms: 1 };
-        let layout = RolloutLayout::new(d).unwrap();
-        let mut buf = vec![0.0; layout.len()];
-        {
-            let a = layout.arrays_mut(&mut buf);
-            a.truncated[2] = 1.0;
-            a.done[2 * 2 + 1] = 1.0;
-            for (i, s) in a.state.iter_mut().enumerate() {
-                *s = i as f32;
-            }
-        }
-        let mut b = empty_batch(&d, 1);
-        fill_batch(&mut b, 0, 1, &layout.arrays(&buf), &d);
-        // Rows are time-major: row = t·2 + env.
-        assert_eq!(b.done, [false, false, true, false, false, true]);
-        assert_eq!(b.truncated, [false, false, true, false, false, false]);
-        // next_state is the following step's state, not rewritten at the timeout.
-        assert_eq!(&b.next_state[2 * 2..3 * 2], &b.state[4 * 2..5 * 2]);
-        // GAE: the timed-out row's return is its reward alone, whatever the critic says next.
-        let values = [0.0; 6];
-        let next_values = [7.0; 6];
-        let rewards = [1.0, 1.0, 2.0, 1.0, 1.0, 3.0];
-        let (_, ret) = crate::ppo::compute_gae(&rewards, &values, &next_values, &b.done, &b.truncated, 0.9, 0.8, 3, 2);
-        assert_eq!(ret[2], 2.0);
-        assert_eq!(ret[5], 3.0);
-    }
-
-    #[test]
-    fn all_finite_agrees_with_is_finite() {
-        // Every code path this CPU runs, and the portable one.
-        assert!(super::all_finite_portable(&[1.0, -2.0]) && !super::all_finite_portable(&[1.0, f32::NAN]));
-        let mut xs: Vec<f32> = (0..10_000).map(|i| (i as f32 - 5000.0) * 1e30).collect();
-        assert!(xs.iter().all(|v| v.is_finite()) == all_finite(&xs));
-        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -f32::NAN] {
-            xs[7777] = bad;
-            assert!(!all_finite(&xs), "{bad}");
-        }
-        xs[7777] = f32::MAX;
-        assert!(all_finite(&xs) && all_finite(&[]) && all_finite(&[f32::MIN, -0.0, f32::MIN_POSITIVE / 2.0]));
     }
 }
