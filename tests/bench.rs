@@ -78,11 +78,6 @@ fn children_of(pid: u32) -> Vec<u32> {
     found
 }
 
-fn alive(pid: u32) -> bool {
-    // SAFETY: signal 0 only asks whether the process exists.
-    unsafe { libc::kill(pid as i32, 0) == 0 }
-}
-
 #[test]
 fn a_killed_bench_takes_its_processes_with_it() {
     // Alone: any other run starting meanwhile would remove the killed run's files first.
@@ -106,10 +101,10 @@ fn a_killed_bench_takes_its_processes_with_it() {
     bench.kill().unwrap();
     bench.wait().unwrap();
     let start = Instant::now();
-    while kids.iter().any(|&p| alive(p)) && start.elapsed() < Duration::from_secs(5) {
+    while kids.iter().any(|&p| common::alive(p as u64)) && start.elapsed() < Duration::from_secs(5) {
         std::thread::sleep(Duration::from_millis(20));
     }
-    assert!(kids.iter().all(|&p| !alive(p)), "processes outlived the killed bench: {kids:?}");
+    assert!(kids.iter().all(|&p| !common::alive(p as u64)), "processes outlived the killed bench: {kids:?}");
     // Its run id ends in its pid.
     let left = || common::shm_files_matching(&format!("-{}_", bench.id()));
     assert!(!left().is_empty(), "expected the killed bench's files to be left");

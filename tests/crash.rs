@@ -6,11 +6,6 @@ use crate::common;
 
 use std::time::{Duration, Instant};
 
-fn alive(pid: u64) -> bool {
-    // SAFETY: signal 0 only asks whether the process exists.
-    unsafe { libc::kill(pid as i32, 0) == 0 }
-}
-
 #[test]
 fn a_killed_orchestrator_leaves_nothing_the_next_start_does_not_remove() {
     // Alone: any other run starting meanwhile would remove the killed run's files first.
@@ -23,10 +18,10 @@ fn a_killed_orchestrator_leaves_nothing_the_next_start_does_not_remove() {
     child.kill().unwrap();
     child.wait().unwrap();
     let start = Instant::now();
-    while pids.iter().any(|&p| alive(p)) && start.elapsed() < Duration::from_secs(5) {
+    while pids.iter().any(|&p| common::alive(p)) && start.elapsed() < Duration::from_secs(5) {
         std::thread::sleep(Duration::from_millis(20));
     }
-    assert!(pids.iter().all(|&p| !alive(p)), "processes outlived their orchestrator: {pids:?}");
+    assert!(pids.iter().all(|&p| !common::alive(p)), "processes outlived their orchestrator: {pids:?}");
     assert!(!common::leftovers(&run).is_empty(), "expected the killed run's files to be left");
 
     // The next start on the machine removes them.

@@ -15,7 +15,6 @@
 
 use std::time::{Duration, Instant};
 
-use crate::spawn::{self, RunShape, actor_seed};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use serde_json::json;
@@ -26,6 +25,8 @@ use sitecrew_env::{Actions, Buffers, Scenario, VecEnv};
 use sitecrew_ipc_schema::control::{ALL_ACTORS, LEARNER};
 use sitecrew_ipc_schema::weights::unix_ns;
 use sitecrew_ipc_schema::{Command as Ctl, ControlPublisher, EpisodeStat, IpcContext, ModelDims, RolloutDims};
+
+use crate::spawn::{self, RunShape, actor_seed};
 
 /// What to measure.
 #[derive(Subcommand)]
@@ -545,7 +546,6 @@ fn log_tail(path: &std::path::Path) -> Option<String> {
     Some(format!("{}:\n{}", path.display(), lines[lines.len().saturating_sub(8)..].join("\n")))
 }
 
-/// The seed `sitecrew train` gives actor `i`.
 /// [`Acting`] without IPC: the initial weights in a local buffer, never swapped; episodes counted.
 struct LocalActing {
     weights: Vec<f32>,

@@ -48,6 +48,12 @@ pub fn json_lines(path: &Path) -> Vec<Value> {
         .collect()
 }
 
+/// Whether process `pid` exists.
+pub fn alive(pid: u64) -> bool {
+    // SAFETY: signal 0 only asks whether the process exists.
+    unsafe { libc::kill(pid as i32, 0) == 0 }
+}
+
 /// Files of a run's iceoryx2 prefix still in /dev/shm or /tmp/iceoryx2.
 pub fn leftovers(run: &str) -> Vec<PathBuf> {
     let prefix = format!("sc_{run}_");
