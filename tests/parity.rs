@@ -8,8 +8,9 @@ use rand_pcg::Pcg64Mcg;
 use sitecrew_actor::kernel::{self, Scratch};
 use sitecrew_actor::process::{critic_inputs, dims_for};
 use sitecrew_env::{Actions, Buffers, Scenario, VecEnv};
+use sitecrew_ipc_schema::drive;
 use sitecrew_learner::model::Policy;
-use sitecrew_learner::ppo::{gaussian_log_prob, masked_categorical};
+use sitecrew_learner::ppo::masked_categorical;
 
 fn close(a: f64, b: f64, what: &str) {
     assert!((a - b).abs() <= 1e-5 * a.abs().max(b.abs()).max(1.0), "{what}: kernel {a} vs learner {b}");
@@ -67,11 +68,12 @@ fn actor_kernel_matches_the_learner_model() {
         for r in 0..n {
             let (lp, _) = masked_categorical(&learner.logits[r * c..(r + 1) * c], &buf.mask[r * c..(r + 1) * c]);
             let theirs = lp[choice[r] as usize]
-                + gaussian_log_prob(
-                    &act[r * dr..(r + 1) * dr],
-                    &learner.drive_mean[r * dr..(r + 1) * dr],
-                    &learner.log_std,
-                );
+                + (0..dr)
+                    .map(|q| {
+                        let (a, m) = (act[r * dr + q] as f64, learner.drive_mean[r * dr + q] as f64);
+                        drive::log_prob(a, m, learner.log_std[q] as f64)
+                    })
+                    .sum::<f64>();
             close(logp[r] as f64, theirs, &format!("{name} sampled logp {r}"));
             close(again[r] as f64, theirs, &format!("{name} log_prob {r}"));
         }

@@ -19,20 +19,18 @@
 //! sound because a [`Scratch`] only ever holds an [`Isa`] the CPU was detected to have. Rows go
 //! through all three layers in chunks of 96, so the activations stay in L1 next to the weights.
 //!
-//! Sampling ([`sample`]) draws a masked categorical task choice and an unsquashed diagonal Gaussian
-//! drive, and returns `log π(choice) + Σ log N(drive; mean, exp(log_std))`; [`log_prob`] evaluates
-//! the same density for given actions and [`deterministic`] takes the mode (argmax, mean).
+//! Sampling ([`sample`]) draws a masked categorical task choice and a diagonal Gaussian drive
+//! (written unclipped; the simulator clips it), and returns `log π(choice) + Σ log p(drive)` with
+//! `log p` the clipped-action likelihood of [`sitecrew_ipc_schema::drive`]; [`log_prob`] evaluates
+//! the same for given actions and [`deterministic`] takes the mode (argmax, mean).
 
 use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
-use sitecrew_ipc_schema::ModelDims;
+use sitecrew_ipc_schema::{ModelDims, drive};
 
 /// Rows per pass through the three layers: a chunk's activations (`CHUNK · hidden` floats per
 /// layer) stay in L1 next to the weights. A multiple of every tile height.
 const CHUNK: usize = 96;
-
-/// `0.5 · ln(2π)`.
-const HALF_LN_TAU: f32 = 0.918_938_5;
 
 /// A buffer of the wrong size, or an action outside the model.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -494,7 +492,7 @@ fn uniform_f32<R: Rng + ?Sized>(rng: &mut R) -> f32 {
 /// Samples one action per row: a task choice from the softmax of the allowed logits (`mask` is
 /// `[n, choices]`, 1 = allowed; a row with none allowed allows only the last choice, "wait") and
 /// a drive `mean + exp(log_std) · N(0, 1)` (unsquashed). `n` is `out_choice.len()`; writes
-/// `out_drive` `[n, drive]` and `out_logp` `[n]` = `log π(choice) + Σ log N(drive; mean, std)`.
+/// `out_drive` `[n, drive]` and `out_logp` `[n]` = `log π(choice) + Σ log p(drive)` ([`drive::log_prob`]).
 #[allow(clippy::too_many_arguments)]
 pub fn sample<R: Rng + ?Sized>(
     dims: &ModelDims,
@@ -512,7 +510,6 @@ pub fn sample<R: Rng + ?Sized>(
     check("out_drive", n * d, out_drive.len())?;
     check("out_logp", n, out_logp.len())?;
     let std: Vec<f32> = log_std.iter().map(|s| s.exp()).collect();
-    let gauss_const: f32 = log_std.iter().map(|s| s + HALF_LN_TAU).sum();
     let mut weight = vec![0.0f32; c]; // one row's exp(l − max), 0 where masked
     for r in 0..n {
         let l = &logits[r * c..][..c];
@@ -547,13 +544,11 @@ pub fn sample<R: Rng + ?Sized>(
         let k = pick.unwrap_or(last);
         out_choice[r] = k as u32;
         let mut logp = l[k] - max - total.ln();
-        let mut sq = 0.0f32;
-        for ((a, &m), &s) in out_drive[r * d..][..d].iter_mut().zip(&mean[r * d..][..d]).zip(&std) {
+        for (((a, &m), &s), &ls) in out_drive[r * d..][..d].iter_mut().zip(&mean[r * d..][..d]).zip(&std).zip(log_std) {
             let z: f32 = rng.sample(StandardNormal);
             *a = m + s * z;
-            sq += z * z;
+            logp += drive::log_prob(*a as f64, m as f64, ls as f64) as f32;
         }
-        logp -= 0.5 * sq + gauss_const;
         out_logp[r] = logp;
     }
     Ok(())
@@ -577,21 +572,24 @@ pub fn deterministic(
     let (c, _) = check_policy(dims, n, logits, mean, log_std, mask)?;
     check("out_drive", mean.len(), out_drive.len())?;
     check("out_logp", n, out_logp.len())?;
-    let gauss_const: f32 = log_std.iter().map(|s| s + HALF_LN_TAU).sum();
+    let d = log_std.len();
     for r in 0..n {
         let l = &logits[r * c..][..c];
         let allowed = Allowed::new(&mask[r * c..][..c]);
         let (max, lse) = masked_lse(l, allowed);
         let k = (0..c).find(|&k| allowed.get(k) && l[k] == max).unwrap_or(c - 1);
         out_choice[r] = k as u32;
-        out_logp[r] = l[k] - max - lse - gauss_const;
+        let m = &mean[r * d..][..d];
+        let drive_logp: f64 =
+            m.iter().zip(log_std).map(|(&m, &ls)| drive::log_prob(m as f64, m as f64, ls as f64)).sum();
+        out_logp[r] = l[k] - max - lse + drive_logp as f32;
     }
     out_drive.copy_from_slice(mean);
     Ok(())
 }
 
 /// Log-density of given actions (`choice` `[n]`, `drive` `[n, drive]`) under the masked policy:
-/// `log π(choice) + Σ log N(drive; mean, exp(log_std))`; `−∞` for a masked-out choice.
+/// `log π(choice) + Σ log p(drive)` ([`drive::log_prob`]); `−∞` for a masked-out choice.
 #[allow(clippy::too_many_arguments)]
 pub fn log_prob(
     dims: &ModelDims,
@@ -610,8 +608,6 @@ pub fn log_prob(
     if let Some((row, &k)) = choice.iter().enumerate().find(|(_, k)| **k as usize >= c) {
         return Err(KernelError::Choice { row, choice: k, choices: c });
     }
-    let inv_std: Vec<f32> = log_std.iter().map(|s| (-s).exp()).collect();
-    let gauss_const: f32 = log_std.iter().map(|s| s + HALF_LN_TAU).sum();
     for r in 0..n {
         let l = &logits[r * c..][..c];
         let allowed = Allowed::new(&mask[r * c..][..c]);
@@ -622,12 +618,13 @@ pub fn log_prob(
         } else {
             f32::NEG_INFINITY
         };
-        let mut sq = 0.0f32;
-        for ((&a, &m), &is) in drive[r * d..][..d].iter().zip(&mean[r * d..][..d]).zip(&inv_std) {
-            let z = (a - m) * is;
-            sq += z * z;
-        }
-        out_logp[r] = cat - 0.5 * sq - gauss_const;
+        let drive_logp: f64 = drive[r * d..][..d]
+            .iter()
+            .zip(&mean[r * d..][..d])
+            .zip(log_std)
+            .map(|((&a, &m), &ls)| drive::log_prob(a as f64, m as f64, ls as f64))
+            .sum();
+        out_logp[r] = cat + drive_logp as f32;
     }
     Ok(())
 }

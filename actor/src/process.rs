@@ -68,6 +68,10 @@ pub struct ActorArgs {
     /// How long to wait for the learner (its rollout subscription and first weights), seconds.
     #[arg(long, default_value_t = 60.0)]
     pub connect_timeout_s: f64,
+    /// Chunks sent but not yet taken by the learner at which the actor waits before filling the
+    /// next (flow control; with 1 the learner reads steps at most one update old).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=16))]
+    pub chunks_in_flight: u64,
     /// Test only: write a NaN reward into every K-th chunk before sending it (the learner must
     /// reject and count it, and training go on).
     #[arg(long, hide = true)]
@@ -122,14 +126,28 @@ pub struct ActorReport {
     /// Chunks that reached no learner (it died while the send waited for room): discarded,
     /// their sequence number reused.
     pub undelivered: u64,
+    /// Times the actor gave up waiting for the learner to take its chunks in flight (a learner
+    /// that died, or one slower than [`IN_FLIGHT_PATIENCE`]) and filled the next one anyway.
+    pub flow_timeouts: u64,
 }
+
+/// How long an actor waits for the learner to take its chunks in flight before it fills the next
+/// one anyway.
+pub const IN_FLIGHT_PATIENCE: Duration = Duration::from_secs(2);
 
 impl ActorReport {
     /// One JSON line for the actor's log: what it sent, for the run's accounting.
     pub fn json(&self, args: &ActorArgs) -> String {
         format!(
-            "{{\"actor\":{},\"incarnation\":{},\"chunks_sent\":{},\"undelivered\":{},\"steps\":{},\"episodes\":{},\"swaps\":{}}}",
-            args.actor_id, args.incarnation, self.chunks, self.undelivered, self.steps, self.episodes, self.swaps
+            "{{\"actor\":{},\"incarnation\":{},\"chunks_sent\":{},\"undelivered\":{},\"flow_timeouts\":{},\"steps\":{},\"episodes\":{},\"swaps\":{}}}",
+            args.actor_id,
+            args.incarnation,
+            self.chunks,
+            self.undelivered,
+            self.flow_timeouts,
+            self.steps,
+            self.episodes,
+            self.swaps
         )
     }
 }
@@ -183,6 +201,8 @@ pub fn critic_inputs(env_state: &[f32], envs: usize, robots: usize, out: &mut [f
 // Every robot's every return fits an episode stat: a scenario has at most the env's MAX_ROBOTS
 // robots and N_TERMS terms, so none is cut off.
 const _: () = assert!(sitecrew_env::MAX_ROBOTS <= MAX_ROBOTS && N_TERMS <= MAX_TERMS);
+// The simulator clips drive commands where the likelihood of `logp` puts its bounds.
+const _: () = assert!(sitecrew_env::DRIVE_LIMIT == sitecrew_ipc_schema::drive::LIMIT);
 
 /// Fills an [`EpisodeStat`] from an episode's metrics.
 pub fn episode_stat(
@@ -292,6 +312,26 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
             control.wait_timeout(Duration::from_millis(50))?;
             continue;
         }
+        // Flow control: the next chunk is filled once the learner has taken enough of the last
+        // ones, so it acts with weights at most one update older than the learner's when read.
+        // A learner that died takes nothing; after a while the actor fills its next chunk and
+        // holds it for the one that comes next (below).
+        let wait_start = Instant::now();
+        let mut stop = false;
+        while !rollouts.wait_in_flight(args.chunks_in_flight - 1, Duration::from_millis(50))? {
+            if control.latest_for(args.actor_id)? == Some(Command::Stop) {
+                stop = true;
+                break;
+            }
+            beat.tick(status::STATE_RUNNING, acting.current.version(), &report)?;
+            if wait_start.elapsed() > IN_FLIGHT_PATIENCE {
+                report.flow_timeouts += 1;
+                break;
+            }
+        }
+        if stop {
+            break;
+        }
         let chunk_start = Instant::now();
         let mut chunk = rollouts.loan_for_overwrite()?;
         stepper.fill(&mut chunk.arrays_mut(), &mut acting)?;
@@ -301,7 +341,6 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         }
         // Never to nobody: with no learner connected (it died, and the supervisor is starting
         // the next one), hold the chunk and wait, as under backpressure.
-        let mut stop = false;
         while chunk.connected_subscribers()? == 0 {
             if control.latest_for(args.actor_id)? == Some(Command::Stop) {
                 stop = true;

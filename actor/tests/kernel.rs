@@ -136,11 +136,12 @@ fn every_version_matches_the_reference_triple_loop() {
 const POLICY: ModelDims = ModelDims { obs: 1, state: 1, hidden: 1, choices: 3, drive: 1 };
 
 #[test]
-fn masked_categorical_and_gaussian_log_prob_by_hand() {
+fn masked_categorical_and_clipped_drive_log_prob_by_hand() {
     // logits [1, 2, 3], choice 1 masked out: allowed {0, 2}, log Z = ln(e¹ + e³) = 3 + ln(1 + e⁻²).
     //   log π(2) = −ln(1 + e⁻²) = −0.126_928_01, log π(0) = −2 − ln(1 + e⁻²) = −2.126_928, log π(1) = −∞.
-    // Gaussian: mean 0.5, log_std ln 2 (std 2), drive 1.5: z = 0.5,
-    //   log N = −z²/2 − ln 2 − ln(2π)/2 = −0.125 − 0.693_147_2 − 0.918_938_5 = −1.737_085_7.
+    // Drive: mean 0.5, log_std ln 2 (std 2), drive 0.9 (inside ±1): z = 0.2,
+    //   log N = −z²/2 − ln 2 − ln(2π)/2 = −0.02 − 0.693_147_2 − 0.918_938_5 = −1.632_085_7;
+    //   drive 1.5 (past the bound, executed as 1): ln P(u ≥ 1) = ln Φ(−0.25) = −0.913_061_8.
     let logits = [1.0f32, 2.0, 3.0];
     let mask = [1u8, 0, 1];
     let (mean, log_std) = ([0.5f32], [std::f32::consts::LN_2]);
@@ -152,13 +153,12 @@ fn masked_categorical_and_gaussian_log_prob_by_hand() {
         &log_std,
         &mask.repeat(3),
         &[2, 0, 1],
-        &[1.5, 1.5, 1.5],
+        &[0.9, 1.5, 1.5],
         &mut out,
     )
     .unwrap();
-    let gauss = -1.737_085_7f32;
-    assert!((out[0] - (-0.126_928_01 + gauss)).abs() < 1e-6, "{}", out[0]);
-    assert!((out[1] - (-2.126_928 + gauss)).abs() < 1e-6, "{}", out[1]);
+    assert!((out[0] - (-0.126_928_01 - 1.632_085_7)).abs() < 1e-6, "{}", out[0]);
+    assert!((out[1] - (-2.126_928 - 0.913_061_8)).abs() < 1e-6, "{}", out[1]);
     assert_eq!(out[2], f32::NEG_INFINITY);
 
     // Unmasked, the same logits: log π(1) = 2 − ln(e + e² + e³) = −1.407_605_9; a drive at the mean

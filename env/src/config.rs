@@ -146,8 +146,22 @@ pub struct MovingObstacleConfig {
     pub waypoints: Vec<[f32; 2]>,
 }
 
+impl MovingObstacleConfig {
+    /// Radius of the smallest disc around its outline: the disc's radius, a box's half diagonal.
+    pub fn bounding_radius(&self) -> f32 {
+        match (self.radius, self.size) {
+            (Some(r), _) => r,
+            (None, Some([w, h])) => 0.5 * (w * w + h * h).sqrt(),
+            (None, None) => 0.0,
+        }
+    }
+}
+
 /// The most robots a scenario may have (every robot's returns are reported per episode).
 pub const MAX_ROBOTS: usize = 16;
+
+/// Drive commands are normalized to `[−DRIVE_LIMIT, DRIVE_LIMIT]`; a step clips them there.
+pub const DRIVE_LIMIT: f32 = 1.0;
 
 /// The differential-drive robot model (TurtleBot3 Waffle Pi-like by default).
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -6,12 +6,15 @@
 //! diagonal, distance over the diagonal, cos and sin of the heading error) · `phase[2]` (serving,
 //! carrying a brick) · `role[3]` one-hot · `agent_id[n_robots]` one-hot · `candidates[K × 8]`
 //! (exists, Δx, Δy in the robot frame, distance, role match, ready, blocked, taken) ·
-//! `time[2]` (idle fraction, elapsed / max duration) · `neighbours[M × 7]`, with the scan on:
+//! `time[2]` (idle fraction, elapsed / max duration) · `neighbours[M × 9]`, with the scan on:
 //! the moving obstacles within the scan's range, nearest first, then the other robots within it,
 //! nearest first, M of them at most (seen, is a moving obstacle, Δx, Δy in the robot frame over
-//! the range, distance over the range, and their velocity relative to the robot's, in the robot
-//! frame, over the robot's top speed). A single scan shows where things are, not where they are
-//! going, and its rays can pass beside a small thing: this block is how the policy sees motion.
+//! the range, distance over the range, their velocity relative to the robot's, in the robot
+//! frame, over the robot's top speed, and the closest approach if both keep their velocities:
+//! its time over a 5 s horizon and the gap between the outlines then, over the range, negative on
+//! a collision course). A single scan shows where things are, not where they are going, and its
+//! rays can pass beside a small thing: this block is how the policy sees motion; the closest
+//! approach is the velocity-obstacle test a network would otherwise have to learn to compute.
 //! Moving obstacles come first because they do not give way: a worker is never crowded out of
 //! the block by robots nearer than it.
 //!
@@ -31,7 +34,7 @@ pub const STATE_TASK_FEATURES: usize = 3;
 /// State features per moving obstacle.
 pub const STATE_MOVER_FEATURES: usize = 5;
 /// Features per neighbour.
-pub const NEIGHBOUR_FEATURES: usize = 7;
+pub const NEIGHBOUR_FEATURES: usize = 9;
 /// Neighbours shown at most, M.
 pub const MAX_NEIGHBOURS: usize = 6;
 

@@ -19,7 +19,7 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use rapier2d::math::Vector;
 
-use crate::config::{ActionMode, OnCollision, Role, Scenario};
+use crate::config::{ActionMode, DRIVE_LIMIT, OnCollision, Role, Scenario};
 use crate::error::EnvError;
 use crate::grid::{DistanceField, FieldScratch, OccupancyGrid};
 use crate::layout::{
@@ -691,11 +691,13 @@ fn pre_step(
                 }
             }
         }
+        let parked = finished(env, i);
         let r = &mut env.robots[i];
-        let clip = |x: f32| if x.is_finite() { x.clamp(-1.0, 1.0) } else { 0.0 };
+        let clip = |x: f32| if x.is_finite() { x.clamp(-DRIVE_LIMIT, DRIVE_LIMIT) } else { 0.0 };
         let a0 = clip(act.drive[dr * a]);
         let a1 = if dr > 1 { clip(act.drive[dr * a + 1]) } else { 0.0 };
-        let serving = matches!(r.phase, Phase::Serving(_));
+        // A robot that is serving, or whose role has no task left to do, stands still.
+        let serving = matches!(r.phase, Phase::Serving(_)) || parked;
         match sc.action.mode {
             ActionMode::Drive => {
                 let (v, om) = if serving { (0.0, 0.0) } else { (a0 * sc.robot.max_speed, a1 * sc.robot.max_turn_rate) };
@@ -962,6 +964,14 @@ fn work_left(site: &Site, env: &EnvState, i: usize) -> Option<f32> {
     }
 }
 
+/// Whether robot `i` is done for the episode: it holds no task and every task of its role is
+/// done. It then parks where it stands (its drive commands are ignored) until the episode ends.
+fn finished(env: &EnvState, i: usize) -> bool {
+    let r = &env.robots[i];
+    r.task.is_none()
+        && env.schedule.tasks.iter().filter(|t| t.kind.role() == r.role).all(|t| t.status == TaskStatus::Done)
+}
+
 fn goal_of(env: &EnvState, j: usize) -> Option<Vector> {
     let r = &env.robots[j];
     r.task.map(|t| env.schedule.tasks[t].legs[r.leg])
@@ -1105,10 +1115,11 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
     // (rank, distance, position, velocity, is a mover) of the first M, kept sorted by rank: the
     // distance, plus a constant above any distance for a robot, so that movers come first.
     let robot_rank = 2.0 * range + 1.0;
-    let mut near: [(f32, f32, Vector, Vector, bool); MAX_NEIGHBOURS] =
-        [(f32::INFINITY, f32::INFINITY, Vector::ZERO, Vector::ZERO, false); MAX_NEIGHBOURS];
+    // (rank, distance, position, velocity, bounding radius, is a mover).
+    let mut near: [(f32, f32, Vector, Vector, f32, bool); MAX_NEIGHBOURS] =
+        [(f32::INFINITY, f32::INFINITY, Vector::ZERO, Vector::ZERO, 0.0, false); MAX_NEIGHBOURS];
     let slots = out.len() / NEIGHBOUR_FEATURES;
-    let mut consider = |p: Vector, v: Vector, mover: bool| {
+    let mut consider = |p: Vector, v: Vector, radius: f32, mover: bool| {
         let d = (p - me.pos).length();
         let rank = if mover { d } else { d + robot_rank };
         if d > range || slots == 0 || rank >= near[slots - 1].0 {
@@ -1119,26 +1130,27 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
             near[k] = near[k - 1];
             k -= 1;
         }
-        near[k] = (rank, d, p, v, mover);
+        near[k] = (rank, d, p, v, radius, mover);
     };
     for (j, r) in env.robots.iter().enumerate() {
         if j != i {
-            consider(r.pos, r.facing * r.v, false);
+            consider(r.pos, r.facing * r.v, sc.robot.radius, false);
         }
     }
     for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
         let (p, h) = site.mover_pose(m, env.movers[m]);
-        consider(p, Vector::new(h.cos(), h.sin()) * mo.speed, true);
+        consider(p, Vector::new(h.cos(), h.sin()) * mo.speed, mo.bounding_radius(), true);
     }
     let (c, s) = (me.facing.x, me.facing.y);
     let to_local = |d: Vector| Vector::new(c * d.x + s * d.y, -s * d.x + c * d.y);
-    for (f, &(_, d, p, v, mover)) in out.chunks_exact_mut(NEIGHBOUR_FEATURES).zip(&near) {
+    for (f, &(_, d, p, v, radius, mover)) in out.chunks_exact_mut(NEIGHBOUR_FEATURES).zip(&near) {
         if !d.is_finite() {
             f.fill(0.0);
             continue;
         }
         let rel = to_local(p - me.pos);
         let vel = to_local(v - my_vel);
+        let (t_closest, gap) = closest_approach(p - me.pos, v - my_vel, sc.robot.radius + radius);
         f.copy_from_slice(&[
             1.0,
             mover as u8 as f32,
@@ -1147,8 +1159,22 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
             d / range,
             vel.x / sc.robot.max_speed,
             vel.y / sc.robot.max_speed,
+            t_closest / CLOSEST_APPROACH_HORIZON_S,
+            (gap / range).clamp(-1.0, 1.0),
         ]);
     }
+}
+
+/// How far ahead [`closest_approach`] looks, seconds.
+pub const CLOSEST_APPROACH_HORIZON_S: f32 = 5.0;
+
+/// When two bodies at relative position `rel` and relative velocity `vel` (both holding their
+/// velocities) come closest within the next [`CLOSEST_APPROACH_HORIZON_S`], and the gap between
+/// their outlines then: `(t, centre distance at t − radii)`. A negative gap is a collision course.
+pub fn closest_approach(rel: Vector, vel: Vector, radii: f32) -> (f32, f32) {
+    let speed2 = vel.length_squared();
+    let t = if speed2 > 1e-9 { (-rel.dot(vel) / speed2).clamp(0.0, CLOSEST_APPROACH_HORIZON_S) } else { 0.0 };
+    (t, (rel + vel * t).length() - radii)
 }
 
 /// Writes environment `e`'s global state.

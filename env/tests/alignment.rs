@@ -30,9 +30,12 @@ impl Policy for AlwaysWait {
 /// How [`Detour`] spoils the oracle.
 #[derive(Clone, Copy)]
 enum Spoil {
-    /// Every inspector drives tight loops while it has no task, for the first 10 s.
+    /// Every inspector drives tight loops while it has no task, for the first tenth of the
+    /// scenario's time limit (12 s on `default`).
     Loops,
-    /// Nobody takes a task before 5 s have passed.
+    /// Nobody takes a task before a twentieth of the time limit has passed (6 s on `default`):
+    /// scaled, so that on a long site the delay is not lost among the contacts that play out
+    /// differently once anything changes.
     LateStart,
 }
 
@@ -58,11 +61,12 @@ impl Policy for Detour {
             for i in 0..d.n_robots {
                 let a = e * d.n_robots + i;
                 let r = env.robot(e, i);
+                let limit = env.site().scenario.max_duration_s;
                 match self.spoil {
-                    Spoil::Loops if r.role == Role::Inspector && r.task.is_none() && env.elapsed(e) < 10.0 => {
+                    Spoil::Loops if r.role == Role::Inspector && r.task.is_none() && env.elapsed(e) < 0.1 * limit => {
                         drive[a * d.drive..(a + 1) * d.drive].copy_from_slice(&[0.6, 1.0][..d.drive]);
                     }
-                    Spoil::LateStart if r.task.is_none() && env.elapsed(e) < 5.0 => {
+                    Spoil::LateStart if r.task.is_none() && env.elapsed(e) < 0.05 * limit => {
                         choice[a] = (d.choices - 1) as u32;
                     }
                     _ => {}
@@ -78,6 +82,8 @@ struct Outcome {
     shaping: Vec<f32>,
     /// Whether each seed's episode got the work done.
     solved: Vec<bool>,
+    /// Each seed's makespan.
+    makespans: Vec<f32>,
     mean_return: f64,
     success: f64,
     makespan: f64,
@@ -93,6 +99,7 @@ fn evaluate(scenario: &Scenario, name: &'static str, make: &(dyn Fn(u64) -> Box<
         name,
         shaping: runs.iter().map(|m| m.robot_terms.iter().map(|t| t[heading]).sum()).collect(),
         solved: runs.iter().map(|m| m.success()).collect(),
+        makespans: runs.iter().map(|m| m.makespan_s).collect(),
         mean_return: runs.iter().map(|m| m.team_return() as f64).sum::<f64>() / n,
         success: runs.iter().filter(|m| m.success()).count() as f64 / n,
         makespan: runs.iter().map(|m| m.makespan_s as f64).sum::<f64>() / n,
@@ -167,7 +174,14 @@ fn check(scenario_name: &str) {
     }
     assert!(greedy.mean_return > random.mean_return, "greedy above random — {ctx}");
     assert!(late.mean_return < oracle.mean_return, "a late start below the oracle — {ctx}");
-    assert!(late.makespan > oracle.makespan, "a late start takes longer — {ctx}");
+    // Per seed, on the seeds both solve: the median keeps the rare seed whose contacts play out
+    // differently from deciding it.
+    let mut later: Vec<f32> = (0..oracle.solved.len())
+        .filter(|&s| oracle.solved[s] && late.solved[s])
+        .map(|s| late.makespans[s] - oracle.makespans[s])
+        .collect();
+    later.sort_by(f32::total_cmp);
+    assert!(!later.is_empty() && later[later.len() / 2] > 0.0, "a late start takes longer — {ctx}");
     if let Some(loops) = &loops {
         assert!(loops.mean_return < oracle.mean_return, "loops while idle below the oracle — {ctx}");
         assert!(loops.distance > oracle.distance, "loops drive farther — {ctx}");

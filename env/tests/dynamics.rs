@@ -406,3 +406,116 @@ fn robots_that_stay_apart_never_collide() {
     // Each drove 10 · 0.052 = 0.52 m backwards.
     close(m.distance_m, 2.0 * 10.0 * STEP_M, 1e-4, "distance");
 }
+
+#[test]
+fn a_robot_with_no_task_left_parks() {
+    // One brick, no pick or drop time, a long lay: the deliveryman delivers in steps 1–2 and then
+    // has nothing left to do; the inspector still has the inspection ahead of it.
+    let text = near(60.0, "service = { pick = 0.0, drop = 0.0, lay = 100.0, inspect = 0.0 }", &rewards(&[]), "");
+    let mut sim = Sim::new(parse(&text), 3);
+    for _ in 0..2 {
+        let acts: Vec<(u32, [f32; 2])> = (0..3).map(|a| (first_allowed(&sim, a), STOP)).collect();
+        sim.step(&acts);
+    }
+    assert!(sim.env.robot(0, 1).task.is_none(), "the delivery is done");
+    let (parked, inspector) = (sim.env.robot(0, 1).pos, sim.env.robot(0, 2).pos);
+    let w = sim.wait();
+    for _ in 0..5 {
+        sim.step(&[(w, STOP), (w, FULL), (w, FULL)]);
+    }
+    assert_eq!(sim.buf.terminated[0], 0);
+    assert!((sim.env.robot(0, 1).pos - parked).length() < 1e-4, "the deliveryman stands still");
+    assert_eq!(sim.env.robot(0, 1).v, 0.0);
+    // A robot with work left drives as it is told: 5 steps at full speed.
+    close((sim.env.robot(0, 2).pos - inspector).length(), 5.0 * STEP_M, 1e-3, "inspector");
+}
+
+#[test]
+fn closest_approach_finds_a_collision_course() {
+    use sitecrew_env::Vector;
+    use sitecrew_env::vec_env::{CLOSEST_APPROACH_HORIZON_S, closest_approach};
+    // Head-on, 2 m apart, closing at 1 m/s, radii 0.4: closest at 2 s, overlapping by 0.4 m.
+    let (t, gap) = closest_approach(Vector::new(2.0, 0.0), Vector::new(-1.0, 0.0), 0.4);
+    close(t, 2.0, 1e-6, "t");
+    close(gap, -0.4, 1e-6, "gap");
+    // Passing 1 m to the side: 0.6 m apart at 2 s.
+    let (t, gap) = closest_approach(Vector::new(2.0, 1.0), Vector::new(-1.0, 0.0), 0.4);
+    close(t, 2.0, 1e-6, "t");
+    close(gap, 0.6, 1e-6, "gap");
+    // Moving apart, or not moving: now is the closest.
+    let (t, gap) = closest_approach(Vector::new(2.0, 0.0), Vector::new(1.0, 0.0), 0.4);
+    assert_eq!(t, 0.0);
+    close(gap, 1.6, 1e-6, "gap");
+    let (t, gap) = closest_approach(Vector::new(0.0, 3.0), Vector::ZERO, 0.4);
+    assert_eq!(t, 0.0);
+    close(gap, 2.6, 1e-6, "gap");
+    // Farther ahead than the horizon: where they are at the horizon.
+    let (t, gap) = closest_approach(Vector::new(20.0, 0.0), Vector::new(-1.0, 0.0), 0.4);
+    assert_eq!(t, CLOSEST_APPROACH_HORIZON_S);
+    close(gap, 20.0 - CLOSEST_APPROACH_HORIZON_S - 0.4, 1e-5, "gap");
+}
+
+#[test]
+fn the_neighbours_block_lists_the_worker_first_with_its_closest_approach() {
+    use sitecrew_env::ObsLayout;
+    use sitecrew_env::layout::NEIGHBOUR_FEATURES;
+    use sitecrew_env::vec_env::{CLOSEST_APPROACH_HORIZON_S, closest_approach};
+    // The worker loops (2, 3) ↔ (6, 3), always within 2 m of the bricklayer at (4, 3); the
+    // deliveryman stands 1 m to the bricklayer's left, the inspector beyond the scan's 3.5 m.
+    let text = r#"
+name = "neighbours"
+max_duration_s = 60.0
+[site]
+width = 8.0
+height = 6.0
+material_area = [0.5, 0.5, 0.8, 0.8]
+execution_area = [4.5, 1.0, 5.0, 2.0]
+monitor_area = [6.0, 4.5, 6.3, 4.8]
+[[site.moving_obstacles]]
+radius = 0.25
+speed = 0.5
+waypoints = [[2.0, 3.0], [6.0, 3.0]]
+[robot]
+start_jitter = 0.0
+[[robots]]
+role = "bricklayer"
+start = [4.0, 3.0]
+heading_deg = 0.0
+[[robots]]
+role = "deliveryman"
+start = [4.0, 4.0]
+heading_deg = 0.0
+[[robots]]
+role = "inspector"
+start = [7.5, 5.5]
+heading_deg = 0.0
+[schedule]
+bricks = 1
+[scan]
+enabled = true
+max_range = 3.5
+"#;
+    let scenario = parse(text);
+    let lay = ObsLayout::new(&scenario);
+    assert_eq!(lay.neighbours, 3, "two other robots and the worker");
+    let sim = Sim::new(scenario, 5);
+    let obs = sim.obs(0);
+    let slot = |k: usize| &obs[lay.neighbour + k * NEIGHBOUR_FEATURES..lay.neighbour + (k + 1) * NEIGHBOUR_FEATURES];
+    // Slot 0, the worker: its closest approach to the (standing, +x facing) bricklayer.
+    let (p, h) = sim.env.mover(0, 0);
+    let me = sim.env.robot(0, 0).pos;
+    let vel = sitecrew_env::Vector::new(h.cos(), h.sin()) * 0.5;
+    let (t, gap) = closest_approach(p - me, vel, 0.2 + 0.25);
+    let w = slot(0);
+    assert_eq!(&w[..2], &[1.0, 1.0], "seen, a moving obstacle");
+    close(w[7], t / CLOSEST_APPROACH_HORIZON_S, 1e-5, "time of closest approach");
+    close(w[8], gap / 3.5, 1e-5, "gap at closest approach");
+    // Slot 1, the deliveryman: 1 m to the left, both standing: closest now, 0.6 m of gap.
+    let d = slot(1);
+    let want = [1.0, 0.0, 0.0, 1.0 / 3.5, 1.0 / 3.5, 0.0, 0.0, 0.0, 0.6 / 3.5];
+    for (k, (got, want)) in d.iter().zip(want).enumerate() {
+        close(*got, want, 1e-5, &format!("deliveryman feature {k}"));
+    }
+    // Slot 2: nobody else within range.
+    assert!(slot(2).iter().all(|&x| x == 0.0));
+}

@@ -19,7 +19,8 @@
 //! iceoryx2 node whose config has the per-run prefix `sc_<run>_`, so two runs or two tests never
 //! meet), typed publishers and subscribers for each service that validate every header (schema
 //! version, dims, layout hash, length) and report a mismatch as an [`IpcError`] naming the field,
-//! and [`cleanup`] / [`leftover_files`] to leave no file of a finished run behind.
+//! and [`cleanup`] / [`leftover_files`] to leave no file of a finished run behind; and [`drive`],
+//! the drive action's distribution, which gives a rollout's `logp` its meaning on both sides.
 //!
 //! The schema version: every service is created with the attribute `sitecrew.schema =
 //! SCHEMA_VERSION`, and every message header carries it. A process that opens a service created
@@ -27,6 +28,7 @@
 //! [`IpcError::Schema`] whose message names both versions ([`check_schema`]).
 
 pub mod control;
+pub mod drive;
 mod error;
 pub mod model;
 pub mod request;
@@ -42,8 +44,8 @@ pub use error::{IpcError, Result, SchemaError, check_schema};
 pub use model::{ModelDims, TENSOR_NAMES, TensorSpec};
 pub use request::{Reply, Request, RequestClient, RequestKind, RequestServer};
 pub use rollout::{
-    ChunkHeader, Field, RolloutArrays, RolloutArraysMut, RolloutChunk, RolloutChunkMut, RolloutDims, RolloutLayout,
-    RolloutOptions, RolloutPublisher, RolloutSubscriber, SeqCheck, SeqTracker,
+    AckKind, ChunkHeader, Field, RolloutArrays, RolloutArraysMut, RolloutChunk, RolloutChunkMut, RolloutDims,
+    RolloutLayout, RolloutOptions, RolloutPublisher, RolloutSubscriber, SeqCheck, SeqTracker,
 };
 pub use run::{Channel, CleanupReport, IpcContext, cleanup, leftover_files, run_config, run_prefix, validate_run_id};
 pub use stats::{EpisodePublisher, EpisodeStat, EpisodeSubscriber, MAX_ROBOTS, MAX_TERMS};
@@ -54,7 +56,7 @@ pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscri
 pub use iceoryx2;
 
 /// Version of the shared-memory message layouts. A process refuses a peer whose version differs.
-pub const SCHEMA_VERSION: u32 = 4;
+pub const SCHEMA_VERSION: u32 = 5;
 
 #[cfg(test)]
 mod tests {

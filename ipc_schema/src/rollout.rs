@@ -44,6 +44,15 @@
 //! [`RolloutSubscriber`] publishes for every publisher only after its connection update has
 //! opened the connection to it. After that, nothing is lost. [`SeqTracker`] finds gaps by
 //! sequence number.
+//!
+//! **Flow control.** A subscriber also acknowledges every chunk it takes out of its buffer
+//! ([`AckKind::Taken`], with the chunk's publisher and `seq`), and
+//! [`RolloutPublisher::in_flight`] counts the chunks sent but not yet taken. An actor starts a
+//! chunk only when its previous one has been taken ([`RolloutPublisher::wait_in_flight`]), so it
+//! fills the chunk during the learner's update with the newest weights and the learner takes it at
+//! its next gather: a policy lag of one update. Without it the actor fills chunks ahead of the
+//! learner, each waiting in the buffer for its turn, and PPO learns from data several updates
+//! old.
 
 use std::cell::{Cell, RefCell};
 use std::collections::{HashMap, HashSet};
@@ -490,15 +499,25 @@ impl Default for RolloutOptions {
 
 type Factory = PubSubFactory<ipc::Service, [f32], ChunkHeader>;
 
-/// "Subscriber `subscriber_id` has opened its connection to publisher `publisher_id`" (the
-/// iceoryx2 port ids, as two u64 halves each).
+/// What a [`RolloutAck`] acknowledges ([`RolloutAck::kind`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum AckKind {
+    /// The subscriber has opened its connection to the publisher.
+    Connected = 0,
+    /// The subscriber has taken the publisher's chunk `seq` out of its buffer.
+    Taken = 1,
+}
+
+/// "Subscriber `subscriber_id` has opened its connection to publisher `publisher_id`", or "has
+/// taken its chunk `seq`" (the iceoryx2 port ids, as two u64 halves each). 48 bytes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
 pub struct RolloutAck {
     /// [`crate::SCHEMA_VERSION`] of the learner.
     pub schema_version: u32,
-    /// Reserved, 0.
-    pub reserved: u32,
+    /// An [`AckKind`].
+    pub kind: u32,
     /// Low half of the publisher's port id.
     pub publisher_lo: u64,
     /// High half of the publisher's port id.
@@ -507,6 +526,8 @@ pub struct RolloutAck {
     pub subscriber_lo: u64,
     /// High half of the subscriber's port id.
     pub subscriber_hi: u64,
+    /// With [`AckKind::Taken`]: the `seq` of the chunk taken.
+    pub seq: u64,
 }
 
 fn halves(v: u128) -> (u64, u64) {
@@ -568,6 +589,8 @@ pub struct RolloutPublisher {
     wake: Wake,
     acks: Subscriber<ipc::Service, RolloutAck, ()>,
     acked_by: HashSet<u128>,
+    /// Chunks before this seq are settled: taken, or sent to a subscriber that is gone.
+    settled: u64,
     _ack_service: AckFactory,
 }
 
@@ -626,6 +649,7 @@ impl RolloutPublisher {
             wake,
             acks,
             acked_by: HashSet::new(),
+            settled: 0,
             _ack_service: ack_service,
         })
     }
@@ -645,14 +669,48 @@ impl RolloutPublisher {
         self.service.dynamic_config().number_of_subscribers()
     }
 
-    /// Subscribers that have acknowledged their connection to this publisher and still exist.
-    pub fn connected_subscribers(&mut self) -> Result<usize> {
+    /// Reads the acks waiting: connections opened, chunks taken. A subscriber that connects anew
+    /// (a restarted learner) settles every chunk sent before: whatever the last one did not take
+    /// died with it.
+    fn drain_acks(&mut self) -> Result<()> {
         let me = self.publisher.id().value();
         while let Some(ack) = self.acks.receive().map_err(|e| IpcError::ipc("receive a rollout ack", e))? {
-            if join(ack.publisher_lo, ack.publisher_hi) == me {
-                self.acked_by.insert(join(ack.subscriber_lo, ack.subscriber_hi));
+            if join(ack.publisher_lo, ack.publisher_hi) != me {
+                continue;
+            }
+            if ack.kind == AckKind::Taken as u32 {
+                self.settled = self.settled.max(ack.seq.saturating_add(1).min(self.next_seq));
+            } else if self.acked_by.insert(join(ack.subscriber_lo, ack.subscriber_hi)) {
+                self.settled = self.next_seq;
             }
         }
+        Ok(())
+    }
+
+    /// Chunks sent that no subscriber has taken out of its buffer yet.
+    pub fn in_flight(&mut self) -> Result<u64> {
+        self.drain_acks()?;
+        Ok(self.next_seq - self.settled)
+    }
+
+    /// Waits until at most `max` chunks are in flight ([`Self::in_flight`]) or `timeout` passes;
+    /// returns whether they are. Call it before filling the next chunk.
+    pub fn wait_in_flight(&mut self, max: u64, timeout: Duration) -> Result<bool> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if self.in_flight()? <= max {
+                return Ok(true);
+            }
+            if Instant::now() >= deadline {
+                return Ok(false);
+            }
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+
+    /// Subscribers that have acknowledged their connection to this publisher and still exist.
+    pub fn connected_subscribers(&mut self) -> Result<usize> {
+        self.drain_acks()?;
         let mut alive = HashSet::new();
         self.service.dynamic_config().list_subscribers(|d| {
             alive.insert(d.subscriber_id.value());
@@ -850,23 +908,29 @@ impl RolloutSubscriber {
         });
         self.subscriber.update_connections().map_err(|e| IpcError::ipc("connect to the rollout publishers", e))?;
         self.last_connect.set(Instant::now());
-        let (subscriber_lo, subscriber_hi) = halves(self.subscriber.id().value());
         let mut acked = self.acked.borrow_mut();
         acked.retain(|id| ids.contains(id));
         for id in ids {
             if acked.insert(id) {
-                let (publisher_lo, publisher_hi) = halves(id);
-                let ack = RolloutAck {
-                    schema_version: self.schema_version,
-                    reserved: 0,
-                    publisher_lo,
-                    publisher_hi,
-                    subscriber_lo,
-                    subscriber_hi,
-                };
-                self.ack.send_copy(ack).map_err(|e| IpcError::ipc("send a rollout ack", e))?;
+                self.send_ack(AckKind::Connected, id, 0)?;
             }
         }
+        Ok(())
+    }
+
+    fn send_ack(&self, kind: AckKind, publisher: u128, seq: u64) -> Result<()> {
+        let (publisher_lo, publisher_hi) = halves(publisher);
+        let (subscriber_lo, subscriber_hi) = halves(self.subscriber.id().value());
+        let ack = RolloutAck {
+            schema_version: self.schema_version,
+            kind: kind as u32,
+            publisher_lo,
+            publisher_hi,
+            subscriber_lo,
+            subscriber_hi,
+            seq,
+        };
+        self.ack.send_copy(ack).map_err(|e| IpcError::ipc("send a rollout ack", e))?;
         Ok(())
     }
 
@@ -897,6 +961,8 @@ impl RolloutSubscriber {
             self.connect()?;
             return Ok(None);
         };
+        // Taken out of the buffer, whatever its content: the actor may start its next chunk.
+        self.send_ack(AckKind::Taken, sample.header().publisher_id().value(), sample.user_header().seq)?;
         self.layout.validate(self.schema_version, sample.user_header(), sample.payload().len())?;
         Ok(Some(RolloutChunk { sample, layout: self.layout }))
     }

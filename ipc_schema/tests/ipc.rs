@@ -148,6 +148,41 @@ fn lossless_two_processes() {
 
 /// The same slow reader with safe overflow on loses chunks: the checks above can fail.
 #[test]
+fn chunks_in_flight_count_down_as_the_subscriber_takes_them() {
+    let run = run_id("inflight");
+    let ctx = IpcContext::new(&run).unwrap();
+    let subscriber = RolloutSubscriber::new(&ctx, dims(), 4).unwrap();
+    let mut publisher = RolloutPublisher::new(&ctx, dims(), 2, 0).unwrap();
+    subscriber.connect().unwrap();
+    publisher.wait_for_subscribers(1, Duration::from_secs(5)).unwrap();
+    assert_eq!(publisher.in_flight().unwrap(), 0);
+    for _ in 0..3 {
+        assert_eq!(publisher.loan().unwrap().send().unwrap(), 1);
+    }
+    assert_eq!(publisher.in_flight().unwrap(), 3, "sent, none taken");
+    assert!(!publisher.wait_in_flight(2, Duration::from_millis(20)).unwrap(), "times out");
+    let first = subscriber.receive().unwrap().expect("a chunk");
+    assert_eq!(first.header().seq, 0);
+    // Taken (still held): the ack counts it, whatever the learner does with it next.
+    assert!(publisher.wait_in_flight(2, Duration::from_secs(1)).unwrap());
+    assert_eq!(publisher.in_flight().unwrap(), 2);
+    drop(first);
+    for _ in 0..2 {
+        subscriber.receive().unwrap().expect("a chunk");
+    }
+    assert!(publisher.wait_in_flight(0, Duration::from_secs(1)).unwrap());
+    // A subscriber that connects anew settles what the old one never took.
+    publisher.loan().unwrap().send().unwrap();
+    assert_eq!(publisher.in_flight().unwrap(), 1);
+    drop(subscriber);
+    let again = RolloutSubscriber::new(&ctx, dims(), 4).unwrap();
+    publisher.wait_for_subscribers(1, Duration::from_secs(5)).unwrap();
+    assert_eq!(publisher.in_flight().unwrap(), 0);
+    drop((publisher, again, ctx));
+    assert_clean(&run);
+}
+
+#[test]
 fn lossy_mode_loses_chunks_and_the_tracker_sees_it() {
     let run = run_id("lossy");
     let ctx = IpcContext::new(&run).unwrap();

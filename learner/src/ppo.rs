@@ -64,7 +64,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
-use sitecrew_ipc_schema::{ModelDims, TENSOR_NAMES};
+use sitecrew_ipc_schema::{ModelDims, TENSOR_NAMES, drive};
 
 use crate::LearnerError;
 use crate::checkpoint::{Checkpoint, Counters, Meta};
@@ -114,6 +114,8 @@ pub struct PpoConfig {
     pub norm_adv: bool,
     /// Samples whose policy version is more than this many updates old are dropped.
     pub max_lag: u64,
+    /// Upper bound of the drive's `log_std`, enforced after every Adam step (`None`: unbounded).
+    pub max_log_std: Option<f32>,
 }
 
 impl Default for PpoConfig {
@@ -140,6 +142,7 @@ impl Default for PpoConfig {
             value_norm_beta: 0.99999,
             norm_adv: true,
             max_lag: 4,
+            max_log_std: None,
         }
     }
 }
@@ -183,6 +186,9 @@ impl PpoConfig {
         }
         if self.minibatches == 0 {
             return bad("minibatches", "must be >= 1");
+        }
+        if self.max_log_std.is_some_and(|m| !m.is_finite()) {
+            return bad("max_log_std", "must be a finite number");
         }
         if !(0.0..1.0).contains(&self.value_norm_beta) {
             return bad("value_norm_beta", "must be in [0, 1)");
@@ -439,19 +445,6 @@ fn masked_categorical_into(logits: &[f32], mask: &[u8], logp: &mut [f64], p: &mu
     entropy
 }
 
-/// Log-density of a diagonal Gaussian: Σ_d −½ ((a − μ)/σ)² − log σ − ½ ln 2π, σ = exp(log_std).
-pub fn gaussian_log_prob(action: &[f32], mean: &[f32], log_std: &[f32]) -> f64 {
-    action
-        .iter()
-        .zip(mean)
-        .zip(log_std)
-        .map(|((&a, &m), &l)| {
-            let z = (a as f64 - m as f64) / (l as f64).exp();
-            -0.5 * z * z - l as f64 - 0.5 * LN_2PI
-        })
-        .sum()
-}
-
 /// Entropy of the diagonal Gaussian: Σ_d log σ + ½ (1 + ln 2π).
 pub fn gaussian_entropy(log_std: &[f32]) -> f64 {
     log_std.iter().map(|&l| l as f64 + 0.5 * (1.0 + LN_2PI)).sum()
@@ -595,8 +588,8 @@ pub fn policy_head(
     let mut lp = LossParts::default();
     let mut g_log_std = vec![0.0f64; d];
     let log_sigma: Vec<f64> = log_std.iter().map(|&l| l as f64).collect();
-    let inv_sigma: Vec<f64> = log_sigma.iter().map(|&l| (-l).exp()).collect();
-    let gauss_const = -(log_sigma.iter().sum::<f64>() + 0.5 * LN_2PI * d as f64);
+    // Per row and drive dimension: ∂ log p/∂μ and ∂ log p/∂ log σ.
+    let mut d_drive = vec![(0.0f64, 0.0f64); d];
     let (mut logp_cat, mut p_cat) = (vec![0.0f64; c], vec![0.0f64; c]);
     for j in 0..m {
         let (row, g_row) = (&heads[j * w..(j + 1) * w], &mut g_heads[j * w..(j + 1) * w]);
@@ -606,10 +599,11 @@ pub fn policy_head(
         let h_cat = masked_categorical_into(z, mask, &mut logp_cat, &mut p_cat);
         let k = tgt.task[j] as usize;
         let a = &tgt.drive[j * d..(j + 1) * d];
-        let mut logp_drive = gauss_const;
+        let mut logp_drive = 0.0;
         for q in 0..d {
-            let u = (a[q] as f64 - mu[q] as f64) * inv_sigma[q];
-            logp_drive -= 0.5 * u * u;
+            let (lp, d_mu, d_ls) = drive::log_prob_grad(a[q] as f64, mu[q] as f64, log_sigma[q]);
+            logp_drive += lp;
+            d_drive[q] = (d_mu, d_ls);
         }
         let logp = logp_cat[k] + logp_drive;
         let logratio = logp - tgt.old_logp[j] as f64;
@@ -633,9 +627,9 @@ pub fn policy_head(
             gz[i] = (g_logp * (onehot - p) + beta * inv_m * p * (logp_cat[i] + h_cat)) as f32;
         }
         for q in 0..d {
-            let u = (a[q] as f64 - mu[q] as f64) * inv_sigma[q];
-            g_mu[q] = (g_logp * u * inv_sigma[q]) as f32;
-            g_log_std[q] += g_logp * (u * u - 1.0);
+            let (d_mu, d_ls) = d_drive[q];
+            g_mu[q] = (g_logp * d_mu) as f32;
+            g_log_std[q] += g_logp * d_ls;
         }
     }
     lp.entropy = lp.entropy_choice + gaussian_entropy(log_std);
@@ -1188,6 +1182,13 @@ impl Ppo {
                         clipped += 1;
                     }
                     self.policy = self.optim.step(cfg.lr, self.policy.clone(), grads);
+                    if let Some(max) = cfg.max_log_std {
+                        self.policy.actor.log_std = self.policy.actor.log_std.clone().map(|t| {
+                            let grad = t.is_require_grad();
+                            let bounded = t.clamp_max(max).detach();
+                            if grad { bounded.require_grad() } else { bounded }
+                        });
+                    }
 
                     stats.time_forward_ms += (t1 - t0).as_secs_f64() * 1e3;
                     stats.time_backward_ms += (t2 - t1).as_secs_f64() * 1e3;
@@ -1598,7 +1599,7 @@ mod tests {
     }
 
     #[test]
-    fn masked_categorical_and_gaussian_log_prob_and_entropy() {
+    fn masked_categorical_and_drive_log_prob_and_entropy() {
         // logits [0, ln 3, 5] with choice 2 masked → p = [1/4, 3/4, 0].
         let (logp, h) = masked_categorical(&[0.0, 3f32.ln(), 5.0], &[1, 1, 0]);
         assert!(close64(logp[0], 0.25f64.ln(), 1e-7) && close64(logp[1], 0.75f64.ln(), 1e-7));
@@ -1608,12 +1609,13 @@ mod tests {
         // Unmasked, the 5 dominates: entropy drops, choice 1 gets less.
         let (logp_all, h_all) = masked_categorical(&[0.0, 3f32.ln(), 5.0], &[1, 1, 1]);
         assert!(logp_all[1] < logp[1] && h_all < h);
-        // Drive: μ = 1, σ = 2, a = 2 → z = 0.5: −0.125 − ln 2 − ½ ln 2π = −1.737086.
-        assert!(close64(gaussian_log_prob(&[2.0], &[1.0], &[2f32.ln()]), -1.737_085_6, 1e-6));
-        // ln 2 + ½ (1 + ln 2π) = 2.112086.
+        // Drive: μ = 0, σ = 2, a = 0.5 (inside the range) → z = 0.25: −0.03125 − ln 2 − ½ ln 2π.
+        let lp_drive = drive::log_prob(0.5, 0.0, 2f64.ln());
+        assert!(close64(lp_drive, -1.643_335_6, 1e-6), "{lp_drive}");
+        // ln 2 + ½ (1 + ln 2π) = 2.112086 (the reported entropy is the unclipped Gaussian's).
         assert!(close64(gaussian_entropy(&[2f32.ln()]), 2.112_085_7, 1e-6));
-        // Joint log-prob of choice 1 and a = 2: ln 0.75 − 1.737086 = −2.024768.
-        assert!(close64(logp[1] + gaussian_log_prob(&[2.0], &[1.0], &[2f32.ln()]), -2.024_767_7, 1e-6));
+        // Joint log-prob of choice 1 and that drive: ln 0.75 − 1.643336 = −1.931018.
+        assert!(close64(logp[1] + lp_drive, -1.931_017_6, 1e-6));
     }
 
     fn close64(a: f64, b: f64, tol: f64) -> bool {
@@ -1624,13 +1626,21 @@ mod tests {
     fn reference_loss(cfg: &PpoConfig, t: [Tensor<2>; 10], log_std: Tensor<1>) -> Tensor<1> {
         use burn::tensor::activation::log_softmax;
         let [logits, mask_add, onehot, mean, drive, value, old_logp, adv, ret, old_v] = t;
-        let d = log_std.dims()[0] as f64;
         let lp = log_softmax(logits + mask_add, 1);
         let logp_task = (lp.clone() * onehot).sum_dim(1);
         let ent_cat = (lp.clone().exp() * lp).sum_dim(1).neg();
+        // The clipped-action likelihood: the density inside ±1, ln Φ((±μ − 1)/σ) at a bound.
         let ls = log_std.clone().unsqueeze::<2>();
-        let z = (drive - mean) * ls.clone().neg().exp();
-        let logp_drive = (z.square().mul_scalar(-0.5) - ls).sum_dim(1).sub_scalar(0.5 * LN_2PI * d);
+        let inv_sigma = ls.clone().neg().exp();
+        let upper = drive.clone().greater_equal_elem(1.0);
+        let lower = drive.clone().lower_equal_elem(-1.0);
+        let z = (drive - mean.clone()) * inv_sigma.clone();
+        let density = z.square().mul_scalar(-0.5) - ls.clone().expand(mean.shape()).add_scalar(0.5 * LN_2PI);
+        let log_ndtr =
+            |w: Tensor<2>| (w.mul_scalar(std::f64::consts::FRAC_1_SQRT_2).erf().add_scalar(1.0).mul_scalar(0.5)).log();
+        let above = log_ndtr((mean.clone().sub_scalar(1.0)) * inv_sigma.clone());
+        let below = log_ndtr((mean.neg().sub_scalar(1.0)) * inv_sigma);
+        let logp_drive = density.mask_where(upper, above).mask_where(lower, below).sum_dim(1);
         let ratio = (logp_task + logp_drive - old_logp).exp();
         let s1 = ratio.clone() * adv.clone();
         let s2 = ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip) * adv;
@@ -1827,8 +1837,8 @@ mod tests {
         let lse = mx + l.iter().map(|x| (x - mx).exp()).sum::<f32>().ln();
         let mut lp = l[b.task[i] as usize] - lse;
         for k in 0..d {
-            let z = (b.drive[i * d + k] - out.drive_mean[i * d + k]) / out.log_std[k].exp();
-            lp += -0.5 * z * z - out.log_std[k] - 0.5 * LN_2PI as f32;
+            lp += drive::log_prob(b.drive[i * d + k] as f64, out.drive_mean[i * d + k] as f64, out.log_std[k] as f64)
+                as f32;
         }
         lp
     }
@@ -1885,6 +1895,22 @@ mod tests {
         assert!(close(st.lag_mean, 1.5, 1e-6));
         b.version[0] = 99;
         assert!(ppo.update(&b).unwrap_err().to_string().contains("newer"));
+    }
+
+    #[test]
+    fn the_drive_log_std_stays_under_its_bound() {
+        let dims = ModelDims { obs: 4, state: 4, hidden: 8, choices: 3, drive: 2 };
+        let cfg = PpoConfig { max_log_std: Some(-0.5), epochs: 2, minibatches: 2, ..PpoConfig::default() };
+        let mut ppo = Ppo::new(dims, cfg, 0).unwrap();
+        // Starts at 0 (σ = 1), above the bound: the first step brings it under.
+        let b = synthetic_batch(&dims, 4, 8, 1);
+        ppo.update(&b).unwrap();
+        let log_std = to_vec(ppo.policy().actor.log_std.val()).unwrap();
+        assert!(log_std.iter().all(|&l| l <= -0.5), "{log_std:?}");
+        // …and stays trainable.
+        ppo.update(&synthetic_batch(&dims, 4, 8, 2)).unwrap();
+        assert!(ppo.policy().actor.log_std.val().is_require_grad());
+        assert!(PpoConfig { max_log_std: Some(f32::NAN), ..PpoConfig::default() }.validate().is_err());
     }
 
     #[test]

@@ -380,7 +380,7 @@ impl Bus {
         std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let ctx = IpcContext::new(&run_id)?;
         let control = ControlPublisher::new(&ctx)?;
-        let shape = RunShape { run_id: &run_id, model, rdims, seed };
+        let shape = RunShape { run_id: &run_id, model, rdims, seed, chunks_in_flight: 1 };
         let mut bus = Self {
             run_id: run_id.clone(),
             dir: dir.clone(),

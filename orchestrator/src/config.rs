@@ -28,6 +28,9 @@ pub struct TrainConfig {
     pub steps_per_chunk: usize,
     /// Robot-steps per PPO update (the paper's T^th).
     pub samples_per_update: usize,
+    /// Chunks an actor may have sent that the learner has not taken yet before it waits to fill
+    /// the next: 1 keeps every step the learner reads at most one update old.
+    pub chunks_in_flight: u64,
     /// Hidden units of the policy and critic.
     pub hidden: u32,
     /// Seed of everything.
@@ -89,6 +92,7 @@ impl Default for TrainConfig {
             envs_per_actor: 32,
             steps_per_chunk: 32,
             samples_per_update: 6144,
+            chunks_in_flight: 1,
             hidden: 64,
             seed: 0,
             checkpoint_every: 10,
@@ -122,6 +126,7 @@ impl TrainConfig {
             ("envs_per_actor", self.envs_per_actor),
             ("steps_per_chunk", self.steps_per_chunk),
             ("samples_per_update", self.samples_per_update),
+            ("chunks_in_flight", self.chunks_in_flight as usize),
             ("hidden", self.hidden as usize),
         ];
         for (key, v) in positive {
@@ -134,6 +139,7 @@ impl TrainConfig {
             ("envs_per_actor", self.envs_per_actor, 4096),
             ("steps_per_chunk", self.steps_per_chunk, 4096),
             ("samples_per_update", self.samples_per_update, 1 << 24),
+            ("chunks_in_flight", self.chunks_in_flight as usize, 16),
             ("hidden", self.hidden as usize, 4096),
         ];
         for (key, v, max) in at_most {

@@ -16,6 +16,8 @@ pub struct RunShape<'a> {
     pub model: ModelDims,
     pub rdims: RolloutDims,
     pub seed: u64,
+    /// Each actor's flow-control window (`actor --chunks-in-flight`).
+    pub chunks_in_flight: u64,
 }
 
 /// The seed of actor `id`: distinct per actor, reproducible from the run's seed.
@@ -53,6 +55,7 @@ pub fn actor_args(shape: &RunShape, id: u32, scenario: &str) -> Vec<String> {
     a.extend(["--envs".into(), shape.rdims.envs.to_string(), "--steps".into(), shape.rdims.steps.to_string()]);
     a.extend(["--hidden".into(), shape.model.hidden.to_string()]);
     a.extend(["--seed".into(), actor_seed(shape.seed, id).to_string()]);
+    a.extend(["--chunks-in-flight".into(), shape.chunks_in_flight.to_string()]);
     a
 }
 

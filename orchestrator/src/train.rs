@@ -434,7 +434,13 @@ impl Supervisor {
     }
 
     fn shape(&self) -> RunShape<'_> {
-        RunShape { run_id: &self.run_id, model: self.model, rdims: self.rdims, seed: self.cfg.seed }
+        RunShape {
+            run_id: &self.run_id,
+            model: self.model,
+            rdims: self.rdims,
+            seed: self.cfg.seed,
+            chunks_in_flight: self.cfg.chunks_in_flight,
+        }
     }
 
     fn learner_args(&self, resume: Option<&Path>) -> Vec<String> {
