@@ -319,11 +319,10 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         let wait_start = Instant::now();
         let mut stop = false;
         while !rollouts.wait_in_flight(args.chunks_in_flight - 1, Duration::from_millis(50))? {
-            if control.latest_for(args.actor_id)? == Some(Command::Stop) {
+            if stop_while_waiting(&control, &mut beat, args, acting.current.version(), &report)? {
                 stop = true;
                 break;
             }
-            beat.tick(status::STATE_RUNNING, acting.current.version(), &report)?;
             if wait_start.elapsed() > IN_FLIGHT_PATIENCE {
                 report.flow_timeouts += 1;
                 break;
@@ -342,11 +341,10 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         // Never to nobody: with no learner connected (it died, and the supervisor is starting
         // the next one), hold the chunk and wait, as under backpressure.
         while chunk.connected_subscribers()? == 0 {
-            if control.latest_for(args.actor_id)? == Some(Command::Stop) {
+            if stop_while_waiting(&control, &mut beat, args, acting.current.version(), &report)? {
                 stop = true;
                 break;
             }
-            beat.tick(status::STATE_RUNNING, acting.current.version(), &report)?;
             match chunk.wait_for_subscribers(1, Duration::from_millis(100)) {
                 Ok(()) | Err(IpcError::Timeout { .. }) => {}
                 Err(e) => return Err(e.into()),
@@ -376,6 +374,21 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
 
 /// The actor's heartbeats: sent every [`status::HEARTBEAT_PERIOD`] and at once when the policy
 /// version changes, with the rate of robot-steps since the previous one.
+/// One round of a wait in the actor loop: whether a Stop came; otherwise the heartbeat goes on.
+fn stop_while_waiting(
+    control: &ControlSubscriber,
+    beat: &mut Beat,
+    args: &ActorArgs,
+    version: u64,
+    report: &ActorReport,
+) -> Result<bool, ActorError> {
+    if control.latest_for(args.actor_id)? == Some(Command::Stop) {
+        return Ok(true);
+    }
+    beat.tick(status::STATE_RUNNING, version, report)?;
+    Ok(false)
+}
+
 struct Beat {
     publisher: StatusPublisher,
     template: status::Heartbeat,

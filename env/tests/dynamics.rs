@@ -335,13 +335,13 @@ bricks = 1
     assert_eq!(m.collisions, want);
 }
 
-#[test]
-fn a_moving_obstacle_running_into_a_robot_counts_as_moving() {
-    // A disc worker loops (2, 3) ↔ (6, 3) at 0.5 m/s (a 16 s loop = 80 steps) through the
-    // bricklayer standing at (4, 3): it meets it within one loop, wherever it starts.
-    let text = format!(
+/// A disc worker of `radius` looping (2, 3) ↔ (6, 3) at 0.5 m/s (a 16 s loop = 80 steps), the
+/// bricklayer standing on its path at (4, 3) facing +x, the deliveryman and the inspector where
+/// given; `extra` is appended (reward weights, a scan section).
+fn worker_site(radius: f32, deliveryman: [f32; 2], inspector: [f32; 2], extra: &str) -> String {
+    format!(
         r#"
-name = "mover"
+name = "worker"
 max_duration_s = 60.0
 [site]
 width = 8.0
@@ -350,7 +350,7 @@ material_area = [0.5, 0.5, 0.8, 0.8]
 execution_area = [4.0, 1.0, 4.5, 2.0]
 monitor_area = [6.0, 4.5, 6.3, 4.8]
 [[site.moving_obstacles]]
-radius = 0.2
+radius = {radius:?}
 speed = 0.5
 waypoints = [[2.0, 3.0], [6.0, 3.0]]
 [robot]
@@ -361,18 +361,24 @@ start = [4.0, 3.0]
 heading_deg = 0.0
 [[robots]]
 role = "deliveryman"
-start = [1.0, 1.0]
+start = {deliveryman:?}
 heading_deg = 0.0
 [[robots]]
 role = "inspector"
-start = [6.0, 5.0]
+start = {inspector:?}
 heading_deg = 0.0
 [schedule]
 bricks = 1
-{}
-"#,
-        rewards(&[])
-    );
+{extra}
+"#
+    )
+}
+
+#[test]
+fn a_moving_obstacle_running_into_a_robot_counts_as_moving() {
+    // A disc worker loops (2, 3) ↔ (6, 3) at 0.5 m/s (a 16 s loop = 80 steps) through the
+    // bricklayer standing at (4, 3): it meets it within one loop, wherever it starts.
+    let text = worker_site(0.2, [1.0, 1.0], [6.0, 5.0], &rewards(&[]));
     let mut sim = Sim::new(parse(&text), 9);
     let w = sim.wait();
     let mut steps = 0;
@@ -462,40 +468,9 @@ fn the_neighbours_block_lists_the_worker_first_with_its_closest_approach() {
     use sitecrew_env::vec_env::{CLOSEST_APPROACH_HORIZON_S, closest_approach};
     // The worker loops (2, 3) ↔ (6, 3), always within 2 m of the bricklayer at (4, 3); the
     // deliveryman stands 1 m to the bricklayer's left, the inspector beyond the scan's 3.5 m.
-    let text = r#"
-name = "neighbours"
-max_duration_s = 60.0
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.5, 1.0, 5.0, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
-[[site.moving_obstacles]]
-radius = 0.25
-speed = 0.5
-waypoints = [[2.0, 3.0], [6.0, 3.0]]
-[robot]
-start_jitter = 0.0
-[[robots]]
-role = "bricklayer"
-start = [4.0, 3.0]
-heading_deg = 0.0
-[[robots]]
-role = "deliveryman"
-start = [4.0, 4.0]
-heading_deg = 0.0
-[[robots]]
-role = "inspector"
-start = [7.5, 5.5]
-heading_deg = 0.0
-[schedule]
-bricks = 1
-[scan]
-enabled = true
-max_range = 3.5
-"#;
-    let scenario = parse(text);
+    let scan = "[scan]\nenabled = true\nmax_range = 3.5";
+    let text = worker_site(0.25, [4.0, 4.0], [7.5, 5.5], scan);
+    let scenario = parse(&text);
     let lay = ObsLayout::new(&scenario);
     assert_eq!(lay.neighbours, 3, "two other robots and the worker");
     let sim = Sim::new(scenario, 5);
