@@ -60,20 +60,41 @@ fn actor_kernel_matches_the_learner_model() {
                 close(mean[r * dr + k] as f64, learner.drive_mean[r * dr + k] as f64, &format!("{name} mean {r},{k}"));
             }
         }
-        // Log-probabilities of sampled actions: the kernel's against the learner's loss head.
-        let (mut choice, mut act, mut logp) = (vec![0u32; n], vec![0.0; n * dr], vec![0.0; n]);
-        kernel::sample(&dims, &logits, &mean, log_std, &buf.mask, &mut rng, &mut choice, &mut act, &mut logp).unwrap();
+        // Log-probabilities of sampled actions: the kernel's against the learner's loss head, with
+        // the drive in every other row only (a robot whose drive did not steer).
+        let (mut choice, mut act, mut logp, mut drive_logp) =
+            (vec![0u32; n], vec![0.0; n * dr], vec![0.0; n], vec![0.0; n]);
+        kernel::sample(
+            &dims,
+            &logits,
+            &mean,
+            log_std,
+            &buf.mask,
+            &mut rng,
+            &mut choice,
+            &mut act,
+            &mut logp,
+            &mut drive_logp,
+        )
+        .unwrap();
+        let steered: Vec<u8> = (0..n).map(|r| (r % 2) as u8).collect();
+        for r in 0..n {
+            if steered[r] != 0 {
+                logp[r] += drive_logp[r];
+            }
+        }
         let mut again = vec![0.0; n];
-        kernel::log_prob(&dims, &logits, &mean, log_std, &buf.mask, &choice, &act, &mut again).unwrap();
+        kernel::log_prob(&dims, &logits, &mean, log_std, &buf.mask, &choice, &act, Some(&steered), &mut again).unwrap();
         for r in 0..n {
             let (lp, _) = masked_categorical(&learner.logits[r * c..(r + 1) * c], &buf.mask[r * c..(r + 1) * c]);
             let theirs = lp[choice[r] as usize]
-                + (0..dr)
-                    .map(|q| {
-                        let (a, m) = (act[r * dr + q] as f64, learner.drive_mean[r * dr + q] as f64);
-                        drive::log_prob(a, m, learner.log_std[q] as f64)
-                    })
-                    .sum::<f64>();
+                + f64::from(steered[r])
+                    * (0..dr)
+                        .map(|q| {
+                            let (a, m) = (act[r * dr + q] as f64, learner.drive_mean[r * dr + q] as f64);
+                            drive::log_prob(a, m, learner.log_std[q] as f64)
+                        })
+                        .sum::<f64>();
             close(logp[r] as f64, theirs, &format!("{name} sampled logp {r}"));
             close(again[r] as f64, theirs, &format!("{name} log_prob {r}"));
         }

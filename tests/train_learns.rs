@@ -2,7 +2,7 @@
 //! - on `paper-simplified` (the paper's experiment, no action masking), within 5 minutes of wall
 //!   time, the team's r_logic episode return is at its maximum — every task done, no choice out
 //!   of order or without a task — in at least 90% of the last 100 episodes;
-//! - on `default`, within 4 minutes, the learned policy, run deterministically on 100 seeds it
+//! - on `default`, after 1.5 minutes, the learned policy, run deterministically on 100 seeds it
 //!   never trained on, succeeds in at least 80% of them and schedules faster than the greedy rule.
 //!
 //! The two share the two cores, so they take turns.
@@ -12,22 +12,16 @@ use crate::common;
 use std::time::Instant;
 
 #[test]
-fn default_site_is_learned_within_four_minutes_on_unseen_seeds() {
+fn default_site_is_learned_within_two_minutes_on_unseen_seeds() {
     let _cores = common::alone();
     let dir = common::run_dir("learns-default");
     let start = Instant::now();
-    let s = common::train(&[
-        "--actors",
-        "2",
-        "--minutes",
-        "3.5",
-        "--target-success",
-        "0.97",
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
+    // A fixed budget, not a training-success target: training episodes reach 97% success within
+    // 15 s, before the policy run without sampling is as good (43–71% on unseen seeds then, 94%
+    // after 20 s, 100% after 2 minutes of a 15-minute run).
+    let s = common::train(&["--actors", "2", "--minutes", "1.5", "--run-dir", dir.to_str().unwrap()]);
     let trained = start.elapsed().as_secs_f64();
-    assert!(trained < 240.0, "took {trained:.0} s: {s}");
+    assert!(trained < 120.0, "took {trained:.0} s: {s}");
     let ckpt = dir.join("latest.safetensors");
     let (ok, out, err) = common::sitecrew(&[
         "eval",

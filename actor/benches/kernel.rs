@@ -25,6 +25,7 @@ struct Batch {
     choice: Vec<u32>,
     drive: Vec<f32>,
     logp: Vec<f32>,
+    drive_logp: Vec<f32>,
 }
 
 impl Batch {
@@ -44,6 +45,7 @@ impl Batch {
             choice: vec![0; N],
             drive: vec![0.0; N * d],
             logp: vec![0.0; N],
+            drive_logp: vec![0.0; N],
         }
     }
 
@@ -93,6 +95,7 @@ fn bench(c: &mut Criterion) {
                 &mut b.choice,
                 &mut b.drive,
                 &mut b.logp,
+                &mut b.drive_logp,
             )
             .unwrap()
         })
@@ -122,13 +125,13 @@ fn bench(c: &mut Criterion) {
         let id = if naive { name.to_string() } else { format!("{name}/{isa:?}") };
         g.bench_function(id, |bench| {
             bench.iter(|| {
-                let Batch { weights, obs, mask, logits, mean, choice, drive, logp } = &mut b;
+                let Batch { weights, obs, mask, logits, mean, choice, drive, logp, drive_logp } = &mut b;
                 if naive {
                     reference::forward(&DIMS, weights, black_box(obs), N, &mut s, logits, mean).unwrap();
                 } else {
                     kernel::forward(&DIMS, weights, black_box(obs), N, &mut s, logits, mean).unwrap();
                 }
-                kernel::sample(&DIMS, logits, mean, &log_std, mask, &mut rng, choice, drive, logp).unwrap();
+                kernel::sample(&DIMS, logits, mean, &log_std, mask, &mut rng, choice, drive, logp, drive_logp).unwrap();
             })
         });
     }

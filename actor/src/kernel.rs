@@ -20,9 +20,11 @@
 //! through all three layers in chunks of 96, so the activations stay in L1 next to the weights.
 //!
 //! Sampling ([`sample`]) draws a masked categorical task choice and a diagonal Gaussian drive
-//! (written unclipped; the simulator clips it), and returns `log π(choice) + Σ log p(drive)` with
-//! `log p` the clipped-action likelihood of [`sitecrew_ipc_schema::drive`]; [`log_prob`] evaluates
-//! the same for given actions and [`deterministic`] takes the mode (argmax, mean).
+//! (written unclipped; the simulator clips it), and returns `log π(choice)` and `Σ log p(drive)`
+//! apart, `log p` the clipped-action likelihood of [`sitecrew_ipc_schema::drive`]: the drive is
+//! part of the action only where the simulator let it move the robot, which is known after the
+//! step. [`log_prob`] evaluates the sum for given actions (the drive only where `steered` says)
+//! and [`deterministic`] acts without sampling (argmax, expected executed drive).
 
 use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
@@ -492,7 +494,8 @@ fn uniform_f32<R: Rng + ?Sized>(rng: &mut R) -> f32 {
 /// Samples one action per row: a task choice from the softmax of the allowed logits (`mask` is
 /// `[n, choices]`, 1 = allowed; a row with none allowed allows only the last choice, "wait") and
 /// a drive `mean + exp(log_std) · N(0, 1)` (unsquashed). `n` is `out_choice.len()`; writes
-/// `out_drive` `[n, drive]` and `out_logp` `[n]` = `log π(choice) + Σ log p(drive)` ([`drive::log_prob`]).
+/// `out_drive` `[n, drive]`, `out_logp` `[n]` = `log π(choice)` and `out_drive_logp` `[n]` =
+/// `Σ log p(drive)` ([`drive::log_prob`]).
 #[allow(clippy::too_many_arguments)]
 pub fn sample<R: Rng + ?Sized>(
     dims: &ModelDims,
@@ -504,11 +507,13 @@ pub fn sample<R: Rng + ?Sized>(
     out_choice: &mut [u32],
     out_drive: &mut [f32],
     out_logp: &mut [f32],
+    out_drive_logp: &mut [f32],
 ) -> Result<(), KernelError> {
     let n = out_choice.len();
     let (c, d) = check_policy(dims, n, logits, mean, log_std, mask)?;
     check("out_drive", n * d, out_drive.len())?;
     check("out_logp", n, out_logp.len())?;
+    check("out_drive_logp", n, out_drive_logp.len())?;
     let std: Vec<f32> = log_std.iter().map(|s| s.exp()).collect();
     let mut weight = vec![0.0f32; c]; // one row's exp(l − max), 0 where masked
     for r in 0..n {
@@ -543,20 +548,23 @@ pub fn sample<R: Rng + ?Sized>(
         }
         let k = pick.unwrap_or(last);
         out_choice[r] = k as u32;
-        let mut logp = l[k] - max - total.ln();
+        out_logp[r] = l[k] - max - total.ln();
+        let mut drive_logp = 0.0f32;
         for (((a, &m), &s), &ls) in out_drive[r * d..][..d].iter_mut().zip(&mean[r * d..][..d]).zip(&std).zip(log_std) {
             let z: f32 = rng.sample(StandardNormal);
             *a = m + s * z;
-            logp += drive::log_prob(*a as f64, m as f64, ls as f64) as f32;
+            drive_logp += drive::log_prob(*a as f64, m as f64, ls as f64) as f32;
         }
-        out_logp[r] = logp;
+        out_drive_logp[r] = drive_logp;
     }
     Ok(())
 }
 
-/// The mode of the policy, for evaluation: the allowed choice of largest logit (the first on a
-/// tie; "wait" where none is allowed) and drive = mean. `out_logp` gets the log-density of that
-/// action, as [`log_prob`] would.
+/// The policy without sampling, for evaluation: the allowed choice of largest logit (the first on
+/// a tie; "wait" where none is allowed) and the expected executed drive command
+/// ([`drive::executed_mean`]: the mean of the clipped Gaussian, which is the mean μ itself
+/// wherever σ is small against the distance to the bounds). `out_logp` gets the log-likelihood
+/// of that action, as [`log_prob`] would.
 #[allow(clippy::too_many_arguments)]
 pub fn deterministic(
     dims: &ModelDims,
@@ -579,17 +587,20 @@ pub fn deterministic(
         let (max, lse) = masked_lse(l, allowed);
         let k = (0..c).find(|&k| allowed.get(k) && l[k] == max).unwrap_or(c - 1);
         out_choice[r] = k as u32;
-        let m = &mean[r * d..][..d];
-        let drive_logp: f64 =
-            m.iter().zip(log_std).map(|(&m, &ls)| drive::log_prob(m as f64, m as f64, ls as f64)).sum();
+        let mut drive_logp = 0.0f64;
+        for ((a, &m), &ls) in out_drive[r * d..][..d].iter_mut().zip(&mean[r * d..][..d]).zip(log_std) {
+            let u = drive::executed_mean(m as f64, ls as f64);
+            *a = u as f32;
+            drive_logp += drive::log_prob(u, m as f64, ls as f64);
+        }
         out_logp[r] = l[k] - max - lse + drive_logp as f32;
     }
-    out_drive.copy_from_slice(mean);
     Ok(())
 }
 
 /// Log-density of given actions (`choice` `[n]`, `drive` `[n, drive]`) under the masked policy:
-/// `log π(choice) + Σ log p(drive)` ([`drive::log_prob`]); `−∞` for a masked-out choice.
+/// `log π(choice) + Σ log p(drive)` ([`drive::log_prob`]), the drive term only in rows where
+/// `steered` (`[n]`, 0/1) is 1 or `steered` is `None`; `−∞` for a masked-out choice.
 #[allow(clippy::too_many_arguments)]
 pub fn log_prob(
     dims: &ModelDims,
@@ -599,12 +610,16 @@ pub fn log_prob(
     mask: &[u8],
     choice: &[u32],
     drive: &[f32],
+    steered: Option<&[u8]>,
     out_logp: &mut [f32],
 ) -> Result<(), KernelError> {
     let n = choice.len();
     let (c, d) = check_policy(dims, n, logits, mean, log_std, mask)?;
     check("drive", n * d, drive.len())?;
     check("out_logp", n, out_logp.len())?;
+    if let Some(s) = steered {
+        check("steered", n, s.len())?;
+    }
     if let Some((row, &k)) = choice.iter().enumerate().find(|(_, k)| **k as usize >= c) {
         return Err(KernelError::Choice { row, choice: k, choices: c });
     }
@@ -618,13 +633,17 @@ pub fn log_prob(
         } else {
             f32::NEG_INFINITY
         };
-        let drive_logp: f64 = drive[r * d..][..d]
+        if steered.is_some_and(|s| s[r] == 0) {
+            out_logp[r] = cat;
+            continue;
+        }
+        let drive_logp: f32 = drive[r * d..][..d]
             .iter()
             .zip(&mean[r * d..][..d])
             .zip(log_std)
-            .map(|((&a, &m), &ls)| drive::log_prob(a as f64, m as f64, ls as f64))
+            .map(|((&a, &m), &ls)| drive::log_prob(a as f64, m as f64, ls as f64) as f32)
             .sum();
-        out_logp[r] = cat + drive_logp as f32;
+        out_logp[r] = cat + drive_logp;
     }
     Ok(())
 }

@@ -6,8 +6,9 @@
 //!
 //! **Receives** a run id (the iceoryx2 bus of a training run), a scenario and the latest weights
 //! of the policy and critic (a weights message, read in place). **Produces** rollout chunks of
-//! `T` steps — observations, critic inputs, masks, actions, log-probabilities, values, rewards and
-//! reward terms, done/truncated flags, policy versions — written straight into shared memory, and
+//! `T` steps — observations, critic inputs, masks, actions, log-probabilities, rewards,
+//! done/truncated flags, policy versions, whether each drive command moved its robot — written
+//! straight into shared memory, and
 //! one episode record per finished episode. [`kernel`] is the batched inference;
 //! [`process`] the loop.
 

@@ -9,8 +9,9 @@
 //!    log-probability into the chunk;
 //! 3. the environments step and write the next observation into `obs[t + 1]` of the same chunk
 //!    (no intermediate copy; only the observation after the last step goes to a local buffer, it
-//!    becomes `obs[0]` of the next chunk), the critic input into `state[t + 1]` and the rewards
-//!    into `reward[t]`;
+//!    becomes `obs[0]` of the next chunk), the critic input into `state[t + 1]`, the rewards
+//!    into `reward[t]` and whether each drive command moved its robot into `steered[t]`; where
+//!    it did not, the drive's term leaves `logp[t]`;
 //! 4. finished episodes are published as [`EpisodeStat`]s (with every robot's return per term).
 //!
 //! After `T` steps the critic input after the last step goes into `next_state` (the GAE
@@ -493,7 +494,11 @@ pub struct Stepper {
     mask: Vec<u8>,
     terminated: Vec<u8>,
     truncated: Vec<u8>,
+    /// Whether each robot's drive command moved it in the last step.
+    steered: Vec<u8>,
     choice: Vec<u32>,
+    /// `Σ log p(drive)` of the last sampled drive commands.
+    drive_logp: Vec<f32>,
     logits: Vec<f32>,
     mean: Vec<f32>,
     /// Environment steps taken.
@@ -527,6 +532,7 @@ impl Stepper {
         let mut mask = vec![0; n * d.choices];
         let mut terminated = vec![0; d.num_envs];
         let mut truncated = vec![0; d.num_envs];
+        let mut steered = vec![0; n];
         env.reset(&mut StepOut {
             obs: &mut obs_last,
             state: &mut env_state,
@@ -535,6 +541,7 @@ impl Stepper {
             terms: &mut vec![0.0; n * N_TERMS],
             terminated: &mut terminated,
             truncated: &mut truncated,
+            steered: &mut steered,
         })?;
         let mut crit_last = vec![0.0; n * model.state as usize];
         critic_inputs(&env_state, d.num_envs, d.n_robots, &mut crit_last);
@@ -553,7 +560,9 @@ impl Stepper {
             mask,
             terminated,
             truncated,
+            steered,
             choice: vec![0; n],
+            drive_logp: vec![0.0; n],
             logits: vec![0.0; n * d.choices],
             mean: vec![0.0; n * d.drive],
             steps: 0,
@@ -584,7 +593,20 @@ impl Stepper {
         let (o, si, c, dr) = (d.obs, self.model.state as usize, d.choices, d.drive);
         let log_std_range = self.model.tensors()[8].range();
         let Self {
-            model, env, rng, scratch, obs_last, env_state, crit_last, terms, mask, terminated, truncated, ..
+            model,
+            env,
+            rng,
+            scratch,
+            obs_last,
+            env_state,
+            crit_last,
+            terms,
+            mask,
+            terminated,
+            truncated,
+            steered,
+            drive_logp,
+            ..
         } = self;
         a.obs[..n * o].copy_from_slice(obs_last);
         a.state[..n * si].copy_from_slice(crit_last);
@@ -615,6 +637,7 @@ impl Stepper {
                 &mut self.choice,
                 &mut a.drive[t * n * dr..(t + 1) * n * dr],
                 &mut a.logp[rows.clone()],
+                drive_logp,
             )?;
             for (dst, &ch) in a.choice[rows.clone()].iter_mut().zip(&self.choice) {
                 *dst = ch as f32;
@@ -631,8 +654,22 @@ impl Stepper {
                     terms,
                     terminated,
                     truncated,
+                    steered,
                 },
             )?;
+            // The drive is part of the action where it moved the robot; elsewhere the step's
+            // log-probability is the task choice's alone.
+            for (((lp, dst), &s), &dlp) in a.logp[rows.clone()]
+                .iter_mut()
+                .zip(&mut a.steered[rows.clone()])
+                .zip(steered.iter())
+                .zip(drive_logp.iter())
+            {
+                *dst = s as f32;
+                if s != 0 {
+                    *lp += dlp;
+                }
+            }
             for (dst, &f) in a.done[t * e_n..(t + 1) * e_n].iter_mut().zip(terminated.iter()) {
                 *dst = f as f32;
             }

@@ -4,7 +4,7 @@
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use sitecrew_actor::kernel::{self, Isa, KernelError, Scratch, reference};
-use sitecrew_ipc_schema::ModelDims;
+use sitecrew_ipc_schema::{ModelDims, drive};
 
 const TINY: ModelDims = ModelDims { obs: 2, state: 2, hidden: 2, choices: 3, drive: 1 };
 
@@ -145,29 +145,29 @@ fn masked_categorical_and_clipped_drive_log_prob_by_hand() {
     let logits = [1.0f32, 2.0, 3.0];
     let mask = [1u8, 0, 1];
     let (mean, log_std) = ([0.5f32], [std::f32::consts::LN_2]);
-    let mut out = [0.0f32; 3];
-    kernel::log_prob(
-        &POLICY,
-        &logits.repeat(3),
-        &mean.repeat(3),
-        &log_std,
-        &mask.repeat(3),
-        &[2, 0, 1],
-        &[0.9, 1.5, 1.5],
-        &mut out,
-    )
-    .unwrap();
+    let three = |steered: Option<&[u8]>| {
+        let mut out = [0.0f32; 3];
+        let (l, m, k) = (logits.repeat(3), mean.repeat(3), mask.repeat(3));
+        kernel::log_prob(&POLICY, &l, &m, &log_std, &k, &[2, 0, 1], &[0.9, 1.5, 1.5], steered, &mut out).unwrap();
+        out
+    };
+    let mut out = three(None);
     assert!((out[0] - (-0.126_928_01 - 1.632_085_7)).abs() < 1e-6, "{}", out[0]);
     assert!((out[1] - (-2.126_928 - 0.913_061_8)).abs() < 1e-6, "{}", out[1]);
     assert_eq!(out[2], f32::NEG_INFINITY);
+    // Where the drive did not steer, the choice alone.
+    let alone = three(Some(&[1, 0, 0]));
+    assert_eq!(alone[0], out[0]);
+    assert!((alone[1] - (-2.126_928)).abs() < 1e-6, "{}", alone[1]);
+    assert_eq!(alone[2], f32::NEG_INFINITY);
 
     // Unmasked, the same logits: log π(1) = 2 − ln(e + e² + e³) = −1.407_605_9; a drive at the mean
     // with log_std 0: log N = −0.918_938_5.
-    kernel::log_prob(&POLICY, &logits, &[0.0], &[0.0], &[1, 1, 1], &[1], &[0.0], &mut out[..1]).unwrap();
+    kernel::log_prob(&POLICY, &logits, &[0.0], &[0.0], &[1, 1, 1], &[1], &[0.0], None, &mut out[..1]).unwrap();
     assert!((out[0] - (-1.407_605_9 - 0.918_938_5)).abs() < 1e-6, "{}", out[0]);
 
     // A choice past the model is an error, not a panic.
-    let err = kernel::log_prob(&POLICY, &logits, &mean, &log_std, &mask, &[3], &[0.0], &mut out[..1]);
+    let err = kernel::log_prob(&POLICY, &logits, &mean, &log_std, &mask, &[3], &[0.0], None, &mut out[..1]);
     assert_eq!(err, Err(KernelError::Choice { row: 0, choice: 3, choices: 3 }));
 }
 
@@ -182,8 +182,21 @@ fn sampling_frequencies_converge_to_the_masked_softmax() {
     let mean: Vec<f32> = [0.5, -1.0].repeat(n);
     let log_std = [2f32.ln(), -1.0];
     let mut rng = Pcg64Mcg::seed_from_u64(7);
-    let (mut choice, mut drive, mut logp) = (vec![0u32; n], vec![0.0f32; 2 * n], vec![0.0f32; n]);
-    kernel::sample(&dims, &logits, &mean, &log_std, &mask, &mut rng, &mut choice, &mut drive, &mut logp).unwrap();
+    let (mut choice, mut drive, mut logp, mut drive_logp) =
+        (vec![0u32; n], vec![0.0f32; 2 * n], vec![0.0f32; n], vec![0.0f32; n]);
+    kernel::sample(
+        &dims,
+        &logits,
+        &mean,
+        &log_std,
+        &mask,
+        &mut rng,
+        &mut choice,
+        &mut drive,
+        &mut logp,
+        &mut drive_logp,
+    )
+    .unwrap();
 
     // Tolerance: 5 binomial standard deviations, sqrt(p(1 − p)/n) ≤ 0.0011 → at most 0.0056.
     let want = [0.1, 0.2, 0.3, 0.0, 0.4];
@@ -206,18 +219,20 @@ fn sampling_frequencies_converge_to_the_masked_softmax() {
         assert!((s / sd - 1.0).abs() <= 0.01, "drive {j}: std {s}, want {sd}");
     }
 
-    // The log-probability the sampler returns is the one log_prob computes for its actions.
+    // The log-probabilities the sampler returns are the ones log_prob computes for its actions.
     let mut again = vec![0.0f32; n];
-    kernel::log_prob(&dims, &logits, &mean, &log_std, &mask, &choice, &drive, &mut again).unwrap();
-    for (r, (a, b)) in logp.iter().zip(&again).enumerate() {
-        assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "row {r}: sample {a}, log_prob {b}");
+    kernel::log_prob(&dims, &logits, &mean, &log_std, &mask, &choice, &drive, None, &mut again).unwrap();
+    for (r, ((a, ad), b)) in logp.iter().zip(&drive_logp).zip(&again).enumerate() {
+        assert!((a + ad - b).abs() <= 1e-4 * (1.0 + b.abs()), "row {r}: sample {a} + {ad}, log_prob {b}");
     }
+    kernel::log_prob(&dims, &logits, &mean, &log_std, &mask, &choice, &drive, Some(&vec![0; n]), &mut again).unwrap();
+    assert!(logp.iter().zip(&again).all(|(a, b)| (a - b).abs() <= 1e-5 * (1.0 + b.abs())));
 
     // Same seed, same draws.
     let mut rng = Pcg64Mcg::seed_from_u64(7);
-    let (mut c2, mut d2, mut l2) = (vec![0u32; n], vec![0.0f32; 2 * n], vec![0.0f32; n]);
-    kernel::sample(&dims, &logits, &mean, &log_std, &mask, &mut rng, &mut c2, &mut d2, &mut l2).unwrap();
-    assert!(c2 == choice && d2 == drive && l2 == logp);
+    let (mut c2, mut d2, mut l2, mut ld2) = (vec![0u32; n], vec![0.0f32; 2 * n], vec![0.0f32; n], vec![0.0f32; n]);
+    kernel::sample(&dims, &logits, &mean, &log_std, &mask, &mut rng, &mut c2, &mut d2, &mut l2, &mut ld2).unwrap();
+    assert!(c2 == choice && d2 == drive && l2 == logp && ld2 == drive_logp);
 }
 
 #[test]
@@ -230,26 +245,28 @@ fn no_allowed_choice_falls_back_to_wait() {
     let (mean, log_std) = ([0.25f32, -0.25], [0.0f32]);
     let mut rng = Pcg64Mcg::seed_from_u64(3);
     for _ in 0..100 {
-        let (mut c, mut d, mut l) = ([0u32; 2], [0.0f32; 2], [0.0f32; 2]);
-        kernel::sample(&POLICY, &logits, &mean, &log_std, &mask, &mut rng, &mut c, &mut d, &mut l).unwrap();
+        let (mut c, mut d, mut l, mut ld) = ([0u32; 2], [0.0f32; 2], [0.0f32; 2], [0.0f32; 2]);
+        kernel::sample(&POLICY, &logits, &mean, &log_std, &mask, &mut rng, &mut c, &mut d, &mut l, &mut ld).unwrap();
         assert_eq!(c, [2, 0]);
+        assert_eq!(l, [0.0; 2], "a choice of probability 1");
     }
     let (mut c, mut d, mut l) = ([0u32; 2], [0.0f32; 2], [0.0f32; 2]);
     kernel::deterministic(&POLICY, &logits, &mean, &log_std, &mask, &mut c, &mut d, &mut l).unwrap();
     assert_eq!(c, [2, 0]);
-    assert_eq!(d, mean);
-    for lp in l {
-        assert!((lp - (-0.918_938_5)).abs() < 1e-6, "{lp}");
+    for r in 0..2 {
+        let u = drive::executed_mean(mean[r] as f64, 0.0);
+        assert_eq!(d[r], u as f32);
+        assert!((l[r] as f64 - drive::log_prob(u, mean[r] as f64, 0.0)).abs() < 1e-6, "{}", l[r]);
     }
     let mut out = [0.0f32; 2];
-    kernel::log_prob(&POLICY, &logits, &mean, &log_std, &mask, &[2, 0], &mean, &mut out).unwrap();
+    kernel::log_prob(&POLICY, &logits, &mean, &log_std, &mask, &[2, 0], &mean, None, &mut out).unwrap();
     assert!(out.iter().all(|&lp| (lp - (-0.918_938_5)).abs() < 1e-6), "{out:?}");
-    kernel::log_prob(&POLICY, &logits, &mean, &log_std, &mask, &[0, 1], &mean, &mut out).unwrap();
+    kernel::log_prob(&POLICY, &logits, &mean, &log_std, &mask, &[0, 1], &mean, None, &mut out).unwrap();
     assert_eq!(out, [f32::NEG_INFINITY; 2]);
 }
 
 #[test]
-fn deterministic_takes_the_allowed_argmax_and_the_mean() {
+fn deterministic_takes_the_allowed_argmax_and_the_expected_drive() {
     // logits [1, 3, 2] with choice 1 masked → argmax over {0, 2} is 2; [4, 4, 0] all allowed → the
     // first of the tie, 0.
     let logits = [1.0f32, 3.0, 2.0, 4.0, 4.0, 0.0];
@@ -258,9 +275,17 @@ fn deterministic_takes_the_allowed_argmax_and_the_mean() {
     let (mut c, mut d, mut l) = ([9u32; 2], [0.0f32; 2], [0.0f32; 2]);
     kernel::deterministic(&POLICY, &logits, &mean, &log_std, &mask, &mut c, &mut d, &mut l).unwrap();
     assert_eq!(c, [2, 0]);
-    assert_eq!(d, mean);
-    // row 0: log π(2) = 2 − ln(e + e²) = −ln(1 + e⁻¹) = −0.313_261_7; drive at the mean: −0.5 − 0.918_938_5
-    assert!((l[0] - (-0.313_261_7 - 0.5 - 0.918_938_5)).abs() < 1e-6, "{}", l[0]);
+    // σ = e^0.5 is wide against the range: the expected executed command, pulled in from the
+    // mean by the mass clipped at the far bound (0.75 → 0.33; −2 → −0.75).
+    let expected = mean.map(|m| drive::executed_mean(m as f64, 0.5) as f32);
+    assert_eq!(d, expected);
+    assert!((d[0] - 0.332).abs() < 0.001 && (d[1] + 0.747).abs() < 0.001, "{d:?}");
+    // row 0: log π(2) = 2 − ln(e + e²) = −ln(1 + e⁻¹) = −0.313_261_7, plus the drive's likelihood.
+    let lp = -0.313_261_7 + drive::log_prob(d[0] as f64, 0.75, 0.5) as f32;
+    assert!((l[0] - lp).abs() < 1e-6, "{} vs {lp}", l[0]);
+    // A narrow σ: the mean itself, clipped to the range.
+    kernel::deterministic(&POLICY, &logits, &mean, &[-8.0], &mask, &mut c, &mut d, &mut l).unwrap();
+    assert!((d[0] - 0.75).abs() < 1e-6 && (d[1] + 1.0).abs() < 1e-6, "{d:?}");
 }
 
 #[test]
@@ -280,28 +305,39 @@ fn wrong_slice_lengths_are_errors() {
     assert_eq!(err.to_string(), "buffer `obs` has 3 elements, expected 4");
 
     let mut rng = Pcg64Mcg::seed_from_u64(0);
-    let (mut c, mut d, mut l) = ([0u32; 2], [0.0f32; 2], [0.0f32; 2]);
+    let (mut c, mut d, mut l, mut ld) = ([0u32; 2], [0.0f32; 2], [0.0f32; 2], [0.0f32; 2]);
     let mask = [1u8; 6];
     assert_eq!(
-        kernel::sample(&TINY, &logits, &mean, &[0.0], &mask[..5], &mut rng, &mut c, &mut d, &mut l),
+        kernel::sample(&TINY, &logits, &mean, &[0.0], &mask[..5], &mut rng, &mut c, &mut d, &mut l, &mut ld),
         len("mask", 6, 5)
     );
     assert_eq!(
-        kernel::sample(&TINY, &logits, &mean, &[], &mask, &mut rng, &mut c, &mut d, &mut l),
+        kernel::sample(&TINY, &logits, &mean, &[], &mask, &mut rng, &mut c, &mut d, &mut l, &mut ld),
         len("log_std", 1, 0)
     );
     assert_eq!(
-        kernel::sample(&TINY, &logits, &mean, &[0.0], &mask, &mut rng, &mut c, &mut d[..1], &mut l),
+        kernel::sample(&TINY, &logits, &mean, &[0.0], &mask, &mut rng, &mut c, &mut d[..1], &mut l, &mut ld),
         len("out_drive", 2, 1)
     );
     assert_eq!(
         kernel::deterministic(&TINY, &logits[..4], &mean, &[0.0], &mask, &mut c, &mut d, &mut l),
         len("logits", 6, 4)
     );
-    assert_eq!(kernel::log_prob(&TINY, &logits, &mean, &[0.0], &mask, &[0, 0], &d[..1], &mut l), len("drive", 2, 1));
+    assert_eq!(
+        kernel::log_prob(&TINY, &logits, &mean, &[0.0], &mask, &[0, 0], &d[..1], None, &mut l),
+        len("drive", 2, 1)
+    );
+    assert_eq!(
+        kernel::sample(&TINY, &logits, &mean, &[0.0], &mask, &mut rng, &mut c, &mut d, &mut l, &mut ld[..1]),
+        len("out_drive_logp", 2, 1)
+    );
+    assert_eq!(
+        kernel::log_prob(&TINY, &logits, &mean, &[0.0], &mask, &[0, 0], &d, Some(&[1]), &mut l),
+        len("steered", 2, 1)
+    );
     let none = ModelDims { choices: 0, ..TINY };
     assert_eq!(
-        kernel::sample(&none, &[], &mean, &[0.0], &[], &mut rng, &mut c, &mut d, &mut l),
+        kernel::sample(&none, &[], &mean, &[0.0], &[], &mut rng, &mut c, &mut d, &mut l, &mut ld),
         Err(KernelError::NoChoices)
     );
 }

@@ -126,6 +126,9 @@ pub struct Robot {
     pub v: f32,
     /// Commanded turn rate, rad/s.
     pub w: f32,
+    /// Whether the last drive command moved it (not while serving, parked, or without a goal in
+    /// the paper mode).
+    pub steered: bool,
     /// Held task, if any.
     pub task: Option<usize>,
     /// Current leg of the held task.
@@ -204,6 +207,9 @@ pub struct StepOut<'a> {
     pub terminated: &'a mut [u8],
     /// 1 where the episode was truncated this step (time ran out): `num_envs`.
     pub truncated: &'a mut [u8],
+    /// 1 where the robot's drive command moved it this step, 0 where the simulator ignored the
+    /// command (serving, parked, or without a goal in the paper mode): `agents`.
+    pub steered: &'a mut [u8],
 }
 
 /// Owned output buffers sized for a [`VecEnv`].
@@ -223,6 +229,8 @@ pub struct Buffers {
     pub terminated: Vec<u8>,
     /// See [`StepOut::truncated`].
     pub truncated: Vec<u8>,
+    /// See [`StepOut::steered`].
+    pub steered: Vec<u8>,
 }
 
 impl Buffers {
@@ -237,6 +245,7 @@ impl Buffers {
             terms: vec![0.0; a * N_TERMS],
             terminated: vec![0; dims.num_envs],
             truncated: vec![0; dims.num_envs],
+            steered: vec![0; a],
         }
     }
 
@@ -250,6 +259,7 @@ impl Buffers {
             terms: &mut self.terms,
             terminated: &mut self.terminated,
             truncated: &mut self.truncated,
+            steered: &mut self.steered,
         }
     }
 }
@@ -342,6 +352,7 @@ impl VecEnv {
                         facing: Vector::new(1.0, 0.0),
                         v: 0.0,
                         w: 0.0,
+                        steered: false,
                         task: None,
                         leg: 0,
                         phase: Phase::Idle,
@@ -466,6 +477,7 @@ impl VecEnv {
             ("terms", out.terms.len(), a * N_TERMS),
             ("terminated", out.terminated.len(), d.num_envs),
             ("truncated", out.truncated.len(), d.num_envs),
+            ("steered", out.steered.len(), a),
         ] {
             if got != expected {
                 return Err(EnvError::BufferSize { name, got, expected });
@@ -488,6 +500,7 @@ impl VecEnv {
         out.terms.fill(0.0);
         out.terminated.fill(0);
         out.truncated.fill(0);
+        out.steered.fill(0);
         Ok(())
     }
 
@@ -503,9 +516,12 @@ impl VecEnv {
         }
         let site = self.site.clone();
         self.finished.clear();
-        for (e, env) in self.envs.iter_mut().enumerate() {
+        for (e, (env, steered)) in self.envs.iter_mut().zip(out.steered.chunks_exact_mut(d.n_robots)).enumerate() {
             let trace = self.trace.as_mut().filter(|t| e == 0 && !t.complete);
             pre_step(&site, env, &mut self.physics, &mut self.field_scratch, e, act, trace);
+            for (s, r) in steered.iter_mut().zip(&env.robots) {
+                *s = r.steered as u8;
+            }
         }
         self.contacts.clear();
         self.physics.step(&mut self.contacts);
@@ -596,6 +612,7 @@ fn reset_env(
             facing: Vector::new(heading.cos(), heading.sin()),
             v: 0.0,
             w: 0.0,
+            steered: false,
             task: None,
             leg: 0,
             phase: Phase::Idle,
@@ -701,6 +718,7 @@ fn pre_step(
         match sc.action.mode {
             ActionMode::Drive => {
                 let (v, om) = if serving { (0.0, 0.0) } else { (a0 * sc.robot.max_speed, a1 * sc.robot.max_turn_rate) };
+                r.steered = !serving;
                 r.v = v;
                 r.w = om;
                 physics.drive(e, i, r.heading, v, om, false);
@@ -713,12 +731,14 @@ fn pre_step(
                         let heading = if d.length() > 1e-6 { d.y.atan2(d.x) } else { r.heading };
                         // Never overshoot the goal in one step.
                         let v = (0.5 * (a0 + 1.0) * sc.robot.max_speed).min(d.length() / sc.dt);
+                        r.steered = true;
                         r.v = v;
                         r.w = 0.0;
                         r.heading = heading;
                         physics.drive(e, i, heading, v, 0.0, true);
                     }
                     _ => {
+                        r.steered = false;
                         r.v = 0.0;
                         r.w = 0.0;
                         physics.drive(e, i, r.heading, 0.0, 0.0, false);

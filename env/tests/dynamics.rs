@@ -432,6 +432,7 @@ fn a_robot_with_no_task_left_parks() {
     assert_eq!(sim.buf.terminated[0], 0);
     assert!((sim.env.robot(0, 1).pos - parked).length() < 1e-4, "the deliveryman stands still");
     assert_eq!(sim.env.robot(0, 1).v, 0.0);
+    assert_eq!(&sim.buf.steered[1..], [0, 1], "the parked robot's drive is ignored, the inspector's is not");
     // A robot with work left drives as it is told: 5 steps at full speed.
     close((sim.env.robot(0, 2).pos - inspector).length(), 5.0 * STEP_M, 1e-3, "inspector");
 }

@@ -260,9 +260,11 @@ fn service_time_delays_a() {
     close(sim.term(B, "goal"), 0.75, TOL, "+f");
     assert_eq!(sim.term(B, "logic"), 0.0);
     assert_eq!(sim.env.robot(0, B).phase, Phase::Serving(0.4));
+    assert_eq!(sim.buf.steered[B], 1, "it drove into the goal this step");
     // Step 4: 0.2 s left; step 5: 0 left: done, +a.
     sim.step(&[(w, STOP), (w, STOP), (w, STOP)]);
     assert_eq!(sim.term(B, "logic"), 0.0);
+    assert_eq!(sim.buf.steered[B], 0, "a serving robot's drive command is ignored");
     assert!(matches!(sim.env.robot(0, B).phase, Phase::Serving(s) if (s - 0.2).abs() < TOL));
     sim.step(&[(w, STOP), (w, STOP), (w, STOP)]);
     close(sim.term(B, "logic"), 1.0, TOL, "+a when the service ends");
@@ -400,6 +402,8 @@ fn paper_mode_turns_to_the_goal_and_scales_speed() {
     let mut sim = Sim::new(scenario, 1);
     let w = sim.wait();
     sim.step(&[(w, STOP), (0, [0.0, 0.0]), (w, STOP)]);
+    // The deliveryman took the task this step and drove; the two without a goal cannot move.
+    assert_eq!(&sim.buf.steered[..3], [0, 1, 0]);
     close(sim.term(D, "heading"), 0.026, TOL, "r^h at a = 0");
     close(sim.env.robot(0, D).heading, -std::f32::consts::FRAC_PI_2, 1e-4, "heading turned to the goal");
     close(sim.env.robot(0, D).pos.x, 0.7, 1e-4, "straight down");

@@ -62,9 +62,54 @@ pub fn log_prob(u: f64, mu: f64, log_sigma: f64) -> f64 {
     log_prob_grad(u, mu, log_sigma).0
 }
 
+/// The mean of the executed command clip(u, ±[`LIMIT`]) for u ~ N(μ, σ²): the policy's expected
+/// drive, what a deterministic run executes. It is clip(μ) when σ is small; where σ is large the
+/// policy acts through how often it saturates, and the expected command follows those odds
+/// (μ = 0.5, σ = 3: the command saturates at +1 in 43% and at −1 in 31% of the steps, an expected 0.13), which
+/// clip(μ) = 0.5 does not.
+pub fn executed_mean(mu: f64, log_sigma: f64) -> f64 {
+    let sigma = log_sigma.exp();
+    let limit = LIMIT as f64;
+    if !sigma.is_finite() || sigma <= 1e-12 {
+        return mu.clamp(-limit, limit);
+    }
+    let cdf = |w: f64| 0.5 * libm::erfc(-w * FRAC_1_SQRT_2);
+    let pdf = |w: f64| (-0.5 * w * w - HALF_LN_TAU).exp();
+    let (lo, hi) = ((-limit - mu) / sigma, (limit - mu) / sigma);
+    let (below, above) = (cdf(lo), 1.0 - cdf(hi));
+    // E[u; −1 < u < 1] = μ·P(inside) + σ·(φ(lo) − φ(hi)).
+    let inside = mu * (1.0 - below - above) + sigma * (pdf(lo) - pdf(hi));
+    (limit * (above - below) + inside).clamp(-limit, limit)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_executed_mean_is_the_mean_of_the_clipped_command() {
+        assert!(executed_mean(0.0, 1.0).abs() < 1e-15);
+        assert!((executed_mean(0.3, -30.0) - 0.3).abs() < 1e-12, "σ → 0: the mean itself");
+        assert!((executed_mean(4.0, -30.0) - 1.0).abs() < 1e-12, "σ → 0: the clipped mean");
+        assert!((executed_mean(-0.7, 1.0) + executed_mean(0.7, 1.0)).abs() < 1e-12, "odd in μ");
+        assert!(executed_mean(40.0, 0.0) > 1.0 - 1e-12);
+        // Against a quadrature of clip(u)·N(u; μ, σ²) (midpoint rule over ±12σ).
+        for (mu, ls) in [(0.5f64, 3f64.ln()), (-0.2, -0.5), (1.7, 0.4), (0.9, 1.2)] {
+            let sigma = ls.exp();
+            let n = 200_000;
+            let h = 24.0 * sigma / n as f64;
+            let mut sum = 0.0;
+            for k in 0..n {
+                let u = mu - 12.0 * sigma + (k as f64 + 0.5) * h;
+                let z = (u - mu) / sigma;
+                sum += u.clamp(-1.0, 1.0) * (-0.5 * z * z - HALF_LN_TAU).exp() / sigma * h;
+            }
+            let got = executed_mean(mu, ls);
+            assert!((got - sum).abs() < 1e-6, "μ {mu}, σ {sigma}: {got} vs {sum}");
+        }
+        // The example of the doc comment.
+        assert!((executed_mean(0.5, 3f64.ln()) - 0.13).abs() < 0.005, "{}", executed_mean(0.5, 3f64.ln()));
+    }
 
     #[test]
     fn inside_the_range_it_is_the_gaussian_density() {

@@ -16,6 +16,7 @@
 //! | `done` | T×E | terminated after the step, 0/1 |
 //! | `truncated` | T×E | truncated after the step, 0/1 |
 //! | `policy_version` | T | weights version that acted at the step |
+//! | `steered` | T×E×R | 1 where the drive command moved the robot, 0 where the simulator ignored it (serving, parked, no goal) |
 //! | `next_state` | E×R×state | critic input after step T (the GAE bootstrap's) |
 //!
 //! No values: the learner computes them with its current critic (from `state` and `next_state`),
@@ -132,13 +133,18 @@ pub enum Field {
     Truncated,
     /// Policy version per step, T.
     PolicyVersion,
+    /// Whether the drive command took effect, T×E×R (0/1). Where it did not (the robot was
+    /// serving, parked, or had no goal in the paper mode), the drive is no part of the action:
+    /// `logp` holds the task choice's log-probability alone and the learner leaves the drive
+    /// out of the ratio and the gradient.
+    Steered,
     /// Critic inputs after the last step, E×R×state.
     NextState,
 }
 
 impl Field {
     /// Every field, in payload order.
-    pub const ALL: [Field; 11] = [
+    pub const ALL: [Field; 12] = [
         Field::Obs,
         Field::State,
         Field::Mask,
@@ -149,6 +155,7 @@ impl Field {
         Field::Done,
         Field::Truncated,
         Field::PolicyVersion,
+        Field::Steered,
         Field::NextState,
     ];
 
@@ -165,6 +172,7 @@ impl Field {
             Field::Done => "done",
             Field::Truncated => "truncated",
             Field::PolicyVersion => "policy_version",
+            Field::Steered => "steered",
             Field::NextState => "next_state",
         }
     }
@@ -182,11 +190,11 @@ pub const MAX_CHUNK_FLOATS: usize = 1 << 30;
 pub struct RolloutLayout {
     dims: RolloutDims,
     /// Rows (steps) of each field: T, or 1 for `next_state`.
-    rows: [usize; 11],
+    rows: [usize; 12],
     /// Elements per row of each field.
-    per_row: [usize; 11],
+    per_row: [usize; 12],
     /// Start of each field, and the total at the end.
-    offsets: [usize; 12],
+    offsets: [usize; 13],
 }
 
 impl RolloutLayout {
@@ -206,7 +214,7 @@ impl RolloutLayout {
                 Field::Obs => (t, er * d(dims.obs)),
                 Field::State => (t, er * d(dims.state)),
                 Field::Mask => (t, er * d(dims.choices)),
-                Field::Choice | Field::LogProb | Field::Reward => (t, er),
+                Field::Choice | Field::LogProb | Field::Reward | Field::Steered => (t, er),
                 Field::Drive => (t, er * d(dims.drive)),
                 Field::Done | Field::Truncated => (t, e),
                 Field::PolicyVersion => (t, 1),
@@ -214,9 +222,9 @@ impl RolloutLayout {
             }
         };
         let mut total: u64 = 0;
-        let mut rows = [0; 11];
-        let mut per_row = [0; 11];
-        let mut offsets = [0; 12];
+        let mut rows = [0; 12];
+        let mut per_row = [0; 12];
+        let mut offsets = [0; 13];
         for f in Field::ALL {
             let (nr, np) = rows_per(f);
             offsets[f.index()] = total as usize;
@@ -229,7 +237,7 @@ impl RolloutLayout {
             rows[f.index()] = nr as usize;
             per_row[f.index()] = np as usize;
         }
-        offsets[11] = total as usize;
+        offsets[12] = total as usize;
         Ok(Self { dims, rows, per_row, offsets })
     }
 
@@ -240,7 +248,7 @@ impl RolloutLayout {
 
     /// Floats in the payload.
     pub fn len(&self) -> usize {
-        self.offsets[11]
+        self.offsets[12]
     }
 
     /// Whether the payload is empty (never, for valid dims).
@@ -314,6 +322,7 @@ impl RolloutLayout {
             done: take(Field::Done),
             truncated: take(Field::Truncated),
             policy_version: take(Field::PolicyVersion),
+            steered: take(Field::Steered),
             next_state: take(Field::NextState),
         }
     }
@@ -339,6 +348,7 @@ impl RolloutLayout {
             done: take(Field::Done),
             truncated: take(Field::Truncated),
             policy_version: take(Field::PolicyVersion),
+            steered: take(Field::Steered),
             next_state: take(Field::NextState),
         }
     }
@@ -389,6 +399,7 @@ pub struct RolloutArrays<'a> {
     pub done: &'a [f32],
     pub truncated: &'a [f32],
     pub policy_version: &'a [f32],
+    pub steered: &'a [f32],
     pub next_state: &'a [f32],
 }
 
@@ -407,6 +418,7 @@ pub struct RolloutArraysMut<'a> {
     pub done: &'a mut [f32],
     pub truncated: &'a mut [f32],
     pub policy_version: &'a mut [f32],
+    pub steered: &'a mut [f32],
     pub next_state: &'a mut [f32],
 }
 
@@ -425,6 +437,7 @@ pub struct StepMut<'s> {
     pub done: &'s mut [f32],
     pub truncated: &'s mut [f32],
     pub policy_version: &'s mut f32,
+    pub steered: &'s mut [f32],
 }
 
 impl RolloutArraysMut<'_> {
@@ -446,6 +459,7 @@ impl RolloutArraysMut<'_> {
             done: &mut self.done[at(Field::Done)],
             truncated: &mut self.truncated[at(Field::Truncated)],
             policy_version: &mut self.policy_version[t],
+            steered: &mut self.steered[at(Field::Steered)],
         }
     }
 }
@@ -1091,7 +1105,7 @@ mod tests {
     fn layout_offsets_by_hand() {
         let l = RolloutLayout::new(small()).unwrap();
         // T=2, E=3, R=2: E·R = 6, T·E·R = 12.
-        let expect: [(Field, usize, usize); 11] = [
+        let expect: [(Field, usize, usize); 12] = [
             (Field::Obs, 0, 60),            // 12·5
             (Field::State, 60, 84),         // 12·7
             (Field::Mask, 144, 48),         // 12·4
@@ -1102,13 +1116,14 @@ mod tests {
             (Field::Done, 252, 6),          // T·E
             (Field::Truncated, 258, 6),     // T·E
             (Field::PolicyVersion, 264, 2), // T
-            (Field::NextState, 266, 42),    // E·R·7
+            (Field::Steered, 266, 12),      // 12
+            (Field::NextState, 278, 42),    // E·R·7
         ];
         for (f, off, len) in expect {
             assert_eq!(l.range(f), off..off + len, "{}", f.name());
         }
-        assert_eq!(l.len(), 308);
-        assert_eq!(l.bytes(), 308 * 4);
+        assert_eq!(l.len(), 320);
+        assert_eq!(l.bytes(), 320 * 4);
         assert_eq!(l.per_step(Field::Obs), 30);
         assert_eq!(l.step_range(Field::Obs, 1), 30..60);
         assert_eq!(l.step_range(Field::Done, 1), 255..258);
@@ -1145,6 +1160,7 @@ mod tests {
                 Field::Done => a.done,
                 Field::Truncated => a.truncated,
                 Field::PolicyVersion => a.policy_version,
+                Field::Steered => a.steered,
                 Field::NextState => a.next_state,
             };
             assert_eq!(got, &buf[l.range(f)], "{}", f.name());

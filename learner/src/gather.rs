@@ -199,6 +199,7 @@ pub fn check_chunk(a: &RolloutArrays<'_>, h: &ChunkHeader) -> Result<(), Invalid
         a.done,
         a.truncated,
         a.policy_version,
+        a.steered,
         a.next_state,
     ];
     for x in all {
@@ -211,6 +212,9 @@ pub fn check_chunk(a: &RolloutArrays<'_>, h: &ChunkHeader) -> Result<(), Invalid
     }
     if !a.done.iter().chain(a.truncated).all(|&f| flag(f)) {
         return Err(Invalid::Action("done/truncated"));
+    }
+    if !a.steered.iter().all(|&f| flag(f)) {
+        return Err(Invalid::Action("steered"));
     }
     let c = h.dims.choices as usize;
     for (row, &ch) in a.choice.iter().enumerate() {
@@ -247,6 +251,7 @@ pub fn empty_batch(d: &RolloutDims, chunks: usize) -> Batch {
         mask: vec![0; n * c],
         task: vec![0; n],
         drive: vec![0.0; n * dr],
+        steered: vec![false; n],
         logp: vec![0.0; n],
         reward: vec![0.0; n],
         done: vec![false; n],
@@ -276,6 +281,9 @@ pub fn fill_batch(b: &mut Batch, k: usize, chunks: usize, a: &RolloutArrays<'_>,
             *dst = ch as u32;
         }
         b.drive[row0 * dr..(row0 + per) * dr].copy_from_slice(&a.drive[src * dr..(src + per) * dr]);
+        for (dst, &f) in b.steered[row0..row0 + per].iter_mut().zip(&a.steered[src..src + per]) {
+            *dst = f != 0.0;
+        }
         b.logp[row0..row0 + per].copy_from_slice(&a.logp[src..src + per]);
         b.reward[row0..row0 + per].copy_from_slice(&a.reward[src..src + per]);
         let version = a.policy_version[t] as u64;
@@ -371,7 +379,7 @@ mod tests {
         good(&mut buf);
         assert_eq!(check_chunk(&layout.arrays(&buf), &h), Ok(()));
         type Spoil = fn(&mut sitecrew_ipc_schema::RolloutArraysMut<'_>);
-        let cases: [(Spoil, Invalid); 9] = [
+        let cases: [(Spoil, Invalid); 11] = [
             (|a| a.state[0] = f32::NAN, Invalid::NonFinite),
             (|a| a.reward[3] = f32::INFINITY, Invalid::NonFinite),
             (|a| a.choice[1] = 3.0, Invalid::Action("choice")),
@@ -379,6 +387,8 @@ mod tests {
             (|a| a.choice[1] = 0.5, Invalid::Action("choice")),
             (|a| a.mask[3 + 2] = 0.0, Invalid::Action("choice (masked)")),
             (|a| a.truncated[1] = 2.0, Invalid::Action("done/truncated")),
+            (|a| a.steered[2] = 0.5, Invalid::Action("steered")),
+            (|a| a.steered[0] = f32::NAN, Invalid::NonFinite),
             (|a| a.policy_version[1] = 6.0, Invalid::Version("policy_version")),
             (|a| a.policy_version[0] = 4.5, Invalid::Version("policy_version")),
         ];
@@ -399,6 +409,7 @@ mod tests {
             let a = layout.arrays_mut(&mut buf);
             a.truncated[2] = 1.0;
             a.done[2 * 2 + 1] = 1.0;
+            a.steered[3] = 1.0;
             for (i, s) in a.state.iter_mut().enumerate() {
                 *s = i as f32;
             }
@@ -408,6 +419,7 @@ mod tests {
         // Rows are time-major: row = t·2 + env.
         assert_eq!(b.done, [false, false, true, false, false, true]);
         assert_eq!(b.truncated, [false, false, true, false, false, false]);
+        assert_eq!(b.steered, [false, false, false, true, false, false]);
         // next_state is the following step's state, not rewritten at the timeout.
         assert_eq!(&b.next_state[2 * 2..3 * 2], &b.state[4 * 2..5 * 2]);
         // GAE: the timed-out row's return is its reward alone, whatever the critic says next.

@@ -4,8 +4,9 @@
 //!
 //! It **receives** a [`ppo::Batch`]: `samples_per_update` (the paper's T^th) time-major rollout
 //! samples from the actors — per robot-step the observation, the centralized state before and after
-//! the step, the action mask, the sampled task choice and drive action, their log-probability under
-//! the behaviour policy, the reward, termination/truncation flags and the policy version that acted.
+//! the step, the action mask, the sampled task choice and drive action, whether the drive moved the
+//! robot, their log-probability under the behaviour policy, the reward, termination/truncation
+//! flags and the policy version that acted.
 //! It **produces** new weights (the flat `[f32]` of a weights message, in
 //! [`sitecrew_ipc_schema::ModelDims::tensors`] order, via [`model::Policy::to_flat`]), per-update
 //! statistics ([`ppo::UpdateStats`]) and resumable checkpoints ([`checkpoint`]: one safetensors

@@ -82,8 +82,12 @@ const LN_2PI: f64 = 1.837_877_066_409_345_5;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
-    /// Adam learning rate (actor and critic).
+    /// Adam learning rate (actor and critic), at the start of the run.
     pub lr: f64,
+    /// Anneal the learning rate linearly from `lr` to 0 over the run's budget (time, updates or
+    /// samples; [`Ppo::set_lr_scale`]), as CleanRL's PPO does: late updates refine the policy
+    /// instead of moving it as far as early ones.
+    pub anneal_lr: bool,
     /// Adam epsilon.
     pub adam_eps: f32,
     /// PPO ratio clip ε.
@@ -122,6 +126,7 @@ impl Default for PpoConfig {
     fn default() -> Self {
         Self {
             lr: 5e-4,
+            anneal_lr: true,
             adam_eps: 1e-5,
             clip: 0.2,
             value_clip: Some(0.2),
@@ -222,7 +227,10 @@ pub struct Batch {
     pub task: Vec<u32>,
     /// Sampled drive action, unsquashed (before the env's clip to [-1, 1]) `[n × drive]`.
     pub drive: Vec<f32>,
-    /// Joint log-probability of (task, drive) under the behaviour policy `[n]`.
+    /// Whether the drive moved the robot `[n]`: where it did not (serving, parked), the drive is
+    /// no part of the action, and `logp` is the task choice's alone.
+    pub steered: Vec<bool>,
+    /// Joint log-probability of (task, drive where steered) under the behaviour policy `[n]`.
     pub logp: Vec<f32>,
     /// Reward `[n]`.
     pub reward: Vec<f32>,
@@ -256,6 +264,7 @@ impl Batch {
             ("mask", self.mask.len(), n * c),
             ("task", self.task.len(), n),
             ("drive", self.drive.len(), n * d),
+            ("steered", self.steered.len(), n),
             ("logp", self.logp.len(), n),
             ("reward", self.reward.len(), n),
             ("done", self.done.len(), n),
@@ -472,6 +481,8 @@ pub struct HeadTargets<'a> {
     pub task: &'a [u32],
     /// Taken drive actions `[m × drive]`.
     pub drive: &'a [f32],
+    /// Whether the drive moved the robot `[m]`; where not, the drive is left out of log π.
+    pub steered: &'a [bool],
     /// Behaviour log-probabilities `[m]`.
     pub old_logp: &'a [f32],
     /// (Normalized) advantages `[m]`.
@@ -520,7 +531,8 @@ pub struct HeadGrads {
 
 /// The PPO loss of one minibatch and its gradient with respect to the network outputs.
 ///
-/// Per row j (m rows, means carry 1/m): log π = log p_k + log N(a; μ, σ); r = exp(log π − log π_old);
+/// Per row j (m rows, means carry 1/m): log π = log p_k + s_j log N(a; μ, σ), s_j = 1 where the
+/// drive moved the robot (`steered`) and 0 where the simulator ignored it; r = exp(log π − log π_old);
 /// * surrogate: ∂/∂log π of −min(rA, clip(r)A) is −rA where the unclipped term is the minimum, else 0;
 ///   ∂log p_k/∂z_i = 1[i = k] − p_i; ∂log N/∂μ_d = u_d/σ_d, ∂log N/∂log σ_d = u_d² − 1 (u = (a − μ)/σ);
 /// * entropy bonus −β H_cat on the task choice: ∂H_cat/∂z_i = −p_i (log p_i + H_cat) (none on
@@ -568,7 +580,7 @@ fn total_loss(cfg: &PpoConfig, parts: &LossParts) -> f64 {
 /// The policy part of [`ppo_head`] (surrogate and entropy bonus) on the actor's fused head output
 /// `heads [m × (choices + drive)]` (per row the raw logits, then the drive mean; `choices` = `c`).
 /// Returns the parts (`value_loss` and `total` left 0), ∂L/∂heads in the same layout, and
-/// ∂L/∂log_std. Reads `mask`, `task`, `drive`, `old_logp` and `adv` of `tgt`.
+/// ∂L/∂log_std. Reads `mask`, `task`, `drive`, `steered`, `old_logp` and `adv` of `tgt`.
 ///
 /// # Panics
 /// If the slices disagree on `m`, or a task choice is ≥ `c` ([`Ppo::update`] validates first).
@@ -601,9 +613,13 @@ pub fn policy_head(
         let a = &tgt.drive[j * d..(j + 1) * d];
         let mut logp_drive = 0.0;
         for q in 0..d {
-            let (lp, d_mu, d_ls) = drive::log_prob_grad(a[q] as f64, mu[q] as f64, log_sigma[q]);
-            logp_drive += lp;
-            d_drive[q] = (d_mu, d_ls);
+            d_drive[q] = if tgt.steered[j] {
+                let (lp, d_mu, d_ls) = drive::log_prob_grad(a[q] as f64, mu[q] as f64, log_sigma[q]);
+                logp_drive += lp;
+                (d_mu, d_ls)
+            } else {
+                (0.0, 0.0)
+            };
         }
         let logp = logp_cat[k] + logp_drive;
         let logratio = logp - tgt.old_logp[j] as f64;
@@ -846,6 +862,8 @@ pub struct UpdateStats {
     pub value_norm_std: f32,
     /// Policy version after the update.
     pub version: u64,
+    /// Adam's learning rate in this update.
+    pub lr: f64,
     /// Wall time of the whole update.
     pub time_total_ms: f64,
     /// … spent before the first minibatch (validation, critic passes, GAE, normalizations).
@@ -870,6 +888,8 @@ pub struct Ppo {
     value_norm: ValueNorm,
     version: u64,
     seed: u64,
+    /// Factor on `config.lr` for the next updates (1 unless annealed).
+    lr_scale: f64,
 }
 
 /// Adam's β₁ (burn's default, set explicitly so a checkpoint can record it).
@@ -962,11 +982,24 @@ impl Ppo {
         let policy = Policy::new(&dims, seed, &device);
         let optim = Self::adam(&config);
         let value_norm = ValueNorm::new(config.value_norm_beta);
-        Ok(Self { config, dims, device, policy, optim, value_norm, version: 0, seed })
+        Ok(Self { config, dims, device, policy, optim, value_norm, version: 0, seed, lr_scale: 1.0 })
     }
 
     fn adam(config: &PpoConfig) -> ModuleOptimizer {
         AdamConfig::new().with_beta_1(ADAM_BETA_1).with_beta_2(ADAM_BETA_2).with_epsilon(config.adam_eps).init()
+    }
+
+    /// Sets the factor on `config.lr` of the next updates, clamped to [0, 1]; with `anneal_lr`
+    /// off it stays 1. The learner passes the share of the run's budget left.
+    pub fn set_lr_scale(&mut self, scale: f64) {
+        if self.config.anneal_lr {
+            self.lr_scale = if scale.is_finite() { scale.clamp(0.0, 1.0) } else { 1.0 };
+        }
+    }
+
+    /// The learning rate of the next update.
+    pub fn lr(&self) -> f64 {
+        self.config.lr * self.lr_scale
     }
 
     /// The policy (autodiff parameters; use [`Policy::forward`] or `policy().valid()` for inference).
@@ -1035,10 +1068,11 @@ impl Ppo {
         let t_start = Instant::now();
         batch.validate(&self.dims)?;
         let cfg = self.config.clone();
+        let lr = self.lr();
         let n = batch.len();
         let (o, s, c, d) =
             (self.dims.obs as usize, self.dims.state as usize, self.dims.choices as usize, self.dims.drive as usize);
-        let mut stats = UpdateStats::default();
+        let mut stats = UpdateStats { lr, ..UpdateStats::default() };
 
         // Policy lag: keep samples at most `max_lag` versions old.
         let mut lag_sum = 0u64;
@@ -1152,11 +1186,12 @@ impl Ppo {
                     let obs = gather_tensor_ones(&batch.obs, o, idx, &self.device);
                     let (mask, task) = (gather(&batch.mask, c, idx), gather(&batch.task, 1, idx));
                     let (drive, old_logp) = (gather(&batch.drive, d, idx), gather(&batch.logp, 1, idx));
-                    let adv_mb = gather(&adv, 1, idx);
+                    let (steered, adv_mb) = (gather(&batch.steered, 1, idx), gather(&adv, 1, idx));
                     let tgt = HeadTargets {
                         mask: &mask,
                         task: &task,
                         drive: &drive,
+                        steered: &steered,
                         old_logp: &old_logp,
                         adv: &adv_mb,
                         ret: &[],
@@ -1181,7 +1216,7 @@ impl Ppo {
                     if cfg.max_grad_norm.is_some_and(|max| norms.0 > max) {
                         clipped += 1;
                     }
-                    self.policy = self.optim.step(cfg.lr, self.policy.clone(), grads);
+                    self.policy = self.optim.step(lr, self.policy.clone(), grads);
                     if let Some(max) = cfg.max_log_std {
                         self.policy.actor.log_std = self.policy.actor.log_std.clone().map(|t| {
                             let grad = t.is_require_grad();
@@ -1371,6 +1406,7 @@ impl Ppo {
             value_norm: meta.value_norm.clone(),
             version: meta.policy_version,
             seed: meta.rng_seed,
+            lr_scale: 1.0,
         };
         if !ppo.adam_state()?.bitwise_eq(&ckpt.adam) {
             return Err(LearnerError::State("burn's Adam did not take the checkpoint's moments back exactly".into()));
@@ -1510,7 +1546,23 @@ pub fn synthetic_batch(dims: &ModelDims, steps: usize, envs: usize, seed: u64) -
     let logp = (0..n).map(|_| rng.random_range(-4.0..-1.0)).collect();
     let done = (0..n).map(|_| rng.random_range(0..100) == 0).collect();
     let truncated = (0..n).map(|_| rng.random_range(0..200) == 0).collect();
-    Batch { steps, envs, obs, state, next_state, mask, task, drive, logp, reward, done, truncated, version: vec![0; n] }
+    let steered = (0..n).map(|_| rng.random_range(0..3) != 0).collect();
+    Batch {
+        steps,
+        envs,
+        obs,
+        state,
+        next_state,
+        mask,
+        task,
+        drive,
+        steered,
+        logp,
+        reward,
+        done,
+        truncated,
+        version: vec![0; n],
+    }
 }
 
 /// Times [`Ppo::update`] on a synthetic batch of `batch` rows: one warm-up update, then `runs` timed
@@ -1623,9 +1675,9 @@ mod tests {
     }
 
     /// The tensor-op formulation of the loss, for burn's autodiff to differentiate.
-    fn reference_loss(cfg: &PpoConfig, t: [Tensor<2>; 10], log_std: Tensor<1>) -> Tensor<1> {
+    fn reference_loss(cfg: &PpoConfig, t: [Tensor<2>; 11], log_std: Tensor<1>) -> Tensor<1> {
         use burn::tensor::activation::log_softmax;
-        let [logits, mask_add, onehot, mean, drive, value, old_logp, adv, ret, old_v] = t;
+        let [logits, mask_add, onehot, mean, drive, steered, value, old_logp, adv, ret, old_v] = t;
         let lp = log_softmax(logits + mask_add, 1);
         let logp_task = (lp.clone() * onehot).sum_dim(1);
         let ent_cat = (lp.clone().exp() * lp).sum_dim(1).neg();
@@ -1640,7 +1692,7 @@ mod tests {
             |w: Tensor<2>| (w.mul_scalar(std::f64::consts::FRAC_1_SQRT_2).erf().add_scalar(1.0).mul_scalar(0.5)).log();
         let above = log_ndtr((mean.clone().sub_scalar(1.0)) * inv_sigma.clone());
         let below = log_ndtr((mean.neg().sub_scalar(1.0)) * inv_sigma);
-        let logp_drive = density.mask_where(upper, above).mask_where(lower, below).sum_dim(1);
+        let logp_drive = density.mask_where(upper, above).mask_where(lower, below).sum_dim(1) * steered;
         let ratio = (logp_task + logp_drive - old_logp).exp();
         let s1 = ratio.clone() * adv.clone();
         let s2 = ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip) * adv;
@@ -1676,11 +1728,14 @@ mod tests {
         let old_logp = r(-4.0, -1.0, m);
         let mask: Vec<u8> = (0..m * c).map(|i| u8::from(i % c != (i / c) % c || i / c == 0)).collect();
         let task: Vec<u32> = (0..m).map(|j| (0..c).find(|&k| mask[j * c + k] != 0).unwrap_or(0) as u32).collect();
+        // Rows 1 and 4 did not steer: their drive is no part of log π.
+        let steered: Vec<bool> = (0..m).map(|j| j % 3 != 1).collect();
         let out = HeadOutputs { logits: &logits, mean: &mean, log_std: &log_std, value: &value };
         let tgt = HeadTargets {
             mask: &mask,
             task: &task,
             drive: &drive,
+            steered: &steered,
             old_logp: &old_logp,
             adv: &adv,
             ret: &ret,
@@ -1705,6 +1760,7 @@ mod tests {
                 cst(onehot, c),
                 tm.clone(),
                 cst(drive.clone(), d),
+                cst(steered.iter().map(|&s| f32::from(u8::from(s))).collect(), 1),
                 tv.clone(),
                 cst(old_logp.clone(), 1),
                 cst(adv.clone(), 1),
@@ -1820,6 +1876,7 @@ mod tests {
                 mask: &b.mask,
                 task: &b.task,
                 drive: &b.drive,
+                steered: &b.steered,
                 old_logp: &logp,
                 adv: &adv,
                 ret: &zeros,
@@ -1836,6 +1893,9 @@ mod tests {
         let mx = l.iter().cloned().fold(f32::MIN, f32::max);
         let lse = mx + l.iter().map(|x| (x - mx).exp()).sum::<f32>().ln();
         let mut lp = l[b.task[i] as usize] - lse;
+        if !b.steered[i] {
+            return lp;
+        }
         for k in 0..d {
             lp += drive::log_prob(b.drive[i * d + k] as f64, out.drive_mean[i * d + k] as f64, out.log_std[k] as f64)
                 as f32;
@@ -1949,6 +2009,7 @@ mod tests {
                 mask,
                 done: vec![true; n],
                 truncated: vec![false; n],
+                steered: vec![true; n],
                 version: vec![ppo.version(); n],
                 ..Batch::default()
             };

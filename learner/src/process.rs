@@ -121,6 +121,47 @@ pub struct LearnerArgs {
     /// With `--sink`: publish the weights again as a new version every this many milliseconds.
     #[arg(long, hide = true)]
     pub publish_every_ms: Option<f64>,
+    /// The end of the run's time budget (unix milliseconds). With `anneal_lr` the learning rate
+    /// falls linearly from `lr` at this learner's start to 0 then.
+    #[arg(long)]
+    pub anneal_until_unix_ms: Option<u64>,
+    /// The run's update budget (the `update` count of `metrics.jsonl`), annealed to like
+    /// `--anneal-until-unix-ms`.
+    #[arg(long)]
+    pub anneal_until_update: Option<u64>,
+    /// The run's sample budget (the `samples` count of `metrics.jsonl`), annealed to like
+    /// `--anneal-until-unix-ms`.
+    #[arg(long)]
+    pub anneal_until_samples: Option<u64>,
+}
+
+/// The share of the run's budget left, for the learning rate's annealing: the smallest share
+/// left of each budget given (time, updates, samples), each counted from where this learner
+/// started; 1 without a budget.
+#[derive(Debug, Clone, Copy)]
+struct BudgetLeft {
+    /// `(start, end)` of each budget: unix ms, updates, samples.
+    spans: [Option<(f64, f64)>; 3],
+}
+
+impl BudgetLeft {
+    /// Budgets ending at `ends` and counted from `starts` (unix ms, updates, samples).
+    fn new(starts: [u64; 3], ends: [Option<u64>; 3]) -> Self {
+        let span = |k: usize| ends[k].map(|e| (starts[k] as f64, e as f64));
+        Self { spans: [span(0), span(1), span(2)] }
+    }
+
+    /// The share left at `now` = (unix ms, updates, samples), in [0, 1].
+    fn at(&self, now: [u64; 3]) -> f64 {
+        let mut left: f64 = 1.0;
+        for (span, now) in self.spans.iter().zip(now) {
+            if let Some((start, end)) = *span {
+                let share = if end > start { (end - now as f64) / (end - start) } else { 0.0 };
+                left = left.min(share.clamp(0.0, 1.0));
+            }
+        }
+        left
+    }
 }
 
 /// A rolling window of finished episodes, for the metrics line.
@@ -250,6 +291,10 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     // PPO updates done in this run (the policy version also counts swaps and restarts).
     let mut updates = restored.updates;
     let mut last_lag = (0u64, 0u64);
+    let budget_left = BudgetLeft::new(
+        [status::unix_ns() / 1_000_000, updates, samples_total],
+        [args.anneal_until_unix_ms, args.anneal_until_update, args.anneal_until_samples],
+    );
     tracing::info!(run = %args.run, chunks_per_update, "learner ready");
     'outer: loop {
         // Gather. iceoryx2 hands out the chunks of the first connection that has data, so a fast
@@ -344,6 +389,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         acct.used += filled as u64;
         filled = 0;
         let update_start = Instant::now();
+        ppo.set_lr_scale(budget_left.at([status::unix_ns() / 1_000_000, updates, samples_total]));
         let stats = ppo.update(&batch)?;
         let update_s = update_start.elapsed().as_secs_f64();
         weights.publish(ppo.version(), &ppo.weights()).map_err(ipc)?;
@@ -681,5 +727,23 @@ fn counters(
         chunks,
         held_chunks: held as u64,
         seqs: seqs.entries(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::BudgetLeft;
+
+    #[test]
+    fn the_share_left_is_the_smallest_of_the_budgets() {
+        assert_eq!(BudgetLeft::new([0; 3], [None; 3]).at([5, 5, 5]), 1.0, "no budget: no annealing");
+        // 10 s of time from t = 1000 ms, 100 updates from update 20 (a resumed run).
+        let b = BudgetLeft::new([1000, 20, 0], [Some(11_000), Some(120), None]);
+        assert_eq!(b.at([1000, 20, 7]), 1.0);
+        assert_eq!(b.at([6000, 30, 7]), 0.5, "time is half spent, updates only a tenth");
+        assert_eq!(b.at([2000, 95, 7]), 0.25, "updates three quarters spent");
+        assert_eq!(b.at([20_000, 200, 7]), 0.0, "past the end: 0, not negative");
+        // A budget already spent when the learner starts.
+        assert_eq!(BudgetLeft::new([50, 0, 0], [Some(40), None, None]).at([60, 0, 0]), 0.0);
     }
 }

@@ -43,6 +43,9 @@ fn args(run: &str, dir: &Path, resume: Option<PathBuf>) -> LearnerArgs {
         min_version: 0,
         sink: false,
         publish_every_ms: None,
+        anneal_until_unix_ms: None,
+        anneal_until_update: None,
+        anneal_until_samples: None,
     }
 }
 

@@ -1,6 +1,7 @@
 //! A learned policy loaded from a training checkpoint, acting through the actor's inference kernel
 //! (the same code the actor processes run), in deterministic mode: the most likely task choice
-//! and the mean drive command.
+//! and the expected executed drive command (the mean of the clipped Gaussian,
+//! `ipc_schema::drive::executed_mean`).
 
 use std::path::Path;
 

@@ -32,7 +32,7 @@ pub struct RenderArgs {
     #[arg(long, conflicts_with = "checkpoint")]
     policy: Option<String>,
     /// A training checkpoint (`runs/<run>/latest.safetensors`): draw an episode of its learned policy
-    /// (deterministic: the most likely task choice and the mean drive command).
+    /// (deterministic: the most likely task choice and the expected executed drive command).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Embedded scenario name or path to a scenario TOML file (default: the checkpoint's run's

@@ -463,6 +463,19 @@ impl Supervisor {
         if self.max_version > 0 {
             a.extend(["--min-version".into(), s(&(self.max_version + 1))]);
         }
+        // The budgets the learning rate is annealed over (`anneal_lr`); a restarted learner
+        // anneals over what is left of them.
+        let b = &self.cfg.budget;
+        if let Some(m) = b.minutes {
+            let end = self.started_unix_ms + (m * 60_000.0) as u64;
+            a.extend(["--anneal-until-unix-ms".into(), s(&end)]);
+        }
+        if let Some(u) = b.updates {
+            a.extend(["--anneal-until-update".into(), s(&u)]);
+        }
+        if let Some(n) = b.samples {
+            a.extend(["--anneal-until-samples".into(), s(&n)]);
+        }
         a
     }
 
