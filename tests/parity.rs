@@ -8,7 +8,7 @@ use rand_pcg::Pcg64Mcg;
 use sitecrew_actor::kernel::{self, Scratch};
 use sitecrew_actor::process::{critic_inputs, dims_for};
 use sitecrew_env::{Actions, Buffers, Scenario, VecEnv};
-use sitecrew_ipc_schema::drive;
+use sitecrew_ipc_schema::{Tensor, drive};
 use sitecrew_learner::model::Policy;
 use sitecrew_learner::ppo::masked_categorical;
 
@@ -46,7 +46,7 @@ fn actor_kernel_matches_the_learner_model() {
         let mut scratch = Scratch::new();
         let (mut logits, mut mean) = (vec![0.0; n * c], vec![0.0; n * dr]);
         kernel::forward(&dims, &w, &buf.obs, n, &mut scratch, &mut logits, &mut mean).unwrap();
-        let log_std = &w[dims.tensors()[8].range()];
+        let log_std = &w[dims.tensor(Tensor::LogStd).range()];
         for (&ours, &theirs) in log_std.iter().zip(&learner.log_std) {
             close(ours as f64, theirs as f64, "log_std");
         }

@@ -11,7 +11,7 @@ use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_m
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use sitecrew_actor::kernel::{self, Isa, Scratch, reference};
-use sitecrew_ipc_schema::ModelDims;
+use sitecrew_ipc_schema::{ModelDims, Tensor};
 
 const DIMS: ModelDims = ModelDims { obs: 78, state: 55, hidden: 64, choices: 5, drive: 2 };
 const N: usize = 768;
@@ -50,7 +50,7 @@ impl Batch {
     }
 
     fn log_std(&self) -> &[f32] {
-        &self.weights[DIMS.tensors()[8].range()]
+        &self.weights[DIMS.tensor(Tensor::LogStd).range()]
     }
 }
 

@@ -31,10 +31,10 @@ use rand_pcg::Pcg64Mcg;
 use sitecrew_env::{Actions, EndReason, EpisodeMetrics, N_TERMS, Scenario, StepOut, VecEnv};
 use sitecrew_ipc_schema::rollout::RolloutArraysMut;
 use sitecrew_ipc_schema::stats::{END_COLLISION, END_DONE, END_TIMEOUT};
-use sitecrew_ipc_schema::weights::unix_ns;
+use sitecrew_ipc_schema::unix_ns;
 use sitecrew_ipc_schema::{
     Command, ControlSubscriber, EpisodePublisher, EpisodeStat, IpcContext, IpcError, MAX_ROBOTS, MAX_TERMS, ModelDims,
-    RolloutDims, RolloutPublisher, StatusPublisher, WeightsSample, WeightsSubscriber, status,
+    RolloutDims, RolloutPublisher, StatusPublisher, Tensor, WeightsSample, WeightsSubscriber, status,
 };
 
 use crate::kernel::{self, KernelError, Scratch};
@@ -591,7 +591,7 @@ impl Stepper {
         let d = self.env.dims();
         let (n, e_n, t_n) = (d.agents(), d.num_envs, self.rdims.steps as usize);
         let (o, si, c, dr) = (d.obs, self.model.state as usize, d.choices, d.drive);
-        let log_std_range = self.model.tensors()[8].range();
+        let log_std_range = self.model.tensor(Tensor::LogStd).range();
         let Self {
             model,
             env,

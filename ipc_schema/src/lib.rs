@@ -41,7 +41,7 @@ pub mod weights;
 
 pub use control::{Command, Control, ControlPublisher, ControlSubscriber};
 pub use error::{IpcError, Result, SchemaError, check_schema};
-pub use model::{ModelDims, TENSOR_NAMES, TensorSpec};
+pub use model::{ModelDims, TENSOR_NAMES, Tensor, TensorSpec};
 pub use request::{Reply, Request, RequestClient, RequestKind, RequestServer};
 pub use rollout::{
     AckKind, ChunkHeader, Field, RolloutArrays, RolloutArraysMut, RolloutChunk, RolloutChunkMut, RolloutDims,

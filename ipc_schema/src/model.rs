@@ -71,7 +71,36 @@ pub const TENSOR_NAMES: [&str; 15] = [
     "critic.value.bias",
 ];
 
+/// One tensor of a weights message, by name: `Tensor::LogStd as usize` is its index in
+/// [`TENSOR_NAMES`] and [`ModelDims::tensors`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[allow(missing_docs)]
+pub enum Tensor {
+    ActorL1Weight,
+    ActorL1Bias,
+    ActorL2Weight,
+    ActorL2Bias,
+    ActorTaskWeight,
+    ActorTaskBias,
+    ActorDriveWeight,
+    ActorDriveBias,
+    /// The drive's log σ, one per drive dimension.
+    LogStd,
+    /// The first of the critic's tensors (they follow the actor's).
+    CriticL1Weight,
+    CriticL1Bias,
+    CriticL2Weight,
+    CriticL2Bias,
+    CriticValueWeight,
+    CriticValueBias,
+}
+
 impl ModelDims {
+    /// Where `tensor` lies in a weights message.
+    pub fn tensor(&self, tensor: Tensor) -> TensorSpec {
+        self.tensors()[tensor as usize]
+    }
+
     /// Every tensor with its shape and offset, in message order.
     pub fn tensors(&self) -> [TensorSpec; 15] {
         let (o, s, h, c, d) =
@@ -108,7 +137,7 @@ impl ModelDims {
 
     /// Floats of the actor's tensors (they come first).
     pub fn actor_len(&self) -> usize {
-        self.tensors()[9].offset
+        self.tensor(Tensor::CriticL1Weight).offset
     }
 
     /// A hash of the layout (FNV-1a over the dims and tensor names), carried in weights headers so
@@ -134,6 +163,21 @@ impl ModelDims {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn named_tensors_are_where_their_names_are() {
+        let d = ModelDims { obs: 3, state: 4, hidden: 5, choices: 2, drive: 2 };
+        for (t, name) in [
+            (Tensor::ActorL1Weight, "actor.l1.weight"),
+            (Tensor::ActorDriveBias, "actor.drive.bias"),
+            (Tensor::LogStd, "actor.log_std"),
+            (Tensor::CriticL1Weight, "critic.l1.weight"),
+            (Tensor::CriticValueBias, "critic.value.bias"),
+        ] {
+            assert_eq!(d.tensor(t).name, name);
+        }
+        assert_eq!(d.tensor(Tensor::LogStd).len(), 2);
+    }
 
     #[test]
     fn offsets_are_contiguous_and_sized_by_hand() {

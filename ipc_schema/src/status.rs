@@ -76,7 +76,8 @@ pub struct Heartbeat {
     pub reserved: u32,
 }
 
-/// Now as Unix nanoseconds (0 if the clock is before 1970).
+/// Nanoseconds since the Unix epoch on the wall clock (0 if the clock is before it); comparable
+/// between the processes of one machine. The one clock every message's timestamp is read from.
 pub fn unix_ns() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
 }

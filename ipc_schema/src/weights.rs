@@ -21,6 +21,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 use crate::error::{IpcError, Result, check_schema};
 use crate::model::ModelDims;
 use crate::run::{Channel, IpcContext};
+use crate::status::unix_ns;
 use crate::wake::{Wake, WakeListener};
 
 /// Subscribers (actors plus the orchestrator and spares) the weights service takes.
@@ -112,12 +113,6 @@ pub fn validate_weights(
         return Err(bad("payload length", len, payload_len as u64));
     }
     Ok(())
-}
-
-/// Nanoseconds since the Unix epoch on the wall clock (0 if the clock is before it); comparable
-/// between the processes of one machine.
-pub fn unix_ns() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }
 
 /// The learner's end of the weights service.

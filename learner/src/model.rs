@@ -441,7 +441,7 @@ mod tests {
         assert_eq!(q.to_flat(), msg);
         assert_eq!(
             q.actor.log_std.val().into_data().try_into_vec::<f32>().unwrap(),
-            msg[d.tensors()[8].range()].to_vec()
+            msg[d.tensor(sitecrew_ipc_schema::Tensor::LogStd).range()].to_vec()
         );
         // The critic value bias is the last element.
         let vb = q.critic.value.bias.as_ref().unwrap().val().into_data().try_into_vec::<f32>().unwrap();

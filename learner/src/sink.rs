@@ -59,7 +59,7 @@ pub fn sink(args: &LearnerArgs) -> Result<(), LearnerError> {
                 return Ok(true);
             }
         };
-        let now = sitecrew_ipc_schema::weights::unix_ns();
+        let now = sitecrew_ipc_schema::unix_ns();
         let h = *chunk.header();
         if acct.observe(&mut seqs, &h) {
             if all_finite(chunk.payload()) {
@@ -80,7 +80,7 @@ pub fn sink(args: &LearnerArgs) -> Result<(), LearnerError> {
         {
             version += 1;
             weights.publish(version, &initial).map_err(ipc)?;
-            published.push((version, sitecrew_ipc_schema::weights::unix_ns()));
+            published.push((version, sitecrew_ipc_schema::unix_ns()));
             *at += p;
             // Behind by more than a period (the machine was busy): skip the missed slots.
             if *at < Instant::now() {

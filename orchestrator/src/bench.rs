@@ -23,7 +23,7 @@ use sitecrew_env::policy::Policy;
 use sitecrew_env::policy::random::RandomPolicy;
 use sitecrew_env::{Actions, Buffers, Scenario, VecEnv};
 use sitecrew_ipc_schema::control::{ALL_ACTORS, LEARNER};
-use sitecrew_ipc_schema::weights::unix_ns;
+use sitecrew_ipc_schema::unix_ns;
 use sitecrew_ipc_schema::{Command as Ctl, ControlPublisher, EpisodeStat, IpcContext, ModelDims, RolloutDims};
 
 use crate::spawn::{self, RunShape, actor_seed};

@@ -10,7 +10,7 @@ use sitecrew_actor::kernel::{self, Scratch};
 use sitecrew_actor::process::dims_for;
 use sitecrew_env::policy::Policy;
 use sitecrew_env::{Buffers, Scenario, VecEnv};
-use sitecrew_ipc_schema::ModelDims;
+use sitecrew_ipc_schema::{ModelDims, Tensor};
 
 /// The weights of a checkpoint and their shapes.
 #[derive(Debug, Clone)]
@@ -83,7 +83,7 @@ impl Policy for LearnedPolicy {
         self.mean.resize(n * d.drive, 0.0);
         self.logp.resize(n, 0.0);
         let w = &self.ckpt.weights;
-        let log_std = &w[dims.tensors()[8].range()];
+        let log_std = &w[dims.tensor(Tensor::LogStd).range()];
         // The dims were checked against the scenario when the checkpoint was loaded.
         kernel::forward(dims, w, &out.obs, n, &mut self.scratch, &mut self.logits, &mut self.mean)
             .and_then(|_| {
