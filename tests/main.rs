@@ -18,4 +18,5 @@ mod ops;
 mod parity;
 mod plot;
 mod resume;
+mod rogue;
 mod train_learns;

@@ -165,25 +165,42 @@ fn bad_run_directories_are_refused_by_name() {
     let e = err(&["plot", "--run", d]);
     assert!(e.contains("metrics.jsonl") && e.contains("not found"), "{e}");
 
-    let update =
-        r#"{"update":1,"samples_per_s":100.0,"stats":{"policy_loss":0.1,"entropy":4.0},"episodes":{"window":0}}"#;
+    use sitecrew_learner::metrics::{EpisodeLine, MetricsLine, RobotLine, UpdateLine};
+    let line = |v: &serde_json::Value| serde_json::to_string(v).unwrap();
+    let update = serde_json::to_value(MetricsLine::Update(Box::new(UpdateLine {
+        update: 1,
+        samples_per_s: 100.0,
+        ..UpdateLine::default()
+    })))
+    .unwrap();
     let write = |name: &str, text: &str| std::fs::write(dir.join(name), text).unwrap();
     write("metrics.jsonl", "{\"final\":true}\n");
     let e = err(&["plot", "--run", d]);
+    assert!(e.contains("metrics.jsonl:1") && e.contains("no `chunks`"), "{e}");
+    let fin = serde_json::json!({"final": true, "policy_version": 0, "chunks": update["chunks"]});
+    write("metrics.jsonl", &format!("{}\n", line(&fin)));
+    let e = err(&["plot", "--run", d]);
     assert!(e.contains("metrics.jsonl") && e.contains("no update line"), "{e}");
-    write("metrics.jsonl", &format!("{update}\n{{\"update\": 2, \"stats\": \n"));
+    write("metrics.jsonl", &format!("{}\n{{\"update\": 2, \"stats\": \n", line(&update)));
     let e = err(&["plot", "--run", d]);
     assert!(e.contains("metrics.jsonl:2"), "{e}");
-    write("metrics.jsonl", &format!("{update}\n{{\"update\":2,\"stats\":{{\"entropy\":\"high\"}}}}\n"));
+    let mut high = update.clone();
+    high["stats"]["entropy"] = serde_json::json!("high");
+    write("metrics.jsonl", &format!("{}\n{}\n", line(&update), line(&high)));
     let e = err(&["plot", "--run", d]);
     assert!(e.contains("metrics.jsonl:2") && e.contains("stats.entropy"), "{e}");
     // A last line still being written is skipped, not refused; episodes.jsonl is needed too.
-    write("metrics.jsonl", &format!("{update}\n{{\"update\":2,\"sta"));
+    write("metrics.jsonl", &format!("{}\n{{\"update\":2,\"sta", line(&update)));
     let e = err(&["plot", "--run", d]);
     assert!(e.contains("episodes.jsonl") && e.contains("not found"), "{e}");
-    write("episodes.jsonl", "{\"robots\":[{\"returns\":{\"logic\":1.0}}]}\n");
+    let robot = RobotLine { returns: [("logic".to_string(), 1.0)].into(), ..RobotLine::default() };
+    let episode = EpisodeLine { robots: vec![robot], ..EpisodeLine::default() };
+    write("episodes.jsonl", &format!("{}\n", serde_json::to_string(&episode).unwrap()));
     let e = err(&["plot", "--run", d]);
     assert!(e.contains("episodes.jsonl:1") && e.contains("robots.0.returns.idle"), "{e}");
+    write("episodes.jsonl", "{\"robots\":[]}\n");
+    let e = err(&["plot", "--run", d]);
+    assert!(e.contains("episodes.jsonl:1") && e.contains("not an episode line"), "{e}");
     assert!(!dir.join("plots").exists(), "something was drawn from a bad run directory");
     // Fixed, it draws; without a finished episode only the training curves.
     write("episodes.jsonl", "");

@@ -28,7 +28,7 @@
 
 use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
-use sitecrew_ipc_schema::{ModelDims, drive};
+use sitecrew_ipc_schema::{ModelDims, Tensor as W, drive};
 
 /// Rows per pass through the three layers: a chunk's activations (`CHUNK · hidden` floats per
 /// layer) stay in L1 next to the weights. A multiple of every tile height.
@@ -64,6 +64,11 @@ pub enum KernelError {
 
 fn check(buffer: &'static str, expected: usize, got: usize) -> Result<(), KernelError> {
     if expected == got { Ok(()) } else { Err(KernelError::Length { buffer, expected, got }) }
+}
+
+/// A weights message (the policy only) or a whole learner flat (policy, then critic).
+fn check_weights(dims: &ModelDims, weights: &[f32]) -> Result<(), KernelError> {
+    if weights.len() == dims.total_len() { Ok(()) } else { check("weights", dims.actor_len(), weights.len()) }
 }
 
 /// Which compiled version of the matmul tiles runs.
@@ -173,8 +178,9 @@ fn pack_heads<'a>(
     (padded, pw, pb)
 }
 
-/// Batched actor forward over `n` rows: `obs` is `[n, dims.obs]`, `weights` a whole weights
-/// message (`dims.total_len()` floats; only the actor's tensors are read). Writes the task logits
+/// Batched actor forward over `n` rows: `obs` is `[n, dims.obs]`, `weights` a weights message
+/// (the policy's `dims.actor_len()` floats) or a checkpoint's whole flat (`dims.total_len()`; the
+/// critic's tensors after the actor's are not read). Writes the task logits
 /// `[n, dims.choices]` and the drive means `[n, dims.drive]`.
 pub fn forward(
     dims: &ModelDims,
@@ -186,21 +192,25 @@ pub fn forward(
     out_mean: &mut [f32],
 ) -> Result<(), KernelError> {
     let (o, h, c, d) = (dims.obs as usize, dims.hidden as usize, dims.choices as usize, dims.drive as usize);
-    check("weights", dims.total_len(), weights.len())?;
+    check_weights(dims, weights)?;
     check("obs", n * o, obs.len())?;
     check("out_logits", n * c, out_logits.len())?;
     check("out_mean", n * d, out_mean.len())?;
-    let t = dims.tensors();
-    let w = |i: usize| &weights[t[i].range()];
+    let w = |k: W| &weights[dims.tensor(k).range()];
     let Scratch { isa, h1, h2, head_w, head_b, head_y } = scratch;
-    let (padded, pw, pb) = pack_heads(&[(w(4), w(5), c), (w(6), w(7), d)], h, head_w, head_b);
+    let (padded, pw, pb) = pack_heads(
+        &[(w(W::ActorTaskWeight), w(W::ActorTaskBias), c), (w(W::ActorDriveWeight), w(W::ActorDriveBias), d)],
+        h,
+        head_w,
+        head_b,
+    );
     let rows = n.min(CHUNK);
     let (h1, h2, y) = (grow(h1, rows * h), grow(h2, rows * h), grow(head_y, rows * padded));
     for r0 in (0..n).step_by(CHUNK) {
         let m = CHUNK.min(n - r0);
         let (h1, h2, y) = (&mut h1[..m * h], &mut h2[..m * h], &mut y[..m * padded]);
-        dense(*isa, &obs[r0 * o..(r0 + m) * o], m, o, w(0), w(1), h, h1, true);
-        dense(*isa, h1, m, h, w(2), w(3), h, h2, true);
+        dense(*isa, &obs[r0 * o..(r0 + m) * o], m, o, w(W::ActorL1Weight), w(W::ActorL1Bias), h, h1, true);
+        dense(*isa, h1, m, h, w(W::ActorL2Weight), w(W::ActorL2Bias), h, h2, true);
         dense(*isa, h2, m, h, pw, pb, padded, y, false);
         for (i, row) in y.chunks_exact(padded).enumerate() {
             out_logits[(r0 + i) * c..][..c].copy_from_slice(&row[..c]);
@@ -390,7 +400,7 @@ fn tile<M: Madd, const MR: usize, const NR: usize>(
 /// Textbook triple loops (`for row, for column, for k`), the baseline the benchmark compares
 /// against and the parity oracle of the tests. Same results as [`Isa::Portable`], bit for bit.
 pub mod reference {
-    use super::{KernelError, ModelDims, Scratch, check};
+    use super::{KernelError, ModelDims, Scratch, W, check};
 
     #[allow(clippy::too_many_arguments)]
     fn dense(x: &[f32], n: usize, d_in: usize, w: &[f32], b: &[f32], d_out: usize, y: &mut [f32], relu: bool) {
@@ -416,18 +426,17 @@ pub mod reference {
         out_mean: &mut [f32],
     ) -> Result<(), KernelError> {
         let (o, h, c, d) = (dims.obs as usize, dims.hidden as usize, dims.choices as usize, dims.drive as usize);
-        check("weights", dims.total_len(), weights.len())?;
+        super::check_weights(dims, weights)?;
         check("obs", n * o, obs.len())?;
         check("out_logits", n * c, out_logits.len())?;
         check("out_mean", n * d, out_mean.len())?;
-        let t = dims.tensors();
-        let w = |i: usize| &weights[t[i].range()];
+        let w = |k: W| &weights[dims.tensor(k).range()];
         let h1 = super::grow(&mut scratch.h1, n * h);
-        dense(obs, n, o, w(0), w(1), h, h1, true);
+        dense(obs, n, o, w(W::ActorL1Weight), w(W::ActorL1Bias), h, h1, true);
         let h2 = super::grow(&mut scratch.h2, n * h);
-        dense(h1, n, h, w(2), w(3), h, h2, true);
-        dense(h2, n, h, w(4), w(5), c, out_logits, false);
-        dense(h2, n, h, w(6), w(7), d, out_mean, false);
+        dense(h1, n, h, w(W::ActorL2Weight), w(W::ActorL2Bias), h, h2, true);
+        dense(h2, n, h, w(W::ActorTaskWeight), w(W::ActorTaskBias), c, out_logits, false);
+        dense(h2, n, h, w(W::ActorDriveWeight), w(W::ActorDriveBias), d, out_mean, false);
         Ok(())
     }
 }

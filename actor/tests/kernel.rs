@@ -296,7 +296,15 @@ fn wrong_slice_lengths_are_errors() {
     let obs = [0.0f32; 4];
     let len = |buffer, expected, got| Err(KernelError::Length { buffer, expected, got });
     assert_eq!(kernel::forward(&TINY, &w, &obs[..3], 2, &mut s, &mut logits, &mut mean), len("obs", 4, 3));
-    assert_eq!(kernel::forward(&TINY, &w[..30], &obs, 2, &mut s, &mut logits, &mut mean), len("weights", 40, 30));
+    // A weights message (the actor's tensors) or a whole learner flat; nothing else.
+    let short = TINY.actor_len() - 1;
+    assert_eq!(
+        kernel::forward(&TINY, &w[..short], &obs, 2, &mut s, &mut logits, &mut mean),
+        len("weights", TINY.actor_len(), short)
+    );
+    let whole = kernel::forward(&TINY, &w, &obs, 2, &mut s, &mut logits, &mut mean).map(|_| (logits, mean));
+    let policy = kernel::forward(&TINY, &w[..TINY.actor_len()], &obs, 2, &mut s, &mut logits, &mut mean);
+    assert_eq!(policy.map(|_| (logits, mean)), whole, "the critic's tensors are not read");
     assert_eq!(kernel::forward(&TINY, &w, &obs, 2, &mut s, &mut logits[..5], &mut mean), len("out_logits", 6, 5));
     assert_eq!(kernel::forward(&TINY, &w, &obs, 2, &mut s, &mut logits, &mut mean[..1]), len("out_mean", 2, 1));
     assert_eq!(reference::forward(&TINY, &w, &obs[..3], 2, &mut s, &mut logits, &mut mean), len("obs", 4, 3));

@@ -56,7 +56,7 @@ pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscri
 pub use iceoryx2;
 
 /// Version of the shared-memory message layouts. A process refuses a peer whose version differs.
-pub const SCHEMA_VERSION: u32 = 6;
+pub const SCHEMA_VERSION: u32 = 7;
 
 #[cfg(test)]
 mod tests {

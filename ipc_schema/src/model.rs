@@ -130,12 +130,14 @@ impl ModelDims {
         })
     }
 
-    /// Total number of floats in a weights message.
+    /// Floats of every tensor, the actor's and the critic's: the learner's flat weights (a
+    /// checkpoint's `weights`).
     pub fn total_len(&self) -> usize {
         self.tensors().iter().map(TensorSpec::len).sum()
     }
 
-    /// Floats of the actor's tensors (they come first).
+    /// Floats of the actor's tensors (they come first): a weights message, which carries the
+    /// policy only (the critic never leaves the learner).
     pub fn actor_len(&self) -> usize {
         self.tensor(Tensor::CriticL1Weight).offset
     }

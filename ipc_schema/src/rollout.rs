@@ -958,6 +958,17 @@ impl RolloutSubscriber {
         self.service.dynamic_config().number_of_publishers()
     }
 
+    /// Whether the publisher `id` ([`RolloutChunk::publisher`]) is registered on the rollout
+    /// service now (its process has not ended, or iceoryx2 has not yet noticed that it did).
+    pub fn is_live(&self, id: u128) -> bool {
+        let mut live = false;
+        self.service.dynamic_config().list_publishers(|d| {
+            live = d.publisher_id.value() == id;
+            if live { CallbackProgression::Stop } else { CallbackProgression::Continue }
+        });
+        live
+    }
+
     /// The next chunk, if one is waiting. A chunk whose header disagrees with this end's layout or
     /// schema version is released and returned as an error naming the field.
     pub fn receive(&self) -> Result<Option<RolloutChunk>> {
@@ -1005,6 +1016,12 @@ impl RolloutChunk {
     /// Its header (validated).
     pub fn header(&self) -> &ChunkHeader {
         self.sample.user_header()
+    }
+
+    /// The iceoryx2 id of the publisher (port) that sent it. iceoryx2 writes it, not the sender,
+    /// so it tells apart two processes that put the same actor id in their headers.
+    pub fn publisher(&self) -> u128 {
+        self.sample.header().publisher_id().value()
     }
 
     /// The whole payload.

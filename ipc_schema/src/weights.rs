@@ -39,7 +39,8 @@ pub struct WeightsHeader {
     pub version: u64,
     /// [`ModelDims::layout_hash`].
     pub layout_hash: u64,
-    /// Floats in the payload ([`ModelDims::total_len`]).
+    /// Floats in the payload ([`ModelDims::actor_len`]: the policy's tensors; the critic stays
+    /// with the learner).
     pub len: u64,
     /// When the learner sent it: nanoseconds since the Unix epoch (wall clock), set just before
     /// the send, for measuring how long a hot swap takes.
@@ -105,7 +106,7 @@ pub fn validate_weights(
     if header.layout_hash != dims.layout_hash() {
         return Err(bad("layout_hash", dims.layout_hash(), header.layout_hash));
     }
-    let len = dims.total_len() as u64;
+    let len = dims.actor_len() as u64;
     if header.len != len {
         return Err(bad("len", len, header.len));
     }
@@ -132,7 +133,7 @@ impl WeightsPublisher {
         let service = open_weights(ctx)?;
         let publisher = service
             .publisher_builder()
-            .initial_max_slice_len(dims.total_len())
+            .initial_max_slice_len(dims.actor_len())
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(1)
             .create()
@@ -146,10 +147,13 @@ impl WeightsPublisher {
         &self.dims
     }
 
-    /// Publishes `weights` (exactly [`ModelDims::total_len`] floats) as `version` and wakes the
-    /// actors; returns how many subscribers got it.
+    /// Publishes the policy of `weights` as `version` and wakes the actors; returns how many
+    /// subscribers got it. `weights` is the policy's tensors ([`ModelDims::actor_len`] floats) or
+    /// the learner's whole flat ([`ModelDims::total_len`]), whose critic tensors (they follow the
+    /// actor's) are left out.
     pub fn publish(&mut self, version: u64, weights: &[f32]) -> Result<usize> {
-        let len = self.dims.total_len();
+        let len = self.dims.actor_len();
+        let weights = if weights.len() == self.dims.total_len() { &weights[..len] } else { weights };
         if weights.len() != len {
             return Err(IpcError::InvalidMessage {
                 message: "weights to publish",
@@ -161,10 +165,10 @@ impl WeightsPublisher {
         self.publish_with(version, |out| out.copy_from_slice(weights))
     }
 
-    /// Publishes `version`, letting `fill` write the [`ModelDims::total_len`] floats straight into
-    /// shared memory (zero-filled first).
+    /// Publishes `version`, letting `fill` write the policy's [`ModelDims::actor_len`] floats
+    /// straight into shared memory (zero-filled first).
     pub fn publish_with(&mut self, version: u64, fill: impl FnOnce(&mut [f32])) -> Result<usize> {
-        let len = self.dims.total_len();
+        let len = self.dims.actor_len();
         let mut sample = self.publisher.loan_slice(len).map_err(|e| IpcError::ipc("loan a weights message", e))?;
         *sample.user_header_mut() = WeightsHeader {
             schema_version: self.schema_version,

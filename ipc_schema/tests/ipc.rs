@@ -261,7 +261,10 @@ fn weights_late_joiner_gets_the_latest_and_the_event_wakes_a_waiter() {
     assert!(late.wait_timeout(Duration::from_millis(500)).unwrap());
     let got = late.latest().unwrap().expect("history delivers the latest");
     assert_eq!(got.version(), 3);
-    assert_eq!(got.header().len as usize, n);
+    // The message carries the policy only: the learner's flat less the critic's tensors after it.
+    assert_eq!(got.header().len as usize, dims.actor_len());
+    assert_eq!(got.weights().len(), dims.actor_len());
+    assert!(dims.actor_len() < n);
     assert_eq!(got.weights()[5], 3005.0);
     drop(got);
     assert!(late.latest().unwrap().is_none());
@@ -295,8 +298,11 @@ fn weights_late_joiner_gets_the_latest_and_the_event_wakes_a_waiter() {
     // The first subscriber drains 4 and 5 and keeps only 5.
     assert_eq!(late.latest().unwrap().unwrap().version(), 5);
 
-    // Wrong length is refused before anything is sent; wrong dims at the receiver name the field.
+    // Wrong length is refused before anything is sent (the policy alone is a right one); wrong
+    // dims at the receiver name the field.
     assert!(publisher.publish(6, &w[1..]).is_err());
+    assert!(publisher.publish(6, &w[..dims.actor_len() + 1]).is_err());
+    publisher.publish(6, &w[..dims.actor_len()]).unwrap();
     let other = WeightsSubscriber::new(&ctx, ModelDims { hidden: 9, ..dims }).unwrap();
     publisher.publish(6, &w).unwrap();
     match other.latest() {

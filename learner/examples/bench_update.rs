@@ -5,7 +5,7 @@
 //! Actor 48→64→64→(8 + 2), critic 96→64→64→1, ReLU, batch 8192, 10 epochs × 4 minibatches.
 
 use sitecrew_ipc_schema::ModelDims;
-use sitecrew_learner::ppo::bench_update;
+use sitecrew_learner::bench::bench_update;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let runs = match std::env::args().nth(1) {

@@ -33,6 +33,9 @@ use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::ModuleOptimizer;
+use burn::tensor::{Device, Tensor};
 use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
@@ -41,7 +44,8 @@ use sitecrew_ipc_schema::{ModelDims, TENSOR_NAMES};
 use crate::LearnerError;
 use crate::gather::Accounting;
 pub use crate::gather::SeqEntry;
-use crate::ppo::{ADAM_BETA_1, ADAM_BETA_2, AdamState, PpoConfig, RNG_SCHEME, ValueNorm};
+use crate::model::Policy;
+use crate::ppo::{ADAM_BETA_1, ADAM_BETA_2, Ppo, PpoConfig, RNG_SCHEME, ValueNorm};
 
 /// The `format` metadata value.
 pub const FORMAT: &str = "sitecrew-checkpoint";
@@ -562,7 +566,7 @@ pub fn encode(ck: &Checkpoint) -> Result<Vec<u8>, LearnerError> {
 }
 
 /// Writes `bytes` to `path` atomically: a temporary file beside it, synced, renamed over it.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), LearnerError> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), LearnerError> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
@@ -600,4 +604,271 @@ pub fn save_in(run_dir: &Path, ck: &Checkpoint) -> Result<PathBuf, LearnerError>
     write_atomic(&path, &bytes)?;
     write_atomic(&run_dir.join(LATEST), &bytes)?;
     Ok(path)
+}
+// ------------------------------------------------------------------------------------------------
+// The learner's state ↔ a checkpoint: exact resume
+// ------------------------------------------------------------------------------------------------
+
+/// Adam's per-parameter state, in the order of [`ModelDims::tensors`].
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct AdamState {
+    /// First moments, flat like a weights message.
+    pub moment_1: Vec<f32>,
+    /// Second moments, flat like a weights message.
+    pub moment_2: Vec<f32>,
+    /// Adam steps taken per tensor, in [`sitecrew_ipc_schema::TENSOR_NAMES`] order (0: no state
+    /// yet; its moments are then zero).
+    pub steps: Vec<u64>,
+}
+
+impl AdamState {
+    /// No state: what Adam holds before its first step.
+    pub fn empty(dims: &ModelDims) -> Self {
+        let n = dims.total_len();
+        Self { moment_1: vec![0.0; n], moment_2: vec![0.0; n], steps: vec![0; dims.tensors().len()] }
+    }
+
+    /// Whether every moment and step count is bitwise equal (`==` on floats would call
+    /// `-0.0 == 0.0` equal).
+    pub fn bitwise_eq(&self, other: &Self) -> bool {
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        self.steps == other.steps
+            && bits(&self.moment_1) == bits(&other.moment_1)
+            && bits(&self.moment_2) == bits(&other.moment_2)
+    }
+}
+
+/// Each parameter's dotted name, [`burn::module::ParamId`] and rank, in visit order.
+struct ParamIds {
+    path: Vec<String>,
+    out: Vec<(String, u64, usize)>,
+}
+
+impl ModuleVisitor for ParamIds {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.out.push((self.path.join("."), param.id.val(), D));
+    }
+}
+
+/// The `(name, id, rank)` of every parameter of `policy`, checked against the layout order.
+fn param_ids(policy: &Policy) -> Result<Vec<(String, u64, usize)>, LearnerError> {
+    let mut v = ParamIds { path: Vec::new(), out: Vec::new() };
+    policy.visit(&mut v);
+    let names: Vec<&str> = v.out.iter().map(|(n, _, _)| n.as_str()).collect();
+    if names != TENSOR_NAMES {
+        return Err(LearnerError::Layout(format!("parameters {names:?} are not the layout's {TENSOR_NAMES:?}")));
+    }
+    Ok(v.out)
+}
+
+/// Field names of burn 0.22's `AdamState` in its optimizer record (`{param id}.{field}`).
+const ADAM_MOMENTS: [&str; 2] = ["momentum.moment_1", "momentum.moment_2"];
+/// The step count's scalar.
+const ADAM_TIME: &str = "momentum.time";
+/// The rank scalar burn's `ModuleOptimizer` adds per parameter.
+const ADAM_RANK: &str = "__rank";
+
+fn pack_err(e: impl std::fmt::Debug) -> LearnerError {
+    LearnerError::Backend(format!("optimizer record: {e:?}"))
+}
+
+impl Ppo {
+    /// Adam's first and second moments and step counts, per tensor of the layout, read out of
+    /// burn's optimizer record. Refuses a record with an entry it does not know (a burn whose
+    /// `AdamState` changed) rather than dropping it.
+    pub fn adam_state(&self) -> Result<AdamState, LearnerError> {
+        let ids = param_ids(&self.policy)?;
+        let specs = self.dims.tensors();
+        let index: HashMap<u64, usize> = ids.iter().enumerate().map(|(k, (_, id, _))| (*id, k)).collect();
+        let mut state = AdamState::empty(&self.dims);
+        let mut seen = vec![[false; 2]; specs.len()];
+        let reader = burn_pack::Reader::from_bytes(self.optim.into_bytes().map_err(pack_err)?).map_err(pack_err)?;
+        let scalars = reader.scalars().clone();
+        for tensor in reader.into_tensors().map_err(pack_err)? {
+            let (name, dtype, _shape, param_id, bytes) = tensor.into_parts().map_err(pack_err)?;
+            let bad = |what: &str| LearnerError::Layout(format!("Adam state `{name}`: {what}"));
+            let k = *param_id.and_then(|id| index.get(&id)).ok_or_else(|| bad("not a parameter of the policy"))?;
+            let field = name.split_once('.').map(|(_, f)| f).unwrap_or("");
+            let which = ADAM_MOMENTS.iter().position(|m| *m == field).ok_or_else(|| bad("unknown field"))?;
+            let spec = specs[k];
+            if dtype != burn_pack::DType::F32 || bytes.len() != spec.len() * 4 {
+                return Err(bad(&format!("{dtype:?} of {} bytes, expected F32 × {}", bytes.len(), spec.len())));
+            }
+            let dst = if which == 0 { &mut state.moment_1 } else { &mut state.moment_2 };
+            for (d, b) in dst[spec.range()].iter_mut().zip(bytes.chunks_exact(4)) {
+                *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            }
+            seen[k][which] = true;
+        }
+        for (key, value) in &scalars {
+            let bad = |what: &str| LearnerError::Layout(format!("Adam scalar `{key}`: {what}"));
+            let (id, field) = key.split_once('.').ok_or_else(|| bad("no parameter id"))?;
+            let k = *id.parse::<u64>().ok().and_then(|id| index.get(&id)).ok_or_else(|| bad("not a parameter"))?;
+            match field {
+                ADAM_TIME => state.steps[k] = u64::try_from(*value).map_err(|_| bad("not a step count"))?,
+                ADAM_RANK => {
+                    if usize::try_from(*value).ok() != Some(ids[k].2) {
+                        return Err(bad(&format!("rank {value:?}, the parameter has {}", ids[k].2)));
+                    }
+                }
+                _ => return Err(bad("unknown field")),
+            }
+        }
+        for (k, spec) in specs.iter().enumerate() {
+            if (state.steps[k] > 0) != (seen[k] == [true, true]) {
+                return Err(LearnerError::Layout(format!(
+                    "Adam state of `{}`: {} steps with moments {:?}",
+                    spec.name, state.steps[k], seen[k]
+                )));
+            }
+        }
+        Ok(state)
+    }
+
+    /// An Adam holding `adam` for the parameters of `policy`, through burn's optimizer record
+    /// (the same path [`ModuleOptimizer::from_bytes`] takes for its own files).
+    fn adam_from_state(config: &PpoConfig, policy: &Policy, adam: &AdamState) -> Result<ModuleOptimizer, LearnerError> {
+        let ids = param_ids(policy)?;
+        let specs = policy.dims().tensors();
+        let optim = Ppo::adam(config);
+        if adam.steps.iter().all(|&s| s == 0) {
+            return Ok(optim);
+        }
+        let (mut tensors, mut scalars) = (Vec::new(), Vec::new());
+        for (k, (_, id, rank)) in ids.iter().enumerate() {
+            if adam.steps[k] == 0 {
+                continue;
+            }
+            let spec = specs[k];
+            let shape: Vec<usize> = if *rank == 1 { vec![spec.len()] } else { spec.shape.to_vec() };
+            for (field, src) in ADAM_MOMENTS.iter().zip([&adam.moment_1, &adam.moment_2]) {
+                let bytes: Vec<u8> = src[spec.range()].iter().flat_map(|x| x.to_le_bytes()).collect();
+                tensors.push(burn_pack::Tensor::new(
+                    format!("{id}.{field}"),
+                    burn_pack::DType::F32,
+                    shape.clone(),
+                    Some(*id),
+                    burn_pack::Bytes::from_bytes_vec(bytes),
+                ));
+            }
+            let steps = usize::try_from(adam.steps[k]).map_err(|_| LearnerError::State("Adam step count".into()))?;
+            scalars.push((format!("{id}.{ADAM_TIME}"), burn_pack::Scalar::from(steps)));
+            scalars.push((format!("{id}.{ADAM_RANK}"), burn_pack::Scalar::from(*rank)));
+        }
+        let mut writer = burn_pack::Writer::new(tensors);
+        for (key, value) in scalars {
+            writer = writer.with_scalar(&key, value);
+        }
+        optim.from_bytes(writer.into_bytes().map_err(pack_err)?).map_err(pack_err)
+    }
+
+    /// Everything needed to continue exactly, as a [`Checkpoint`]: weights, Adam moments and step
+    /// counts, value-norm statistics, version, seed and config, with the caller's `counters`.
+    pub fn to_checkpoint(&self, counters: Counters) -> Result<Checkpoint, LearnerError> {
+        Ok(Checkpoint {
+            meta: Meta {
+                format_version: FORMAT_VERSION,
+                schema_version: sitecrew_ipc_schema::SCHEMA_VERSION,
+                dims: self.dims,
+                policy_version: self.version,
+                config: self.config.clone(),
+                value_norm: self.value_norm.clone(),
+                rng_seed: self.seed,
+                counters,
+            },
+            weights: self.weights(),
+            adam: self.adam_state()?,
+        })
+    }
+
+    /// The learner a [`Checkpoint`] holds, continuing bit for bit where it was saved (the
+    /// checkpoint is validated by [`read`]; this checks the lengths again and
+    /// that burn took every Adam moment back).
+    pub fn from_checkpoint(ckpt: &Checkpoint) -> Result<Self, LearnerError> {
+        let meta = &ckpt.meta;
+        meta.config.validate()?;
+        let dims = meta.dims;
+        let n = dims.total_len();
+        for (field, got) in [
+            ("weights", ckpt.weights.len()),
+            ("adam.moment_1", ckpt.adam.moment_1.len()),
+            ("adam.moment_2", ckpt.adam.moment_2.len()),
+        ] {
+            if got != n {
+                return Err(LearnerError::Shape { field, expected: n, got });
+            }
+        }
+        if ckpt.adam.steps.len() != TENSOR_NAMES.len() {
+            return Err(LearnerError::Shape {
+                field: "adam.steps",
+                expected: TENSOR_NAMES.len(),
+                got: ckpt.adam.steps.len(),
+            });
+        }
+        let device = Device::flex().autodiff();
+        let policy = Policy::new(&dims, 0, &device).load_flat(&ckpt.weights)?;
+        let optim = Self::adam_from_state(&meta.config, &policy, &ckpt.adam)?;
+        let ppo = Self {
+            config: meta.config.clone(),
+            dims,
+            device,
+            policy,
+            optim,
+            value_norm: meta.value_norm.clone(),
+            version: meta.policy_version,
+            seed: meta.rng_seed,
+            lr_scale: 1.0,
+        };
+        if !ppo.adam_state()?.bitwise_eq(&ckpt.adam) {
+            return Err(LearnerError::State("burn's Adam did not take the checkpoint's moments back exactly".into()));
+        }
+        Ok(ppo)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bench::synthetic_batch;
+
+    #[test]
+    fn checkpoint_round_trip_keeps_adam_and_the_moments_matter() {
+        let dims = ModelDims { obs: 6, state: 7, hidden: 16, choices: 4, drive: 2 };
+        let config = PpoConfig { epochs: 2, minibatches: 2, ..PpoConfig::default() };
+        let mut a = Ppo::new(dims, config.clone(), 11).unwrap();
+        // Before any update Adam holds nothing, and the round trip keeps it so.
+        let empty = a.to_checkpoint(Counters::default()).unwrap();
+        assert!(empty.adam.bitwise_eq(&AdamState::empty(&dims)));
+        assert!(Ppo::from_checkpoint(&empty).unwrap().adam_state().unwrap().bitwise_eq(&empty.adam));
+        let mut b1 = synthetic_batch(&dims, 4, 16, 1);
+        a.update(&b1).unwrap();
+        let saved = a.to_checkpoint(Counters::default()).unwrap();
+        assert_eq!(saved.adam.steps, vec![4; 15], "2 epochs × 2 minibatches");
+        assert!(saved.adam.moment_2.iter().all(|&v| v >= 0.0) && saved.adam.moment_1.iter().any(|&m| m != 0.0));
+        let b = Ppo::from_checkpoint(&saved).unwrap();
+        assert_eq!((a.weights(), a.version(), a.value_norm()), (b.weights(), b.version(), b.value_norm()));
+        assert!(b.adam_state().unwrap().bitwise_eq(&saved.adam));
+        // A learner with the same weights, value norm and version but no Adam history lands
+        // elsewhere after one more update: the moments matter.
+        b1.version.iter_mut().for_each(|v| *v = 1);
+        let mut resumed = Ppo::from_checkpoint(&saved).unwrap();
+        let no_history = Checkpoint { adam: AdamState::empty(&dims), ..saved.clone() };
+        let mut fresh = Ppo::from_checkpoint(&no_history).unwrap();
+        resumed.update(&b1).unwrap();
+        fresh.update(&b1).unwrap();
+        assert_ne!(resumed.weights(), fresh.weights());
+        // Lengths that do not fit the dims are refused, not panicked on.
+        let mut short = saved.clone();
+        short.adam.moment_1.pop();
+        let err = Ppo::from_checkpoint(&short).err().expect("refused").to_string();
+        assert!(err.contains("adam.moment_1"), "{err}");
+    }
 }

@@ -8,10 +8,9 @@
 //!
 //! It receives chunk headers and payloads ([`RolloutArrays`]); it produces counts and batches.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 use sitecrew_ipc_schema::{ChunkHeader, RolloutArrays, RolloutDims, SeqCheck, SeqTracker};
 
 use crate::ppo::Batch;
@@ -51,6 +50,10 @@ pub struct Accounting {
     /// … of them with a per-step policy version that is not a whole number within the header's
     /// range.
     pub rejected_version: u64,
+    /// … of them sent under an actor id whose chunks come from another publisher: the same
+    /// incarnation from a second process, or a new incarnation while the actor's publisher is
+    /// still registered (see [`Senders`]).
+    pub rejected_sender: u64,
     /// Episode stats refused as invalid (schema, counts out of range, non-finite values).
     pub episodes_rejected: u64,
     /// Chunks received twice.
@@ -90,20 +93,6 @@ impl Accounting {
         }
         self.received += 1;
         true
-    }
-
-    pub fn json(&self) -> serde_json::Value {
-        json!({
-            "received": self.received, "used": self.used, "dropped_lag": self.dropped_lag,
-            "rejected": self.rejected, "duplicates": self.duplicates, "missing": self.missing,
-            "incarnations": self.incarnations, "unused_at_stop": self.unused_at_stop, "ahead": self.ahead,
-            "lost_with_learner": self.lost_with_learner,
-            "rejected_by_reason": {
-                "header": self.rejected_header, "non_finite": self.rejected_non_finite,
-                "action": self.rejected_action, "version": self.rejected_version,
-            },
-            "episodes_rejected": self.episodes_rejected,
-        })
     }
 }
 
@@ -157,6 +146,36 @@ impl Seqs {
             seqs.restored.insert(e.actor, e.incarnation);
         }
         seqs
+    }
+}
+
+/// Which publisher speaks for each actor id. An actor's chunks all come from its one iceoryx2
+/// publisher (the id iceoryx2 stamps on every sample, which the sender cannot choose); a restarted
+/// actor is a new process, so a new publisher, with a higher incarnation. A chunk is admitted
+/// when its actor id is new, or comes from the publisher bound to it, or is a restart: a higher
+/// incarnation while the bound publisher is gone from the service. Everything else — a second
+/// process reusing a live actor's id, an incarnation going back — is refused before it can touch
+/// that actor's sequence accounting.
+#[derive(Debug, Default)]
+pub struct Senders {
+    /// actor id → (incarnation, publisher id).
+    bound: HashMap<u32, (u32, u128)>,
+}
+
+impl Senders {
+    /// Whether a chunk of `header` from `publisher` may be counted; `live` says whether a
+    /// publisher is still registered. Admitting rebinds the actor id to `publisher`.
+    pub fn admit(&mut self, header: &ChunkHeader, publisher: u128, live: impl Fn(u128) -> bool) -> bool {
+        let (actor, inc) = (header.actor_id, header.incarnation);
+        let ok = match self.bound.get(&actor) {
+            None => true,
+            Some(&(_, p)) if p == publisher => true,
+            Some(&(bound_inc, p)) => inc > bound_inc && !live(p),
+        };
+        if ok {
+            self.bound.insert(actor, (inc, publisher));
+        }
+        ok
     }
 }
 

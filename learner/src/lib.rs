@@ -14,18 +14,25 @@
 //!
 //! * [`model`]: the shared actor (task logits + drive mean + `log_std`), the centralized critic,
 //!   their MAPPO initialisation and the flat weight layout.
-//! * [`ppo`]: GAE, value normalization, the clipped PPO update with a global-norm gradient clip,
-//!   bounded policy lag, exact resume, and the update benchmark.
-//! * [`checkpoint`]: the checkpoint file (safetensors), its validation, and finding the latest
+//! * [`ppo`]: the algorithm — GAE, value normalization, the clipped PPO update with a global-norm
+//!   gradient clip, bounded policy lag.
+//! * [`checkpoint`]: the learner's state ↔ a checkpoint (exact resume: weights, Adam moments, value
+//!   normalization, version, seed), the file (safetensors), its validation, and finding the latest
 //!   checkpoint of a run directory.
+//! * [`bench`]: the update benchmark on synthetic batches.
 //! * [`gather`]: chunk accounting by `(actor, incarnation, seq)`, the check of every chunk's
 //!   payload, and chunk → batch.
+//! * [`args`]: the learner process's command line.
+//! * [`metrics`]: the typed lines of `metrics.jsonl` and `episodes.jsonl`.
 //! * [`process`]: the learner process (rollouts from shared memory, weights back, metrics,
 //!   checkpoints, `--resume`).
 //! * [`sink`]: the learner's end of the bus without PPO, for the bus benchmarks.
 
+pub mod args;
+pub mod bench;
 pub mod checkpoint;
 pub mod gather;
+pub mod metrics;
 pub mod model;
 pub mod ppo;
 pub mod process;
@@ -96,4 +103,9 @@ pub enum LearnerError {
     /// An error reported by burn (reading tensor data, records).
     #[error("burn: {0}")]
     Backend(String),
+}
+
+/// A bus error as a [`LearnerError`].
+pub(crate) fn ipc(e: sitecrew_ipc_schema::IpcError) -> LearnerError {
+    LearnerError::Ipc(e.to_string())
 }

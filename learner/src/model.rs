@@ -503,21 +503,21 @@ mod tests {
 
     #[test]
     fn forward_masks_and_matches_a_hand_computation() {
+        use sitecrew_ipc_schema::Tensor as W;
         // obs → relu(l1) → relu(l2) → heads, with weights set by hand through a flat message.
         let d = ModelDims { obs: 2, state: 1, hidden: 2, choices: 3, drive: 1 };
-        let t = d.tensors();
         let mut msg = vec![0.0f32; d.total_len()];
-        let mut set = |k: usize, v: &[f32]| msg[t[k].range()].copy_from_slice(v);
-        set(0, &[1.0, 0.0, 0.0, 1.0]); // actor.l1 = identity
-        set(1, &[0.0, -1.0]); // bias: h1 = relu(x0), h2 = relu(x1 - 1)
-        set(2, &[1.0, 0.0, 0.0, 1.0]); // actor.l2 = identity
-        set(4, &[1.0, 2.0, 3.0, 0.0, 0.0, 1.0]); // task: [h1, 2 h1, 3 h1 + h2]
-        set(6, &[0.5, 0.5]); // drive mean = 0.5 (h1 + h2)
-        set(8, &[-0.5]);
-        set(9, &[2.0, 2.0]); // critic l1: [2 s, 2 s]
-        set(11, &[1.0, 0.0, 0.0, 1.0]);
-        set(13, &[1.0, 1.0]);
-        set(14, &[0.25]);
+        let mut set = |k: W, v: &[f32]| msg[d.tensor(k).range()].copy_from_slice(v);
+        set(W::ActorL1Weight, &[1.0, 0.0, 0.0, 1.0]); // identity
+        set(W::ActorL1Bias, &[0.0, -1.0]); // h1 = relu(x0), h2 = relu(x1 - 1)
+        set(W::ActorL2Weight, &[1.0, 0.0, 0.0, 1.0]); // identity
+        set(W::ActorTaskWeight, &[1.0, 2.0, 3.0, 0.0, 0.0, 1.0]); // task: [h1, 2 h1, 3 h1 + h2]
+        set(W::ActorDriveWeight, &[0.5, 0.5]); // drive mean = 0.5 (h1 + h2)
+        set(W::LogStd, &[-0.5]);
+        set(W::CriticL1Weight, &[2.0, 2.0]); // [2 s, 2 s]
+        set(W::CriticL2Weight, &[1.0, 0.0, 0.0, 1.0]);
+        set(W::CriticValueWeight, &[1.0, 1.0]);
+        set(W::CriticValueBias, &[0.25]);
         let p = Policy::new(&d, 0, &Device::flex()).load_flat(&msg).unwrap();
         let out = p.forward(&[2.0, 3.0], &[1.5], &[1, 0, 1]).unwrap();
         // h = [2, 2]: logits [2, 4, 8] with choice 1 masked.

@@ -23,10 +23,10 @@
 //!      or squared, the larger of clipped and unclipped), entropy bonus on the task choice; one Adam
 //!      over both networks;
 //!      one global-norm gradient clip.
-//! 5. [`Ppo::to_checkpoint`] / [`Ppo::from_checkpoint`]: exact resume (weights, Adam moments and
-//!    step counts per tensor, value-norm statistics, version, seed; [`crate::checkpoint`] writes
-//!    and reads them as safetensors).
-//! 6. [`bench_update`]: sample-passes per second of [`Ppo::update`].
+//!
+//! Exact resume (weights, Adam moments and step counts per tensor, value-norm statistics, version,
+//! seed) is [`crate::checkpoint`]'s, the update benchmark [`crate::bench`]'s: this file holds the
+//! algorithm only.
 //!
 //! **One optimizer.** Actor and critic share no parameter and Adam is per-parameter, so one Adam over
 //! both is exactly MAPPO's two Adams (same lr and eps), in one step instead of two. What couples the
@@ -58,16 +58,14 @@ use std::time::Instant;
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use std::collections::HashMap;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
-use sitecrew_ipc_schema::{ModelDims, TENSOR_NAMES, drive};
+use sitecrew_ipc_schema::{ModelDims, drive};
 
 use crate::LearnerError;
-use crate::checkpoint::{Checkpoint, Counters, Meta};
 use crate::model::{Actor, Critic, Policy, to_vec};
 
 /// ln(2π).
@@ -821,28 +819,39 @@ pub fn clip_grad_global_norm(
 // 3. The update
 // ------------------------------------------------------------------------------------------------
 
-/// What one [`Ppo::update`] did (losses are means over its minibatch steps).
+/// What one [`Ppo::update`] did (losses are means over its minibatch steps). A statistic that is
+/// not finite (a diverged update) is written as `null` in JSON and reads back as NaN.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct UpdateStats {
     /// Clipped surrogate loss (negated objective).
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub policy_loss: f32,
     /// Value loss (normalized units).
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub value_loss: f32,
     /// Mean entropy of the joint action distribution.
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub entropy: f32,
     /// CleanRL's approx KL(old ‖ new).
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub approx_kl: f32,
     /// Fraction of samples whose ratio left [1 − ε, 1 + ε].
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub clip_fraction: f32,
     /// 1 − Var(R − V) / Var(R) of the pre-update critic on the batch (raw units).
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub explained_variance: f32,
     /// Mean global gradient norm before clipping.
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub grad_norm: f32,
     /// Mean actor gradient norm before clipping.
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub grad_norm_actor: f32,
     /// Mean critic gradient norm before clipping.
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub grad_norm_critic: f32,
     /// Fraction of minibatch steps whose gradient was clipped.
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub grad_clipped_fraction: f32,
     /// Minibatch steps taken.
     pub steps: usize,
@@ -855,10 +864,13 @@ pub struct UpdateStats {
     /// Largest policy lag in the batch.
     pub lag_max: u64,
     /// Mean raw return (GAE target) of the used samples.
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub return_mean: f32,
     /// Value-normalization mean and std after the update of the statistics.
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub value_norm_mean: f32,
     /// See `value_norm_mean`.
+    #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub value_norm_std: f32,
     /// Policy version after the update.
     pub version: u64,
@@ -881,15 +893,15 @@ pub struct UpdateStats {
 pub struct Ppo {
     /// The configuration.
     pub config: PpoConfig,
-    dims: ModelDims,
-    device: Device,
-    policy: Policy,
-    optim: ModuleOptimizer,
-    value_norm: ValueNorm,
-    version: u64,
-    seed: u64,
+    pub(crate) dims: ModelDims,
+    pub(crate) device: Device,
+    pub(crate) policy: Policy,
+    pub(crate) optim: ModuleOptimizer,
+    pub(crate) value_norm: ValueNorm,
+    pub(crate) version: u64,
+    pub(crate) seed: u64,
     /// Factor on `config.lr` for the next updates (1 unless annealed).
-    lr_scale: f64,
+    pub(crate) lr_scale: f64,
 }
 
 /// Adam's β₁ (burn's default, set explicitly so a checkpoint can record it).
@@ -901,77 +913,6 @@ pub const ADAM_BETA_2: f32 = 0.999;
 /// fresh `Pcg64Mcg` seeded `seed ^ k · 0x9E37_79B9_7F4A_7C15`. The stream of every update is thus
 /// fixed by `(seed, version)`, which is all a checkpoint has to carry to continue it exactly.
 pub const RNG_SCHEME: &str = "pcg64mcg(seed ^ version * 0x9e3779b97f4a7c15) per update";
-
-/// Adam's per-parameter state, in the order of [`ModelDims::tensors`].
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct AdamState {
-    /// First moments, flat like a weights message.
-    pub moment_1: Vec<f32>,
-    /// Second moments, flat like a weights message.
-    pub moment_2: Vec<f32>,
-    /// Adam steps taken per tensor, in [`sitecrew_ipc_schema::TENSOR_NAMES`] order (0: no state
-    /// yet; its moments are then zero).
-    pub steps: Vec<u64>,
-}
-
-impl AdamState {
-    /// No state: what Adam holds before its first step.
-    pub fn empty(dims: &ModelDims) -> Self {
-        let n = dims.total_len();
-        Self { moment_1: vec![0.0; n], moment_2: vec![0.0; n], steps: vec![0; dims.tensors().len()] }
-    }
-
-    /// Whether every moment and step count is bitwise equal (`==` on floats would call
-    /// `-0.0 == 0.0` equal).
-    pub fn bitwise_eq(&self, other: &Self) -> bool {
-        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        self.steps == other.steps
-            && bits(&self.moment_1) == bits(&other.moment_1)
-            && bits(&self.moment_2) == bits(&other.moment_2)
-    }
-}
-
-/// Each parameter's dotted name, [`burn::module::ParamId`] and rank, in visit order.
-struct ParamIds {
-    path: Vec<String>,
-    out: Vec<(String, u64, usize)>,
-}
-
-impl ModuleVisitor for ParamIds {
-    fn enter_module(&mut self, name: &str, _container_type: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _name: &str, _container_type: &str) {
-        self.path.pop();
-    }
-
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.out.push((self.path.join("."), param.id.val(), D));
-    }
-}
-
-/// The `(name, id, rank)` of every parameter of `policy`, checked against the layout order.
-fn param_ids(policy: &Policy) -> Result<Vec<(String, u64, usize)>, LearnerError> {
-    let mut v = ParamIds { path: Vec::new(), out: Vec::new() };
-    policy.visit(&mut v);
-    let names: Vec<&str> = v.out.iter().map(|(n, _, _)| n.as_str()).collect();
-    if names != TENSOR_NAMES {
-        return Err(LearnerError::Layout(format!("parameters {names:?} are not the layout's {TENSOR_NAMES:?}")));
-    }
-    Ok(v.out)
-}
-
-/// Field names of burn 0.22's `AdamState` in its optimizer record (`{param id}.{field}`).
-const ADAM_MOMENTS: [&str; 2] = ["momentum.moment_1", "momentum.moment_2"];
-/// The step count's scalar.
-const ADAM_TIME: &str = "momentum.time";
-/// The rank scalar burn's `ModuleOptimizer` adds per parameter.
-const ADAM_RANK: &str = "__rank";
-
-fn pack_err(e: impl std::fmt::Debug) -> LearnerError {
-    LearnerError::Backend(format!("optimizer record: {e:?}"))
-}
 
 impl Ppo {
     /// A fresh learner on `Device::flex().autodiff()`; `seed` fixes the initial weights and every
@@ -985,7 +926,7 @@ impl Ppo {
         Ok(Self { config, dims, device, policy, optim, value_norm, version: 0, seed, lr_scale: 1.0 })
     }
 
-    fn adam(config: &PpoConfig) -> ModuleOptimizer {
+    pub(crate) fn adam(config: &PpoConfig) -> ModuleOptimizer {
         AdamConfig::new().with_beta_1(ADAM_BETA_1).with_beta_2(ADAM_BETA_2).with_epsilon(config.adam_eps).init()
     }
 
@@ -1066,6 +1007,7 @@ impl Ppo {
     /// One PPO update on `batch`: see the module documentation for the steps.
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, LearnerError> {
         let t_start = Instant::now();
+        let _ftz = FlushSubnormals::on();
         batch.validate(&self.dims)?;
         let cfg = self.config.clone();
         let lr = self.lr();
@@ -1257,162 +1199,60 @@ impl Ppo {
         stats.time_total_ms = ms_since(t_start);
         Ok(stats)
     }
+}
 
-    // --------------------------------------------------------------------------------------------
-    // 4. Exact resume
-    // --------------------------------------------------------------------------------------------
+/// Flushes subnormal floats to zero on this thread (and the threads it starts) while it lives;
+/// restores the previous mode when dropped.
+///
+/// Adam's moments of parameters whose gradients fade (units that no longer fire, a log σ at
+/// rest) decay geometrically into the subnormal range: after 15 minutes of training a quarter of
+/// them were subnormal, and arithmetic on subnormals takes microcode assists, which made every
+/// update slower the longer a run went. With FTZ/DAZ (x86's MXCSR bits 15 and 6) such values are
+/// zero instead; no value a network or the loss needs is within 10⁻³⁸ of zero.
+pub struct FlushSubnormals {
+    #[cfg(target_arch = "x86_64")]
+    previous: u32,
+}
 
-    /// Adam's first and second moments and step counts, per tensor of the layout, read out of
-    /// burn's optimizer record. Refuses a record with an entry it does not know (a burn whose
-    /// `AdamState` changed) rather than dropping it.
-    pub fn adam_state(&self) -> Result<AdamState, LearnerError> {
-        let ids = param_ids(&self.policy)?;
-        let specs = self.dims.tensors();
-        let index: HashMap<u64, usize> = ids.iter().enumerate().map(|(k, (_, id, _))| (*id, k)).collect();
-        let mut state = AdamState::empty(&self.dims);
-        let mut seen = vec![[false; 2]; specs.len()];
-        let reader = burn_pack::Reader::from_bytes(self.optim.into_bytes().map_err(pack_err)?).map_err(pack_err)?;
-        let scalars = reader.scalars().clone();
-        for tensor in reader.into_tensors().map_err(pack_err)? {
-            let (name, dtype, _shape, param_id, bytes) = tensor.into_parts().map_err(pack_err)?;
-            let bad = |what: &str| LearnerError::Layout(format!("Adam state `{name}`: {what}"));
-            let k = *param_id.and_then(|id| index.get(&id)).ok_or_else(|| bad("not a parameter of the policy"))?;
-            let field = name.split_once('.').map(|(_, f)| f).unwrap_or("");
-            let which = ADAM_MOMENTS.iter().position(|m| *m == field).ok_or_else(|| bad("unknown field"))?;
-            let spec = specs[k];
-            if dtype != burn_pack::DType::F32 || bytes.len() != spec.len() * 4 {
-                return Err(bad(&format!("{dtype:?} of {} bytes, expected F32 × {}", bytes.len(), spec.len())));
-            }
-            let dst = if which == 0 { &mut state.moment_1 } else { &mut state.moment_2 };
-            for (d, b) in dst[spec.range()].iter_mut().zip(bytes.chunks_exact(4)) {
-                *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-            }
-            seen[k][which] = true;
+impl FlushSubnormals {
+    /// FTZ/DAZ on (a no-op on architectures other than x86-64).
+    pub fn on() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let previous = mxcsr();
+            set_mxcsr(previous | MXCSR_FTZ | MXCSR_DAZ);
+            Self { previous }
         }
-        for (key, value) in &scalars {
-            let bad = |what: &str| LearnerError::Layout(format!("Adam scalar `{key}`: {what}"));
-            let (id, field) = key.split_once('.').ok_or_else(|| bad("no parameter id"))?;
-            let k = *id.parse::<u64>().ok().and_then(|id| index.get(&id)).ok_or_else(|| bad("not a parameter"))?;
-            match field {
-                ADAM_TIME => state.steps[k] = u64::try_from(*value).map_err(|_| bad("not a step count"))?,
-                ADAM_RANK => {
-                    if usize::try_from(*value).ok() != Some(ids[k].2) {
-                        return Err(bad(&format!("rank {value:?}, the parameter has {}", ids[k].2)));
-                    }
-                }
-                _ => return Err(bad("unknown field")),
-            }
-        }
-        for (k, spec) in specs.iter().enumerate() {
-            if (state.steps[k] > 0) != (seen[k] == [true, true]) {
-                return Err(LearnerError::Layout(format!(
-                    "Adam state of `{}`: {} steps with moments {:?}",
-                    spec.name, state.steps[k], seen[k]
-                )));
-            }
-        }
-        Ok(state)
+        #[cfg(not(target_arch = "x86_64"))]
+        Self {}
     }
+}
 
-    /// An Adam holding `adam` for the parameters of `policy`, through burn's optimizer record
-    /// (the same path [`ModuleOptimizer::from_bytes`] takes for its own files).
-    fn adam_from_state(config: &PpoConfig, policy: &Policy, adam: &AdamState) -> Result<ModuleOptimizer, LearnerError> {
-        let ids = param_ids(policy)?;
-        let specs = policy.dims().tensors();
-        let optim = Self::adam(config);
-        if adam.steps.iter().all(|&s| s == 0) {
-            return Ok(optim);
-        }
-        let (mut tensors, mut scalars) = (Vec::new(), Vec::new());
-        for (k, (_, id, rank)) in ids.iter().enumerate() {
-            if adam.steps[k] == 0 {
-                continue;
-            }
-            let spec = specs[k];
-            let shape: Vec<usize> = if *rank == 1 { vec![spec.len()] } else { spec.shape.to_vec() };
-            for (field, src) in ADAM_MOMENTS.iter().zip([&adam.moment_1, &adam.moment_2]) {
-                let bytes: Vec<u8> = src[spec.range()].iter().flat_map(|x| x.to_le_bytes()).collect();
-                tensors.push(burn_pack::Tensor::new(
-                    format!("{id}.{field}"),
-                    burn_pack::DType::F32,
-                    shape.clone(),
-                    Some(*id),
-                    burn_pack::Bytes::from_bytes_vec(bytes),
-                ));
-            }
-            let steps = usize::try_from(adam.steps[k]).map_err(|_| LearnerError::State("Adam step count".into()))?;
-            scalars.push((format!("{id}.{ADAM_TIME}"), burn_pack::Scalar::from(steps)));
-            scalars.push((format!("{id}.{ADAM_RANK}"), burn_pack::Scalar::from(*rank)));
-        }
-        let mut writer = burn_pack::Writer::new(tensors);
-        for (key, value) in scalars {
-            writer = writer.with_scalar(&key, value);
-        }
-        optim.from_bytes(writer.into_bytes().map_err(pack_err)?).map_err(pack_err)
+impl Drop for FlushSubnormals {
+    fn drop(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        set_mxcsr(self.previous);
     }
+}
 
-    /// Everything needed to continue exactly, as a [`Checkpoint`]: weights, Adam moments and step
-    /// counts, value-norm statistics, version, seed and config, with the caller's `counters`.
-    pub fn to_checkpoint(&self, counters: Counters) -> Result<Checkpoint, LearnerError> {
-        Ok(Checkpoint {
-            meta: Meta {
-                format_version: crate::checkpoint::FORMAT_VERSION,
-                schema_version: sitecrew_ipc_schema::SCHEMA_VERSION,
-                dims: self.dims,
-                policy_version: self.version,
-                config: self.config.clone(),
-                value_norm: self.value_norm.clone(),
-                rng_seed: self.seed,
-                counters,
-            },
-            weights: self.weights(),
-            adam: self.adam_state()?,
-        })
-    }
+#[cfg(target_arch = "x86_64")]
+const MXCSR_FTZ: u32 = 1 << 15;
+#[cfg(target_arch = "x86_64")]
+const MXCSR_DAZ: u32 = 1 << 6;
 
-    /// The learner a [`Checkpoint`] holds, continuing bit for bit where it was saved (the
-    /// checkpoint is validated by [`crate::checkpoint::read`]; this checks the lengths again and
-    /// that burn took every Adam moment back).
-    pub fn from_checkpoint(ckpt: &Checkpoint) -> Result<Self, LearnerError> {
-        let meta = &ckpt.meta;
-        meta.config.validate()?;
-        let dims = meta.dims;
-        let n = dims.total_len();
-        for (field, got) in [
-            ("weights", ckpt.weights.len()),
-            ("adam.moment_1", ckpt.adam.moment_1.len()),
-            ("adam.moment_2", ckpt.adam.moment_2.len()),
-        ] {
-            if got != n {
-                return Err(LearnerError::Shape { field, expected: n, got });
-            }
-        }
-        if ckpt.adam.steps.len() != TENSOR_NAMES.len() {
-            return Err(LearnerError::Shape {
-                field: "adam.steps",
-                expected: TENSOR_NAMES.len(),
-                got: ckpt.adam.steps.len(),
-            });
-        }
-        let device = Device::flex().autodiff();
-        let policy = Policy::new(&dims, 0, &device).load_flat(&ckpt.weights)?;
-        let optim = Self::adam_from_state(&meta.config, &policy, &ckpt.adam)?;
-        let ppo = Self {
-            config: meta.config.clone(),
-            dims,
-            device,
-            policy,
-            optim,
-            value_norm: meta.value_norm.clone(),
-            version: meta.policy_version,
-            seed: meta.rng_seed,
-            lr_scale: 1.0,
-        };
-        if !ppo.adam_state()?.bitwise_eq(&ckpt.adam) {
-            return Err(LearnerError::State("burn's Adam did not take the checkpoint's moments back exactly".into()));
-        }
-        Ok(ppo)
-    }
+#[cfg(target_arch = "x86_64")]
+fn mxcsr() -> u32 {
+    let mut csr = 0u32;
+    // SAFETY: `stmxcsr` stores the 32-bit MXCSR register to a valid, writable u32.
+    unsafe { std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack, preserves_flags)) };
+    csr
+}
+
+#[cfg(target_arch = "x86_64")]
+fn set_mxcsr(csr: u32) {
+    // SAFETY: `ldmxcsr` loads MXCSR from a valid u32; only rounding/flush/exception-mask bits of
+    // a value read by `mxcsr` (plus FTZ/DAZ) are ever set, so no reserved bit faults.
+    unsafe { std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags, readonly)) };
 }
 
 /// Rows `idx` of a row-major `[_, w]` array, in order.
@@ -1469,160 +1309,10 @@ pub fn explained_variance(pred: &[f32], target: &[f32]) -> f32 {
     (1.0 - vr / vy) as f32
 }
 
-// ------------------------------------------------------------------------------------------------
-// 5. Benchmark
-// ------------------------------------------------------------------------------------------------
-
-/// What [`bench_update`] measured.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct BenchResult {
-    /// `batch × epochs / median update time`.
-    pub sample_passes_per_s: f64,
-    /// Median update time.
-    pub update_ms_p50: f64,
-    /// Fastest update.
-    pub update_ms_min: f64,
-    /// Slowest update.
-    pub update_ms_max: f64,
-    /// Median CPU time of an update, all threads of the process (`CLOCK_PROCESS_CPUTIME_ID`): on a
-    /// loaded machine the wall-clock figures include waiting for a core, this does not.
-    pub update_cpu_ms_p50: f64,
-    /// `batch × epochs / median CPU time`.
-    pub sample_passes_per_cpu_s: f64,
-    /// Median time per update before the first minibatch (critic passes, GAE, normalizations).
-    pub prepare_ms_p50: f64,
-    /// Median time per update gathering minibatches, in the actor's forward and the policy head.
-    pub forward_ms_p50: f64,
-    /// Median time per update in the actor's backward and waiting for the critic's half.
-    pub backward_ms_p50: f64,
-    /// Median time per update clipping gradients and stepping Adam.
-    pub step_ms_p50: f64,
-    /// Timed updates (after one warm-up).
-    pub runs: usize,
-    /// Samples per update.
-    pub batch: usize,
-    /// Epochs per update.
-    pub epochs: usize,
-    /// Minibatches per epoch.
-    pub minibatches: usize,
-    /// The network dims.
-    pub dims: [u32; 5],
-}
-
-/// CPU seconds used by the whole process so far (0 where the clock is unavailable).
-pub fn process_cpu_s() -> f64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: `clock_gettime` writes one `timespec` through a valid pointer.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
-    if rc != 0 {
-        return 0.0;
-    }
-    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
-}
-
-/// A synthetic batch of `steps × envs` rows for `dims` (uniform observations and states, allowed
-/// random choices, Gaussian drive actions, rewards in [-1, 1], a few terminations and truncations).
-pub fn synthetic_batch(dims: &ModelDims, steps: usize, envs: usize, seed: u64) -> Batch {
-    let mut rng = Pcg64Mcg::seed_from_u64(seed);
-    let n = steps * envs;
-    let (o, s, c, d) = (dims.obs as usize, dims.state as usize, dims.choices as usize, dims.drive as usize);
-    let uni = |len: usize, rng: &mut Pcg64Mcg| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0)).collect() };
-    let obs = uni(n * o, &mut rng);
-    let state = uni(n * s, &mut rng);
-    let next_state = uni(n * s, &mut rng);
-    let drive = uni(n * d, &mut rng);
-    let reward = uni(n, &mut rng);
-    let mut mask = vec![1u8; n * c];
-    let mut task = vec![0u32; n];
-    for i in 0..n {
-        for k in 0..c.saturating_sub(1) {
-            mask[i * c + k] = u8::from(rng.random_range(0..4) != 0);
-        }
-        let allowed: Vec<usize> = (0..c).filter(|&k| mask[i * c + k] != 0).collect();
-        if !allowed.is_empty() {
-            task[i] = allowed[rng.random_range(0..allowed.len())] as u32;
-        }
-    }
-    let logp = (0..n).map(|_| rng.random_range(-4.0..-1.0)).collect();
-    let done = (0..n).map(|_| rng.random_range(0..100) == 0).collect();
-    let truncated = (0..n).map(|_| rng.random_range(0..200) == 0).collect();
-    let steered = (0..n).map(|_| rng.random_range(0..3) != 0).collect();
-    Batch {
-        steps,
-        envs,
-        obs,
-        state,
-        next_state,
-        mask,
-        task,
-        drive,
-        steered,
-        logp,
-        reward,
-        done,
-        truncated,
-        version: vec![0; n],
-    }
-}
-
-/// Times [`Ppo::update`] on a synthetic batch of `batch` rows: one warm-up update, then `runs` timed
-/// ones (every sample stamped with the learner's current version, so none is dropped).
-pub fn bench_update(
-    dims: ModelDims,
-    batch: usize,
-    epochs: usize,
-    minibatches: usize,
-    runs: usize,
-) -> Result<BenchResult, LearnerError> {
-    let config = PpoConfig { epochs, minibatches, ..PpoConfig::default() };
-    let mut ppo = Ppo::new(dims, config, 0)?;
-    let envs = 64.min(batch.max(1));
-    let mut b = synthetic_batch(&dims, batch / envs, envs, 1);
-    let mut times = Vec::with_capacity(runs);
-    let mut cpu = Vec::with_capacity(runs);
-    let mut phases: [Vec<f64>; 4] = Default::default();
-    for run in 0..=runs {
-        b.version.iter_mut().for_each(|v| *v = ppo.version());
-        let (t0, c0) = (Instant::now(), process_cpu_s());
-        let st = ppo.update(&b)?;
-        if run > 0 {
-            times.push(t0.elapsed().as_secs_f64() * 1e3);
-            cpu.push((process_cpu_s() - c0) * 1e3);
-            for (p, x) in
-                phases.iter_mut().zip([st.time_prepare_ms, st.time_forward_ms, st.time_backward_ms, st.time_step_ms])
-            {
-                p.push(x);
-            }
-        }
-    }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-    };
-    let (p50, cpu_p50) = (median(&mut times), median(&mut cpu));
-    let [pp, pf, pb, ps] = phases.each_mut().map(median);
-    Ok(BenchResult {
-        sample_passes_per_s: (b.len() * epochs) as f64 / (p50 / 1e3),
-        update_ms_p50: p50,
-        update_ms_min: times.first().copied().unwrap_or(f64::NAN),
-        update_ms_max: times.last().copied().unwrap_or(f64::NAN),
-        update_cpu_ms_p50: cpu_p50,
-        sample_passes_per_cpu_s: (b.len() * epochs) as f64 / (cpu_p50 / 1e3),
-        prepare_ms_p50: pp,
-        forward_ms_p50: pf,
-        backward_ms_p50: pb,
-        step_ms_p50: ps,
-        runs: times.len(),
-        batch: b.len(),
-        epochs,
-        minibatches,
-        dims: [dims.obs, dims.state, dims.hidden, dims.choices, dims.drive],
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::bench::synthetic_batch;
 
     fn close(a: f32, b: f32, tol: f32) -> bool {
         (a - b).abs() <= tol
@@ -1904,36 +1594,20 @@ mod tests {
     }
 
     #[test]
-    fn checkpoint_round_trip_keeps_adam_and_the_moments_matter() {
-        let dims = ModelDims { obs: 6, state: 7, hidden: 16, choices: 4, drive: 2 };
-        let config = PpoConfig { epochs: 2, minibatches: 2, ..PpoConfig::default() };
-        let mut a = Ppo::new(dims, config.clone(), 11).unwrap();
-        // Before any update Adam holds nothing, and the round trip keeps it so.
-        let empty = a.to_checkpoint(Counters::default()).unwrap();
-        assert!(empty.adam.bitwise_eq(&AdamState::empty(&dims)));
-        assert!(Ppo::from_checkpoint(&empty).unwrap().adam_state().unwrap().bitwise_eq(&empty.adam));
-        let mut b1 = synthetic_batch(&dims, 4, 16, 1);
-        a.update(&b1).unwrap();
-        let saved = a.to_checkpoint(Counters::default()).unwrap();
-        assert_eq!(saved.adam.steps, vec![4; 15], "2 epochs × 2 minibatches");
-        assert!(saved.adam.moment_2.iter().all(|&v| v >= 0.0) && saved.adam.moment_1.iter().any(|&m| m != 0.0));
-        let b = Ppo::from_checkpoint(&saved).unwrap();
-        assert_eq!((a.weights(), a.version(), a.value_norm()), (b.weights(), b.version(), b.value_norm()));
-        assert!(b.adam_state().unwrap().bitwise_eq(&saved.adam));
-        // A learner with the same weights, value norm and version but no Adam history lands
-        // elsewhere after one more update: the moments matter.
-        b1.version.iter_mut().for_each(|v| *v = 1);
-        let mut resumed = Ppo::from_checkpoint(&saved).unwrap();
-        let no_history = Checkpoint { adam: AdamState::empty(&dims), ..saved.clone() };
-        let mut fresh = Ppo::from_checkpoint(&no_history).unwrap();
-        resumed.update(&b1).unwrap();
-        fresh.update(&b1).unwrap();
-        assert_ne!(resumed.weights(), fresh.weights());
-        // Lengths that do not fit the dims are refused, not panicked on.
-        let mut short = saved.clone();
-        short.adam.moment_1.pop();
-        let err = Ppo::from_checkpoint(&short).err().expect("refused").to_string();
-        assert!(err.contains("adam.moment_1"), "{err}");
+    fn subnormals_are_flushed_while_the_guard_lives() {
+        use std::hint::black_box;
+        let tiny = || black_box(1e-30f32) * black_box(1e-10f32);
+        let before = tiny();
+        {
+            let _ftz = FlushSubnormals::on();
+            #[cfg(target_arch = "x86_64")]
+            assert_eq!(tiny(), 0.0);
+            // Spawned threads start in the same mode.
+            #[cfg(target_arch = "x86_64")]
+            assert_eq!(std::thread::scope(|s| s.spawn(tiny).join().unwrap()), 0.0);
+        }
+        assert_eq!(tiny(), before);
+        assert!(before > 0.0 && before < f32::MIN_POSITIVE, "1e-40 is subnormal");
     }
 
     #[test]

@@ -32,108 +32,20 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use clap::Args;
-use serde_json::json;
 use sitecrew_ipc_schema::{
     Channel, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, IpcError, ModelDims, Reply,
-    RequestKind, RequestServer, RolloutChunk, RolloutDims, RolloutSubscriber, StatusPublisher, WeightsPublisher,
-    status,
+    RequestKind, RequestServer, RolloutChunk, RolloutSubscriber, StatusPublisher, WeightsPublisher, status,
 };
 
-use crate::LearnerError;
+use crate::args::LearnerArgs;
 use crate::checkpoint::{self, Counters};
-use crate::gather::{Accounting, Invalid, Seqs, check_chunk, empty_batch, fill_batch};
+use crate::gather::{Accounting, Invalid, Senders, Seqs, check_chunk, empty_batch, fill_batch};
+use crate::metrics::{ChunkCounts, EpisodeLine, EpisodeSummary, FinalLine, MetricsLine, RobotLine, UpdateLine};
 use crate::ppo::{Ppo, PpoConfig};
 use crate::sink::sink;
+use crate::{LearnerError, ipc};
 
 use sitecrew_ipc_schema::control::LEARNER as LEARNER_TARGET;
-
-/// Command-line arguments of the learner process.
-#[derive(Args, Debug, Clone)]
-pub struct LearnerArgs {
-    /// Run id: the iceoryx2 prefix and service names of the run.
-    #[arg(long)]
-    pub run: String,
-    /// Directory for metrics and checkpoints.
-    #[arg(long)]
-    pub run_dir: PathBuf,
-    /// PPO configuration (TOML); defaults when absent.
-    #[arg(long)]
-    pub ppo_config: Option<PathBuf>,
-    /// Robot-steps per update (T^th).
-    #[arg(long, default_value_t = 8192)]
-    pub samples_per_update: usize,
-    /// Write a checkpoint every this many updates (0: only at the end).
-    #[arg(long, default_value_t = 10)]
-    pub checkpoint_every: u64,
-    /// Seed of the initial weights and minibatch shuffling.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Rollout chunk buffer of the subscription.
-    /// Small, so actors feel backpressure before their chunks grow stale.
-    #[arg(long, default_value_t = 2)]
-    pub buffer: usize,
-    /// Observation length per robot.
-    #[arg(long)]
-    pub obs: u32,
-    /// Critic input length per robot.
-    #[arg(long)]
-    pub state: u32,
-    /// Hidden units.
-    #[arg(long, default_value_t = 64)]
-    pub hidden: u32,
-    /// Task choices.
-    #[arg(long)]
-    pub choices: u32,
-    /// Drive action dimensions.
-    #[arg(long, default_value_t = 2)]
-    pub drive: u32,
-    /// Steps per rollout chunk.
-    #[arg(long)]
-    pub steps: u32,
-    /// Environments per actor.
-    #[arg(long)]
-    pub envs: u32,
-    /// Robots per environment.
-    #[arg(long)]
-    pub robots: u32,
-    /// Reward terms.
-    #[arg(long, default_value_t = 8)]
-    pub terms: u32,
-    /// Names of the reward terms, for `episodes.jsonl` (comma-separated; `term<k>` when absent).
-    #[arg(long, value_delimiter = ',')]
-    pub term_names: Vec<String>,
-    /// Roles of the robots, for `episodes.jsonl` (comma-separated; left out when absent).
-    #[arg(long, value_delimiter = ',')]
-    pub roles: Vec<String>,
-    /// Start from this checkpoint (a `.safetensors` file the learner wrote) instead of fresh
-    /// weights: version, Adam state, value normalization, RNG and counters continue from it.
-    #[arg(long)]
-    pub resume: Option<PathBuf>,
-    /// Publish at least this version (a restarted learner: the orchestrator passes one more than
-    /// the highest version the previous learner published), so versions never go back.
-    #[arg(long, default_value_t = 0)]
-    pub min_version: u64,
-    /// Benchmark mode (`sitecrew bench collect|swap`): no PPO; publish the initial weights, then
-    /// only receive, validate, account and release chunks (see [`sink`]).
-    #[arg(long, hide = true)]
-    pub sink: bool,
-    /// With `--sink`: publish the weights again as a new version every this many milliseconds.
-    #[arg(long, hide = true)]
-    pub publish_every_ms: Option<f64>,
-    /// The end of the run's time budget (unix milliseconds). With `anneal_lr` the learning rate
-    /// falls linearly from `lr` at this learner's start to 0 then.
-    #[arg(long)]
-    pub anneal_until_unix_ms: Option<u64>,
-    /// The run's update budget (the `update` count of `metrics.jsonl`), annealed to like
-    /// `--anneal-until-unix-ms`.
-    #[arg(long)]
-    pub anneal_until_update: Option<u64>,
-    /// The run's sample budget (the `samples` count of `metrics.jsonl`), annealed to like
-    /// `--anneal-until-unix-ms`.
-    #[arg(long)]
-    pub anneal_until_samples: Option<u64>,
-}
 
 /// The share of the run's budget left, for the learning rate's annealing: the smallest share
 /// left of each budget given (time, updates, samples), each counted from where this learner
@@ -181,7 +93,7 @@ impl EpisodeWindow {
         self.recent.push_back(s);
     }
 
-    fn summary(&self) -> serde_json::Value {
+    fn summary(&self) -> EpisodeSummary {
         let n = self.recent.len().max(1) as f64;
         let mean = |f: &dyn Fn(&EpisodeStat) -> f64| self.recent.iter().map(f).sum::<f64>() / n;
         let robots = self.recent.back().map_or(0, |s| s.n_robots as usize);
@@ -189,44 +101,19 @@ impl EpisodeWindow {
         let per_robot: Vec<Vec<f64>> = (0..robots)
             .map(|i| (0..terms).map(|k| mean(&|s: &EpisodeStat| s.robot_return(i, k) as f64)).collect())
             .collect();
-        json!({
-            "episodes": self.total,
-            "window": self.recent.len(),
-            "success_rate": mean(&|s| s.success as f64),
-            "collision_rate": mean(&|s| (s.collisions.iter().sum::<u32>() > 0) as u32 as f64),
-            // The schedule understood: every task done, no −b/−c choice (team r_logic at its maximum).
-            "logic_max_rate": mean(&|s| (s.tasks_done == s.tasks_total && s.logic_violations() == 0) as u32 as f64),
-            "mean_return": mean(&|s| s.team_return as f64),
-            "mean_makespan_s": mean(&|s| s.makespan_s as f64),
-            "mean_distance_m": mean(&|s| s.distance_m as f64),
-            "idle_fraction": mean(&|s| s.idle_fraction as f64),
-            "logic_violations": mean(&|s| s.logic_violations() as f64),
-            "robot_term_returns": per_robot,
-        })
-    }
-}
-
-impl LearnerArgs {
-    /// The model and rollout-chunk dims the arguments describe.
-    pub fn dims(&self) -> (ModelDims, RolloutDims) {
-        let model = ModelDims {
-            obs: self.obs,
-            state: self.state,
-            hidden: self.hidden,
-            choices: self.choices,
-            drive: self.drive,
-        };
-        let rdims = RolloutDims {
-            steps: self.steps,
-            envs: self.envs,
-            robots: self.robots,
-            obs: self.obs,
-            state: self.state,
-            choices: self.choices,
-            drive: self.drive,
-            terms: self.terms,
-        };
-        (model, rdims)
+        EpisodeSummary {
+            episodes: self.total,
+            window: self.recent.len() as u64,
+            success_rate: mean(&|s| s.success as f64),
+            collision_rate: mean(&|s| (s.collisions.iter().sum::<u32>() > 0) as u32 as f64),
+            logic_max_rate: mean(&|s| (s.tasks_done == s.tasks_total && s.logic_violations() == 0) as u32 as f64),
+            mean_return: mean(&|s| s.team_return as f64),
+            mean_makespan_s: mean(&|s| s.makespan_s as f64),
+            mean_distance_m: mean(&|s| s.distance_m as f64),
+            idle_fraction: mean(&|s| s.idle_fraction as f64),
+            logic_violations: mean(&|s| s.logic_violations() as f64),
+            robot_term_returns: per_robot,
+        }
     }
 }
 
@@ -278,6 +165,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     let mut acct = restored.chunks;
     acct.unused_at_stop += restored.held_chunks;
     let mut seqs = Seqs::restore(&restored.seqs);
+    let mut senders = Senders::default();
     let mut window = EpisodeWindow { recent: VecDeque::with_capacity(EpisodeWindow::LEN), total: restored.episodes };
     // The batch under construction: each accepted chunk is copied into its column block at once,
     // releasing its shared memory.
@@ -367,21 +255,29 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
                 }
             };
             idle_since = Instant::now();
-            let h = *chunk.header();
-            if !acct.observe(&mut seqs, &h) {
-                continue;
+            if let Some(chunk) = intake(chunk, &rollouts, &mut senders, &mut seqs, &mut acct) {
+                held.push(chunk);
             }
-            if let Err(why) = check_chunk(&chunk.arrays(), &h) {
-                acct.rejected += 1;
-                match why {
-                    Invalid::NonFinite => acct.rejected_non_finite += 1,
-                    Invalid::Action(_) => acct.rejected_action += 1,
-                    Invalid::Version(_) => acct.rejected_version += 1,
+        }
+        // Take in what else waits on every connection before the update: invalid messages are
+        // counted and released now, chunks wait for the next update. iceoryx2 serves the first
+        // connection with data, and the actors' connections have data whenever a gather starts,
+        // so without this a publisher behind them would wait until the run ends. Bounded, so that
+        // a publisher that sends as fast as it is drained cannot hold the update back.
+        for _ in 0..4 * publishers + 8 {
+            match rollouts.receive() {
+                Ok(Some(chunk)) => {
+                    if let Some(chunk) = intake(chunk, &rollouts, &mut senders, &mut seqs, &mut acct) {
+                        held.push(chunk);
+                    }
                 }
-                tracing::warn!(actor = h.actor_id, seq = h.seq, "rejected a rollout chunk with {why}");
-                continue;
+                Ok(None) | Err(IpcError::BorrowLimit) => break,
+                Err(e) => {
+                    acct.rejected += 1;
+                    acct.rejected_header += 1;
+                    tracing::warn!(error = %e, "rejected a rollout chunk");
+                }
             }
-            held.push(chunk);
         }
         deferred = held;
         let gather_s = gather_start.elapsed().as_secs_f64();
@@ -401,22 +297,21 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut acct)?;
         beat.tick(ppo.version(), updates, acct.used, samples_total, last_lag)?;
         let elapsed = elapsed_before + start.elapsed().as_secs_f64();
-        let line = json!({
-            "update": updates,
-            "policy_version": ppo.version(),
-            "elapsed_s": elapsed,
-            "samples": samples_total,
-            "samples_per_s": samples_total as f64 / elapsed.max(1e-9),
-            "gather_s": gather_s,
-            "update_s": update_s,
-            "lag_mean": last_lag.0,
-            "lag_max": last_lag.1,
-            "stats": serde_json::to_value(&stats).unwrap_or(serde_json::Value::Null),
-            "chunks": acct.json(),
-            "episodes": window.summary(),
-        });
-        writeln!(metrics, "{line}")
-            .map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
+        let line = MetricsLine::Update(Box::new(UpdateLine {
+            update: updates,
+            policy_version: ppo.version(),
+            elapsed_s: elapsed,
+            samples: samples_total,
+            samples_per_s: samples_total as f64 / elapsed.max(1e-9),
+            gather_s,
+            update_s,
+            lag_mean: last_lag.0,
+            lag_max: last_lag.1,
+            stats,
+            chunks: ChunkCounts::from(&acct),
+            episodes: window.summary(),
+        }));
+        write_line(&mut metrics, &metrics_path, &line)?;
         episode_log.flush()?;
         if args.checkpoint_every > 0 && updates.is_multiple_of(args.checkpoint_every) {
             let counters = counters(updates, samples_total, elapsed, window.total, acct, deferred.len(), &seqs);
@@ -445,10 +340,47 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     checkpoint::save_in(&args.run_dir, &ppo.to_checkpoint(counters)?)?;
     drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut acct)?;
     episode_log.flush()?;
-    let line = json!({ "final": true, "policy_version": ppo.version(), "chunks": acct.json() });
-    writeln!(metrics, "{line}").map_err(|e| LearnerError::Io { path: metrics_path.clone(), message: e.to_string() })?;
+    let line = MetricsLine::Final(FinalLine {
+        is_final: true,
+        policy_version: ppo.version(),
+        chunks: ChunkCounts::from(&acct),
+    });
+    write_line(&mut metrics, &metrics_path, &line)?;
     tracing::info!(version = ppo.version(), "learner stopped");
     Ok(())
+}
+
+/// Counts a chunk that passed the bus check: refuses it (counted) when another publisher speaks
+/// for its actor ([`Senders`]), when it repeats a sequence number, or when its payload could not
+/// have come from an actor ([`check_chunk`]); returns it otherwise.
+fn intake(
+    chunk: RolloutChunk,
+    rollouts: &RolloutSubscriber,
+    senders: &mut Senders,
+    seqs: &mut Seqs,
+    acct: &mut Accounting,
+) -> Option<RolloutChunk> {
+    let h = *chunk.header();
+    if !senders.admit(&h, chunk.publisher(), |p| rollouts.is_live(p)) {
+        acct.rejected += 1;
+        acct.rejected_sender += 1;
+        tracing::warn!(actor = h.actor_id, incarnation = h.incarnation, "rejected a chunk from a second sender");
+        return None;
+    }
+    if !acct.observe(seqs, &h) {
+        return None;
+    }
+    if let Err(why) = check_chunk(&chunk.arrays(), &h) {
+        acct.rejected += 1;
+        match why {
+            Invalid::NonFinite => acct.rejected_non_finite += 1,
+            Invalid::Action(_) => acct.rejected_action += 1,
+            Invalid::Version(_) => acct.rejected_version += 1,
+        }
+        tracing::warn!(actor = h.actor_id, seq = h.seq, "rejected a rollout chunk with {why}");
+        return None;
+    }
+    Some(chunk)
 }
 
 /// Answers the orchestrator's swap requests: a checkpoint whose layout fits the running model
@@ -543,13 +475,16 @@ impl LearnerBeat {
     }
 }
 
+/// Appends `line` as one JSON line to `out` (the file at `path`).
+fn write_line(out: &mut impl Write, path: &std::path::Path, line: &impl serde::Serialize) -> Result<(), LearnerError> {
+    let io = |message: String| LearnerError::Io { path: path.to_path_buf(), message };
+    let text = serde_json::to_string(line).map_err(|e| io(e.to_string()))?;
+    writeln!(out, "{text}").map_err(|e| io(e.to_string()))
+}
+
 /// Who sent a chunk: `(actor id, incarnation)`.
 fn key(c: &RolloutChunk) -> (u32, u32) {
     (c.header().actor_id, c.header().incarnation)
-}
-
-pub(crate) fn ipc(e: IpcError) -> LearnerError {
-    LearnerError::Ipc(e.to_string())
 }
 
 fn drain_episodes(
@@ -601,57 +536,53 @@ impl EpisodeLog {
     }
 
     /// The line of one episode: who ran it, how it ended, and each robot's return per term.
-    fn line(&self, s: &EpisodeStat) -> serde_json::Value {
+    fn line(&self, s: &EpisodeStat) -> EpisodeLine {
         let end_reason = match s.end_reason {
             sitecrew_ipc_schema::stats::END_DONE => "done",
             sitecrew_ipc_schema::stats::END_COLLISION => "collision",
             sitecrew_ipc_schema::stats::END_TIMEOUT => "timeout",
             _ => "running",
         };
-        let collisions: serde_json::Map<String, serde_json::Value> =
-            COLLISION_KINDS.iter().zip(s.collisions).map(|(k, n)| (k.to_string(), json!(n))).collect();
-        let robots: Vec<serde_json::Value> = (0..s.n_robots as usize)
-            .map(|i| {
-                let returns: serde_json::Map<String, serde_json::Value> = (0..s.n_terms as usize)
+        let robots = (0..s.n_robots as usize)
+            .map(|i| RobotLine {
+                robot: i as u32,
+                role: self.roles.get(i).cloned(),
+                returns: (0..s.n_terms as usize)
                     .map(|k| {
                         let name = self.term_names.get(k).cloned().unwrap_or_else(|| format!("term{k}"));
-                        (name, json!(s.robot_return(i, k)))
+                        (name, s.robot_return(i, k))
                     })
-                    .collect();
-                match self.roles.get(i) {
-                    Some(role) => json!({ "robot": i, "role": role, "returns": returns }),
-                    None => json!({ "robot": i, "returns": returns }),
-                }
+                    .collect(),
             })
             .collect();
-        json!({
-            "actor": s.actor_id,
-            "incarnation": s.incarnation,
-            "env": s.env,
-            "episode": s.episode,
-            "policy_version": s.policy_version,
-            "success": s.success != 0,
-            "end_reason": end_reason,
-            "steps": s.steps,
-            "duration_s": s.duration_s,
-            "makespan_s": s.makespan_s,
-            "distance_m": s.distance_m,
-            "distance_ratio": s.distance_ratio,
-            "idle_fraction": s.idle_fraction,
-            "tasks_done": s.tasks_done,
-            "tasks_total": s.tasks_total,
-            "collisions": collisions,
-            "logic_violations": s.logic_violations(),
-            "wrong_order": s.wrong_order,
-            "no_task": s.no_task,
-            "team_return": s.team_return,
-            "robots": robots,
-        })
+        EpisodeLine {
+            actor: s.actor_id,
+            incarnation: s.incarnation,
+            env: s.env,
+            episode: s.episode,
+            policy_version: s.policy_version,
+            success: s.success != 0,
+            end_reason: end_reason.into(),
+            steps: s.steps,
+            duration_s: s.duration_s,
+            makespan_s: s.makespan_s,
+            distance_m: s.distance_m,
+            distance_ratio: s.distance_ratio,
+            idle_fraction: s.idle_fraction,
+            tasks_done: s.tasks_done,
+            tasks_total: s.tasks_total,
+            collisions: COLLISION_KINDS.iter().zip(s.collisions).map(|(k, n)| (k.to_string(), n)).collect(),
+            logic_violations: s.logic_violations(),
+            wrong_order: s.wrong_order,
+            no_task: s.no_task,
+            team_return: s.team_return,
+            robots,
+        }
     }
 
     fn append(&mut self, s: &EpisodeStat) -> Result<(), LearnerError> {
         let line = self.line(s);
-        writeln!(self.out, "{line}").map_err(|e| LearnerError::Io { path: self.path.clone(), message: e.to_string() })
+        write_line(&mut self.out, &self.path, &line)
     }
 
     fn flush(&mut self) -> Result<(), LearnerError> {

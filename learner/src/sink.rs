@@ -10,10 +10,10 @@ use sitecrew_ipc_schema::{
     Command, ControlSubscriber, EpisodeSubscriber, IpcContext, RolloutSubscriber, WeightsPublisher,
 };
 
-use crate::LearnerError;
+use crate::args::LearnerArgs;
 use crate::gather::{Accounting, Seqs, all_finite};
 use crate::ppo::{Ppo, PpoConfig};
-use crate::process::{LearnerArgs, ipc};
+use crate::{LearnerError, ipc};
 
 /// The benchmark sink (`--sink`): the learner's end of the bus without PPO. It publishes the
 /// initial weights of a fresh [`Ppo`] once (and, with `--publish-every-ms`, the same weights again
@@ -109,7 +109,7 @@ pub fn sink(args: &LearnerArgs) -> Result<(), LearnerError> {
     acct.used = arrivals.len() as u64;
     let out = json!({
         "sink": true,
-        "chunks": acct.json(),
+        "chunks": crate::metrics::ChunkCounts::from(&acct),
         "episodes": n_episodes,
         "robot_steps_per_chunk": rdims.steps * rdims.envs * rdims.robots,
         "arrivals": arrivals.iter().map(|&(a, s, t)| [a as u64, s, t]).collect::<Vec<_>>(),

@@ -9,8 +9,9 @@ use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 use sitecrew_ipc_schema::ModelDims;
 use sitecrew_learner::LearnerError;
+use sitecrew_learner::bench::synthetic_batch;
 use sitecrew_learner::checkpoint::{self, Counters, SeqEntry};
-use sitecrew_learner::ppo::{Ppo, PpoConfig, synthetic_batch};
+use sitecrew_learner::ppo::{Ppo, PpoConfig};
 
 fn dims() -> ModelDims {
     ModelDims { obs: 5, state: 7, hidden: 8, choices: 3, drive: 2 }

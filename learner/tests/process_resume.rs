@@ -12,8 +12,9 @@ use sitecrew_ipc_schema::control::LEARNER;
 use sitecrew_ipc_schema::{
     Command, ControlPublisher, IpcContext, ModelDims, RolloutDims, RolloutPublisher, WeightsSubscriber,
 };
+use sitecrew_learner::args::LearnerArgs;
 use sitecrew_learner::checkpoint;
-use sitecrew_learner::process::{self, LearnerArgs};
+use sitecrew_learner::process;
 
 const DIMS: ModelDims = ModelDims { obs: 5, state: 6, hidden: 8, choices: 3, drive: 2 };
 const ROLLOUT: RolloutDims =

@@ -3,8 +3,9 @@
 //! value-normalization statistics and update statistics as N + M updates in one go.
 
 use sitecrew_ipc_schema::ModelDims;
+use sitecrew_learner::bench::synthetic_batch;
 use sitecrew_learner::checkpoint::{self, Counters};
-use sitecrew_learner::ppo::{Batch, Ppo, PpoConfig, UpdateStats, synthetic_batch};
+use sitecrew_learner::ppo::{Batch, Ppo, PpoConfig, UpdateStats};
 
 const N: usize = 3;
 const M: usize = 3;
@@ -91,7 +92,7 @@ fn n_updates_save_load_m_updates_equals_n_plus_m_bitwise() {
 
     // Without the Adam moments the continuation is not the same: the test can fail.
     let mut no_adam = Ppo::from_checkpoint(&checkpoint::Checkpoint {
-        adam: sitecrew_learner::ppo::AdamState::empty(&dims()),
+        adam: sitecrew_learner::checkpoint::AdamState::empty(&dims()),
         ..ckpt.clone()
     })
     .unwrap();

@@ -4,7 +4,8 @@
 //!   its own [`VecEnv`] of `--envs` environments (threads over environments); the figure is the
 //!   median over `--repeats` timed windows of all threads together.
 //! - `bench learner`: PPO sample-passes per second (batch × epochs ÷ update time) of the learner's
-//!   update for given network shapes, median over runs.
+//!   update for given network shapes, median over runs; with `--updates N`, N updates on a real
+//!   batch stream and the drift of the update time from the first to the last tenth.
 //! - `bench train`: the whole training loop (`sitecrew train` with real processes) for a while,
 //!   reporting env frames per second consumed by the learner.
 //! - `bench collect`: rollout collection through iceoryx2 (2 real actor processes into the
@@ -73,6 +74,15 @@ pub struct LearnerBenchArgs {
     /// Timed updates (after one warm-up).
     #[arg(long, default_value_t = 7)]
     runs: usize,
+    /// Long-run mode: this many updates on a real batch stream instead of a synthetic batch —
+    /// the scenario's environments stepped in this process with the learner's newest weights, as
+    /// one actor would — reporting whether the update time drifts (first and last tenth).
+    /// The network shapes then come from the scenario; `--batch` is the samples per update.
+    #[arg(long)]
+    updates: Option<usize>,
+    /// Scenario of the long-run mode (embedded name or TOML file).
+    #[arg(long, default_value = "default")]
+    scenario: String,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -285,7 +295,10 @@ fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
     if args.batch == 0 || args.epochs == 0 || args.minibatches == 0 || args.runs == 0 {
         bail!("--batch, --epochs, --minibatches and --runs must be positive");
     }
-    let r = sitecrew_learner::ppo::bench_update(dims, args.batch, args.epochs, args.minibatches, args.runs)?;
+    if let Some(updates) = args.updates {
+        return bench_learner_stream(&args, updates);
+    }
+    let r = sitecrew_learner::bench::bench_update(dims, args.batch, args.epochs, args.minibatches, args.runs)?;
     if args.json {
         let mut v = serde_json::to_value(&r)?;
         v["bench"] = json!("learner");
@@ -549,6 +562,7 @@ fn log_tail(path: &std::path::Path) -> Option<String> {
 /// [`Acting`] without IPC: the initial weights in a local buffer, never swapped; episodes counted.
 struct LocalActing {
     weights: Vec<f32>,
+    version: u64,
     episodes: u64,
 }
 
@@ -558,7 +572,7 @@ impl Acting for LocalActing {
     }
 
     fn version(&self) -> u64 {
-        0
+        self.version
     }
 
     fn weights(&self) -> &[f32] {
@@ -570,6 +584,69 @@ impl Acting for LocalActing {
         self.episodes += 1;
         Ok(())
     }
+}
+
+/// The long-run mode of `bench learner`: `updates` PPO updates, each on `--batch` robot-steps
+/// freshly collected (32 envs × 32 steps per chunk) with the weights of the update before.
+fn bench_learner_stream(args: &LearnerBenchArgs, updates: usize) -> Result<()> {
+    use sitecrew_learner::gather::{empty_batch, fill_batch};
+    use sitecrew_learner::ppo::{Ppo, PpoConfig};
+    if updates < 10 {
+        bail!("--updates: give at least 10 (the figures compare the first and last tenth)");
+    }
+    let scenario = Scenario::load(&args.scenario).with_context(|| format!("--scenario {}", args.scenario))?;
+    let (envs, steps) = (32, 32);
+    let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, envs, steps, args.hidden)?;
+    let config = PpoConfig { epochs: args.epochs, minibatches: args.minibatches, ..PpoConfig::default() };
+    let mut ppo = Ppo::new(model, config, 0)?;
+    let mut stepper = Stepper::new(scenario.clone(), envs, steps, args.hidden, actor_seed(0, 0), 0, 0)?;
+    let layout = sitecrew_ipc_schema::RolloutLayout::new(rdims)?;
+    let mut buf = vec![0.0f32; layout.len()];
+    let chunks = args.batch.div_ceil(stepper.robot_steps_per_chunk()).max(1);
+    let mut batch = empty_batch(&rdims, chunks);
+    let mut acting = LocalActing { weights: ppo.weights(), version: 0, episodes: 0 };
+    let (mut update_ms, mut collect_ms) = (Vec::with_capacity(updates), 0.0);
+    for _ in 0..updates {
+        let t0 = Instant::now();
+        for k in 0..chunks {
+            stepper.fill(&mut layout.arrays_mut(&mut buf), &mut acting)?;
+            fill_batch(&mut batch, k, chunks, &layout.arrays(&buf), &rdims);
+        }
+        collect_ms += t0.elapsed().as_secs_f64() * 1e3;
+        let st = ppo.update(&batch)?;
+        update_ms.push(st.time_total_ms);
+        (acting.weights, acting.version) = (ppo.weights(), ppo.version());
+    }
+    let tenth = updates / 10;
+    let (first, last) = (median(&update_ms[..tenth]), median(&update_ms[updates - tenth..]));
+    let deciles: Vec<f64> = (0..10).map(|d| median(&update_ms[d * tenth..(d + 1) * tenth])).collect();
+    let out = json!({
+        "bench": "learner-stream",
+        "scenario": scenario.name,
+        "updates": updates,
+        "batch": batch.len(),
+        "epochs": args.epochs,
+        "minibatches": args.minibatches,
+        "dims": [model.obs, model.state, model.hidden, model.choices, model.drive],
+        "update_ms_first_tenth": first,
+        "update_ms_last_tenth": last,
+        "drift": last / first - 1.0,
+        "update_ms_deciles": deciles,
+        "collect_ms_mean": collect_ms / updates as f64,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!(
+            "learner on {}: {updates} updates of {} samples, {:.1} ms per update in the first tenth, {:.1} ms in the last ({:+.1}%)",
+            scenario.name,
+            batch.len(),
+            first,
+            last,
+            100.0 * (last / first - 1.0)
+        );
+    }
+    Ok(())
 }
 
 /// One side of the no-IPC loop: a stepper, its acting and a local chunk buffer.
@@ -667,7 +744,7 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
             )?;
             Ok(Local {
                 stepper,
-                acting: LocalActing { weights: weights.clone(), episodes: 0 },
+                acting: LocalActing { weights: weights.clone(), version: 0, episodes: 0 },
                 buf: vec![0.0; layout.len()],
             })
         })

@@ -4,7 +4,7 @@
 //! Precedence: built-in defaults < `--config FILE` < command-line flags. Unknown keys are refused,
 //! and every error names the key (`actors`, `budget.minutes`, `ppo.lr`, …) and the file.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
@@ -183,14 +183,6 @@ impl TrainConfig {
             || b.target_success.is_some()
             || b.target_logic.is_some()
     }
-}
-
-/// Writes `text` to `path` atomically (a temporary file beside it, then a rename).
-pub fn write_atomic(path: &Path, text: &[u8]) -> Result<()> {
-    let tmp: PathBuf = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
-    std::fs::write(&tmp, text)
-        .and_then(|_| std::fs::rename(&tmp, path))
-        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 #[cfg(test)]

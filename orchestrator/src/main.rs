@@ -62,7 +62,7 @@ enum Command {
     Actor(sitecrew_actor::ActorArgs),
     /// The learner process (started by `train`).
     #[command(hide = true)]
-    Learner(sitecrew_learner::process::LearnerArgs),
+    Learner(sitecrew_learner::args::LearnerArgs),
 }
 
 fn main() {

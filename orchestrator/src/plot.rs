@@ -19,6 +19,7 @@ use clap::{Args, ValueEnum};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde_json::Value;
+use sitecrew_learner::metrics::{EpisodeLine, MetricsLine, UpdateLine};
 
 /// Arguments of `sitecrew plot`.
 #[derive(Args)]
@@ -109,9 +110,10 @@ fn run_title(run: &Path) -> Result<String> {
     })
 }
 
-/// The JSON objects of a JSON-lines file with their line numbers (from 1). A last line without
-/// its newline is skipped (still being written); blank lines are skipped.
-fn read_jsonl(path: &Path) -> Result<Vec<(usize, Value)>> {
+/// The lines of a JSON-lines file as `T`, with their line numbers (from 1); `what` names the
+/// expected line in the error for one that is not. A last line without its newline (the learner
+/// is writing it) is skipped.
+fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path, what: &str) -> Result<Vec<(usize, T)>> {
     let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
@@ -129,38 +131,10 @@ fn read_jsonl(path: &Path) -> Result<Vec<(usize, Value)>> {
         if line.trim().is_empty() {
             continue;
         }
-        let v: Value =
-            serde_json::from_str(line).map_err(|e| anyhow!("{}:{}: not a JSON line: {e}", path.display(), i + 1))?;
-        if !v.is_object() {
-            bail!("{}:{}: not a JSON object", path.display(), i + 1);
-        }
+        let v: T = serde_json::from_str(line).map_err(|e| anyhow!("{}:{}: not {what}: {e}", path.display(), i + 1))?;
         out.push((i + 1, v));
     }
     Ok(out)
-}
-
-/// The value at `keys` (`stats.policy_loss`): `None` when missing or null (NaN is written as
-/// null), an error naming the file, line and key when it is not a number.
-fn number(v: &Value, keys: &str, path: &Path, line: usize) -> Result<Option<f64>> {
-    let mut at = v;
-    for k in keys.split('.') {
-        match at {
-            Value::Object(m) => match m.get(k) {
-                Some(x) => at = x,
-                None => return Ok(None),
-            },
-            Value::Array(a) => match k.parse::<usize>().ok().and_then(|i| a.get(i)) {
-                Some(x) => at = x,
-                None => return Ok(None),
-            },
-            _ => return Ok(None),
-        }
-    }
-    match at {
-        Value::Null => Ok(None),
-        Value::Number(n) => Ok(n.as_f64()),
-        other => bail!("{}:{line}: `{keys}` is not a number: {other}", path.display()),
-    }
 }
 
 /// One training curve: a name and its points (x, y).
@@ -175,52 +149,52 @@ struct Panel {
     series: Vec<Series>,
 }
 
-/// What the training curves show: panel title, then each series' name and key in a metrics line.
-/// Keys under `episodes.` describe the last 100 episodes and exist only once one has finished.
-const PANELS: [(&str, &[(&str, &str)]); 8] = [
-    ("mean return (last 100 episodes)", &[("mean return", "episodes.mean_return")]),
+/// One training curve's source: its name, whether it describes the last 100 episodes (no data
+/// until one has finished), and its value in an update line.
+type Source = (&'static str, bool, fn(&UpdateLine) -> f64);
+
+/// What the training curves show: panel title, then each series' source.
+const PANELS: [(&str, &[Source]); 8] = [
+    ("mean return (last 100 episodes)", &[("mean return", true, |m| m.episodes.mean_return)]),
     (
         "success (last 100 episodes)",
-        &[("success rate", "episodes.success_rate"), ("r_logic at maximum", "episodes.logic_max_rate")],
+        &[
+            ("success rate", true, |m| m.episodes.success_rate),
+            ("r_logic at maximum", true, |m| m.episodes.logic_max_rate),
+        ],
     ),
-    ("policy loss", &[("policy loss", "stats.policy_loss")]),
-    ("value loss", &[("value loss", "stats.value_loss")]),
-    ("entropy", &[("entropy", "stats.entropy")]),
-    ("approx KL", &[("approx KL", "stats.approx_kl")]),
-    ("explained variance", &[("explained variance", "stats.explained_variance")]),
-    ("learner samples/s", &[("samples/s", "samples_per_s")]),
+    ("policy loss", &[("policy loss", false, |m| m.stats.policy_loss as f64)]),
+    ("value loss", &[("value loss", false, |m| m.stats.value_loss as f64)]),
+    ("entropy", &[("entropy", false, |m| m.stats.entropy as f64)]),
+    ("approx KL", &[("approx KL", false, |m| m.stats.approx_kl as f64)]),
+    ("explained variance", &[("explained variance", false, |m| m.stats.explained_variance as f64)]),
+    ("learner samples/s", &[("samples/s", false, |m| m.samples_per_s)]),
 ];
 
 /// The update lines of `metrics.jsonl` as training panels (the final line is skipped), and how
 /// many there were.
 fn read_metrics(path: &Path) -> Result<(Vec<Panel>, usize)> {
-    let lines = read_jsonl(path)?;
+    let lines = read_jsonl::<MetricsLine>(path, "a metrics line of the learner")?;
     let mut panels: Vec<Panel> = PANELS
         .iter()
         .map(|(title, series)| Panel {
             title,
-            series: series.iter().map(|(name, _)| Series { name, points: Vec::new() }).collect(),
+            series: series.iter().map(|(name, _, _)| Series { name, points: Vec::new() }).collect(),
         })
         .collect();
     let mut updates = 0;
-    for (n, v) in &lines {
-        if v.get("final").and_then(Value::as_bool) == Some(true) {
-            continue;
-        }
-        let update = v
-            .get("update")
-            .and_then(Value::as_u64)
-            .ok_or_else(|| anyhow!("{}:{n}: no `update` number: not a metrics line of the learner", path.display()))?;
+    for (_, line) in &lines {
+        let MetricsLine::Update(m) = line else { continue };
         updates += 1;
-        // The episode window is empty until the first episode finishes: its means are no data.
-        let have_episodes = number(v, "episodes.window", path, *n)?.unwrap_or(0.0) > 0.0;
-        for (panel, (_, keys)) in panels.iter_mut().zip(PANELS) {
-            for (series, (_, key)) in panel.series.iter_mut().zip(keys.iter()) {
-                if key.starts_with("episodes.") && !have_episodes {
+        let have_episodes = m.episodes.window > 0;
+        for (panel, (_, sources)) in panels.iter_mut().zip(PANELS) {
+            for (series, (_, of_episodes, get)) in panel.series.iter_mut().zip(sources.iter()) {
+                if *of_episodes && !have_episodes {
                     continue;
                 }
-                if let Some(y) = number(v, key, path, *n)?.filter(|y| y.is_finite()) {
-                    series.points.push((update as f64, y));
+                let y = get(m);
+                if y.is_finite() {
+                    series.points.push((m.update as f64, y));
                 }
             }
         }
@@ -241,21 +215,19 @@ struct RobotCurves {
 /// The robots' returns of `terms` (r_logic and r_idle for the paper's Fig. 3) from
 /// `episodes.jsonl`.
 fn read_episodes(path: &Path, terms: &[String]) -> Result<Vec<RobotCurves>> {
-    let lines = read_jsonl(path)?;
+    let lines = read_jsonl::<EpisodeLine>(path, "an episode line of the learner")?;
     let mut robots: Vec<RobotCurves> = Vec::new();
-    for (k, (n, v)) in lines.iter().enumerate() {
-        let list = v
-            .get("robots")
-            .and_then(Value::as_array)
-            .ok_or_else(|| anyhow!("{}:{n}: no `robots` list: not an episode line of the learner", path.display()))?;
-        for (i, r) in list.iter().enumerate() {
-            let get = |term: &str| -> Result<f64> {
-                number(r, &format!("returns.{term}"), path, *n)?
-                    .ok_or_else(|| anyhow!("{}:{n}: no number `robots.{i}.returns.{term}`", path.display()))
+    for (k, (n, e)) in lines.iter().enumerate() {
+        for (i, r) in e.robots.iter().enumerate() {
+            let get = |term: &String| -> Result<f64> {
+                r.returns
+                    .get(term)
+                    .map(|&v| v as f64)
+                    .ok_or_else(|| anyhow!("{}:{n}: no return `robots.{i}.returns.{term}`", path.display()))
             };
-            let values = terms.iter().map(|t| get(t)).collect::<Result<Vec<f64>>>()?;
+            let values = terms.iter().map(get).collect::<Result<Vec<f64>>>()?;
             if robots.len() <= i {
-                let label = match r.get("role").and_then(Value::as_str) {
+                let label = match &r.role {
                     Some(role) => format!("R{i} {role}"),
                     None => format!("R{i}"),
                 };
@@ -578,20 +550,44 @@ mod tests {
 
     #[test]
     fn an_unfinished_last_line_is_skipped_and_a_bad_one_named() {
+        #[derive(Debug, serde::Deserialize)]
+        struct A {
+            a: u32,
+        }
         let dir = std::env::temp_dir().join(format!("sitecrew-plot-jsonl-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("x.jsonl");
         std::fs::write(&path, "{\"a\":1}\n\n{\"a\":2}\n{\"a\":").unwrap();
-        let lines = read_jsonl(&path).unwrap();
-        assert_eq!(lines.iter().map(|l| l.0).collect::<Vec<_>>(), [1, 3]);
-        std::fs::write(&path, "{\"a\":1}\n[1]\n").unwrap();
-        let err = read_jsonl(&path).unwrap_err().to_string();
-        assert!(err.contains("x.jsonl:2") && err.contains("not a JSON object"), "{err}");
-        let v = serde_json::json!({"s": {"x": 1.5, "n": null, "t": "no"}});
-        assert_eq!(number(&v, "s.x", &path, 1).unwrap(), Some(1.5));
-        assert_eq!(number(&v, "s.n", &path, 1).unwrap(), None);
-        assert_eq!(number(&v, "s.missing", &path, 1).unwrap(), None);
-        assert!(number(&v, "s.t", &path, 7).unwrap_err().to_string().contains("x.jsonl:7: `s.t`"));
+        let lines = read_jsonl::<A>(&path, "an a").unwrap();
+        assert_eq!(lines.iter().map(|l| (l.0, l.1.a)).collect::<Vec<_>>(), [(1, 1), (3, 2)]);
+        std::fs::write(&path, "{\"a\":1}\n{\"b\":2}\n").unwrap();
+        let err = read_jsonl::<A>(&path, "an a").unwrap_err().to_string();
+        assert!(err.contains("x.jsonl:2: not an a") && err.contains("`a`"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_metrics_file_of_the_learner_gives_one_point_per_update_and_panel() {
+        use sitecrew_learner::metrics::{EpisodeSummary, FinalLine};
+        let dir = std::env::temp_dir().join(format!("sitecrew-plot-metrics-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("metrics.jsonl");
+        let line = |update: u64, window: u64| {
+            let m = UpdateLine {
+                update,
+                samples_per_s: 10.0,
+                episodes: EpisodeSummary { window, success_rate: 0.5, ..EpisodeSummary::default() },
+                ..UpdateLine::default()
+            };
+            serde_json::to_string(&MetricsLine::Update(Box::new(m))).unwrap()
+        };
+        let fin = serde_json::to_string(&MetricsLine::Final(FinalLine { is_final: true, ..FinalLine::default() }));
+        std::fs::write(&path, format!("{}\n{}\n{}\n", line(1, 0), line(2, 3), fin.unwrap())).unwrap();
+        let (panels, updates) = read_metrics(&path).unwrap();
+        assert_eq!(updates, 2);
+        let success = &panels[1].series[0].points;
+        assert_eq!(success, &vec![(2.0, 0.5)], "no episode data before the first episode");
+        assert_eq!(panels[7].series[0].points, vec![(1.0, 10.0), (2.0, 10.0)]);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

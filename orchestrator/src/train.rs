@@ -34,9 +34,11 @@ use sitecrew_ipc_schema::{
 };
 
 use sitecrew_learner::checkpoint;
+use sitecrew_learner::metrics::{MetricsLine, UpdateLine};
 
-use crate::config::{MAX_ACTORS, TrainConfig, write_atomic};
+use crate::config::{MAX_ACTORS, TrainConfig};
 use crate::spawn::{self, RunShape};
+use sitecrew_learner::checkpoint::write_atomic;
 
 /// Arguments of `sitecrew train`. Every flag overrides the same key of `--config`.
 #[derive(Args, Debug, Clone, Default)]
@@ -691,7 +693,7 @@ impl Supervisor {
         }
     }
 
-    fn status_json(&self, state: &str, last: Option<&Value>) -> Value {
+    fn status_json(&self, state: &str, last: Option<&UpdateLine>) -> Value {
         json!({
             "run": self.run_id,
             "run_dir": self.run_dir.display().to_string(),
@@ -707,13 +709,13 @@ impl Supervisor {
             "restarts": self.restarts,
             "recovery_s_max": self.recoveries.iter().copied().fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x)))),
             "last_metrics": last.map(|m| json!({
-                "update": m["update"], "samples": m["samples"], "samples_per_s": m["samples_per_s"],
-                "lag_mean": m["lag_mean"], "lag_max": m["lag_max"], "episodes": m["episodes"], "chunks": m["chunks"],
+                "update": m.update, "samples": m.samples, "samples_per_s": m.samples_per_s,
+                "lag_mean": m.lag_mean, "lag_max": m.lag_max, "episodes": m.episodes, "chunks": m.chunks,
             })),
         })
     }
 
-    fn write_status(&self, state: &str, last: Option<&Value>) {
+    fn write_status(&self, state: &str, last: Option<&UpdateLine>) {
         let text = serde_json::to_string_pretty(&self.status_json(state, last)).unwrap_or_default();
         if let Err(e) = write_atomic(&self.run_dir.join("status.json"), text.as_bytes()) {
             tracing::warn!(error = %e, "could not write status.json");
@@ -726,7 +728,7 @@ impl Supervisor {
         // A resumed run's metrics continue the old file: follow only what this session adds.
         let skip = std::fs::metadata(&metrics_path).map(|m| m.len()).unwrap_or(0);
         let mut reader: Option<BufReader<std::fs::File>> = None;
-        let mut last: Option<Value> = None;
+        let mut last: Option<UpdateLine> = None;
         let mut beats = Vec::new();
         let mut last_status = Instant::now() - Duration::from_secs(1);
         let mut last_line = Instant::now();
@@ -756,10 +758,8 @@ impl Supervisor {
                         let _ = r.seek_relative(-(line.len() as i64));
                         break;
                     }
-                    if let Ok(v) = serde_json::from_str::<Value>(&line)
-                        && v.get("update").is_some()
-                    {
-                        last = Some(v);
+                    if let Ok(MetricsLine::Update(m)) = serde_json::from_str::<MetricsLine>(&line) {
+                        last = Some(*m);
                     }
                     line.clear();
                 }
@@ -769,16 +769,14 @@ impl Supervisor {
                 self.write_status("running", last.as_ref());
             }
             if let Some(m) = &last {
-                let updates = m["update"].as_u64().unwrap_or(0);
-                let samples = m["samples"].as_u64().unwrap_or(0);
-                let success = m["episodes"]["success_rate"].as_f64().unwrap_or(0.0);
-                let window = m["episodes"]["window"].as_u64().unwrap_or(0);
+                let (updates, samples) = (m.update, m.samples);
+                let (success, window) = (m.episodes.success_rate, m.episodes.window);
                 let msg = format!(
                     "update {updates}  v{}  {:.0} samples/s  success {:.1}%  return {:.2}  actors {}",
-                    m["policy_version"].as_u64().unwrap_or(updates),
-                    m["samples_per_s"].as_f64().unwrap_or(0.0),
+                    m.policy_version,
+                    m.samples_per_s,
                     100.0 * success,
-                    m["episodes"]["mean_return"].as_f64().unwrap_or(0.0),
+                    m.episodes.mean_return,
                     self.live_actors(),
                 );
                 if bar.is_hidden() {
@@ -803,7 +801,7 @@ impl Supervisor {
                 if budget.target_success.is_some_and(|t| window >= 100 && success >= t) {
                     break Ok("target success reached");
                 }
-                let logic = m["episodes"]["logic_max_rate"].as_f64().unwrap_or(0.0);
+                let logic = m.episodes.logic_max_rate;
                 if budget.target_logic.is_some_and(|t| window >= 100 && logic >= t) {
                     break Ok("target logic reached");
                 }
@@ -828,11 +826,11 @@ impl Supervisor {
             "why": why,
             "run": self.run_id,
             "run_dir": self.run_dir.display().to_string(),
-            "updates": last.as_ref().map(|m| m["update"].clone()).unwrap_or(json!(0)),
-            "samples": last.as_ref().map(|m| m["samples"].clone()).unwrap_or(json!(0)),
+            "updates": last.as_ref().map_or(0, |m| m.update),
+            "samples": last.as_ref().map_or(0, |m| m.samples),
             "elapsed_s": self.start.elapsed().as_secs_f64(),
-            "episodes": last.as_ref().map(|m| m["episodes"].clone()),
-            "chunks": last.as_ref().map(|m| m["chunks"].clone()),
+            "episodes": last.as_ref().map(|m| &m.episodes),
+            "chunks": last.as_ref().map(|m| m.chunks),
             "restarts": self.restarts,
             "recovery_s_max": self.recoveries.iter().copied().fold(0.0, f64::max),
         });
