@@ -10,7 +10,10 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 use sitecrew_env::Scenario;
-use sitecrew_ipc_schema::{EpisodePublisher, EpisodeStat, Field, IpcContext, RolloutDims, RolloutPublisher};
+use sitecrew_ipc_schema::{
+    Channel, EpisodePublisher, EpisodeStat, Field, Heartbeat, IpcContext, Request, RequestClient, RequestKind,
+    RolloutDims, RolloutPublisher, StatusPublisher,
+};
 
 use crate::common;
 
@@ -197,6 +200,21 @@ fn rogue(run: &str, dims: RolloutDims, period: Duration) -> Sent {
         }
         k += 1;
         std::thread::sleep(Duration::from_millis(20));
+    }
+    // Requests the learner and the orchestrator must refuse, and heartbeats that cannot be.
+    let swap = Request::new(RequestKind::Swap, 0, "/nonexistent/checkpoint.safetensors");
+    let unknown = Request { kind: 99, ..Request::new(RequestKind::Swap, 0, "") };
+    let scale = Request::new(RequestKind::Scale, 1_000_000, "");
+    for (channel, request) in
+        [(Channel::LearnerRequests, swap), (Channel::LearnerRequests, unknown), (Channel::Requests, scale)]
+    {
+        let mut client = RequestClient::new(&ctx, channel).unwrap();
+        let reply = client.call(&request, Duration::from_secs(10)).unwrap();
+        assert!(!reply.is_ok(), "{channel:?} took {request:?}: {}", reply.text());
+    }
+    let mut status = StatusPublisher::new(&ctx).unwrap();
+    for role in [0, 99] {
+        status.send(&Heartbeat { role, id: 0, state: 77, ..Heartbeat::default() }).unwrap();
     }
     sent
 }

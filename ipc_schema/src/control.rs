@@ -196,6 +196,15 @@ impl ControlSubscriber {
         Ok(latest)
     }
 
+    /// Whether a record is waiting.
+    pub fn has_records(&self) -> Result<bool> {
+        self.subscriber.has_samples().map_err(|e| IpcError::ipc("look for control records", e))
+    }
+
+    pub(crate) fn wake(&self) -> &WakeListener {
+        &self.wake
+    }
+
     /// Sleeps until a record is waiting (woken by the orchestrator's event) or `timeout` passes.
     pub fn wait_timeout(&self, timeout: Duration) -> Result<bool> {
         self.wake.wait_until(timeout, || {

@@ -1003,6 +1003,14 @@ impl RolloutSubscriber {
     pub fn wait_timeout(&self, timeout: Duration) -> Result<bool> {
         self.wake.wait_until(timeout, || self.has_chunks())
     }
+
+    /// Sleeps until a chunk or a control record is waiting — one WaitSet over the actors' and the
+    /// orchestrator's events — or `timeout` passes; returns whether either is waiting.
+    pub fn wait_with_control(&self, control: &crate::ControlSubscriber, timeout: Duration) -> Result<bool> {
+        crate::wake::wait_any_until(&[&self.wake, control.wake()], timeout, || {
+            Ok(self.has_chunks()? || control.has_records()?)
+        })
+    }
 }
 
 /// A received chunk; holds the shared memory until dropped.

@@ -69,21 +69,78 @@ impl WakeListener {
 
     /// Sleeps until `ready()` holds (checked first, then after every notification) or `timeout`
     /// passes; returns whether it holds. Stale notifications only cost one more check.
-    pub(crate) fn wait_until(&self, timeout: Duration, mut ready: impl FnMut() -> Result<bool>) -> Result<bool> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            if ready()? {
-                return Ok(true);
-            }
-            let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                return Ok(false);
-            }
-            match self.listener.timed_wait(|_| {}, left) {
-                Ok(_) => {}
-                Err(ListenerWaitError::InterruptSignal) => return Err(IpcError::Interrupted),
-                Err(e) => return Err(IpcError::ipc("wait on a listener", e)),
-            }
-        }
+    pub(crate) fn wait_until(&self, timeout: Duration, ready: impl FnMut() -> Result<bool>) -> Result<bool> {
+        until(timeout, ready, |left| match self.listener.timed_wait(|_| {}, left) {
+            Ok(_) => Ok(()),
+            Err(ListenerWaitError::InterruptSignal) => Err(IpcError::Interrupted),
+            Err(e) => Err(IpcError::ipc("wait on a listener", e)),
+        })
     }
+}
+
+/// Checks `ready()`, and while it does not hold and `timeout` has not passed, sleeps in
+/// `wait(time left)` and checks again; returns whether it holds.
+fn until(
+    timeout: Duration,
+    mut ready: impl FnMut() -> Result<bool>,
+    mut wait: impl FnMut(Duration) -> Result<()>,
+) -> Result<bool> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if ready()? {
+            return Ok(true);
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ok(false);
+        }
+        wait(left)?;
+    }
+}
+
+/// Sleeps until `ready()` holds (checked first, then after every notification on any of
+/// `listeners`) or `timeout` passes; returns whether it holds. One iceoryx2 WaitSet waits on
+/// every listener at once (its signal handling off: SIGINT and SIGTERM keep their actions); the
+/// notifications that woke it are taken, so a stale one costs one more check only.
+pub(crate) fn wait_any_until(
+    listeners: &[&WakeListener],
+    timeout: Duration,
+    ready: impl FnMut() -> Result<bool>,
+) -> Result<bool> {
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| IpcError::ipc("create a wait set", e))?;
+    let guards = listeners
+        .iter()
+        .map(|l| waitset.attach_notification(&l.listener))
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| IpcError::ipc("attach a listener to a wait set", e))?;
+    until(timeout, ready, |left| {
+        let mut failed = None;
+        let woke = |id: WaitSetAttachmentId<ipc::Service>| {
+            for (guard, l) in guards.iter().zip(listeners) {
+                if id.has_event_from(guard)
+                    && let Err(e) = l.listener.try_wait(|_| {})
+                {
+                    failed = Some(e);
+                }
+            }
+            CallbackProgression::Continue
+        };
+        match waitset.wait_and_process_once_with_timeout(woke, left) {
+            Ok(
+                iceoryx2::waitset::WaitSetRunResult::Interrupt
+                | iceoryx2::waitset::WaitSetRunResult::TerminationRequest,
+            ) => {
+                return Err(IpcError::Interrupted);
+            }
+            Ok(_) => {}
+            Err(e) => return Err(IpcError::ipc("wait on a wait set", e)),
+        }
+        match failed {
+            Some(e) => Err(IpcError::ipc("take a notification", e)),
+            None => Ok(()),
+        }
+    })
 }

@@ -424,6 +424,45 @@ fn episodes_and_control_round_trip() {
     assert_clean(&run);
 }
 
+/// The learner's gather wait: one WaitSet over the rollouts' and the control's events wakes at
+/// once for either, and not for nothing.
+#[test]
+fn one_wait_wakes_for_a_chunk_or_a_control_record() {
+    let run = run_id("waitset");
+    let ctx = IpcContext::new(&run).unwrap();
+    let rollouts = RolloutSubscriber::new(&ctx, dims(), 2).unwrap();
+    let control_sub = ControlSubscriber::new(&ctx).unwrap();
+    let start = Instant::now();
+    assert!(!rollouts.wait_with_control(&control_sub, Duration::from_millis(60)).unwrap(), "nothing came");
+    assert!(start.elapsed() >= Duration::from_millis(55), "{:?}", start.elapsed());
+    let run2 = run.clone();
+    let sender = std::thread::spawn(move || {
+        let ctx = IpcContext::new(&run2).unwrap();
+        let mut control = ControlPublisher::new(&ctx).unwrap();
+        control.update_connections().unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        control.send(Command::Pause, ALL).unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+        let mut publisher = RolloutPublisher::new(&ctx, dims(), 3, 0).unwrap();
+        publisher.wait_for_subscribers(1, Duration::from_secs(5)).unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        publisher.loan().unwrap().send().unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+    });
+    let start = Instant::now();
+    assert!(rollouts.wait_with_control(&control_sub, Duration::from_secs(10)).unwrap());
+    let waited = start.elapsed();
+    assert!(waited < Duration::from_secs(2), "woken by the control record: {waited:?}");
+    assert_eq!(control_sub.latest_for(1).unwrap(), Some(Command::Pause));
+    let start = Instant::now();
+    assert!(rollouts.wait_with_control(&control_sub, Duration::from_secs(10)).unwrap());
+    assert!(start.elapsed() < Duration::from_secs(3), "woken by the chunk: {:?}", start.elapsed());
+    assert_eq!(rollouts.receive().unwrap().expect("the chunk").header().actor_id, 3);
+    sender.join().unwrap();
+    drop((rollouts, control_sub, ctx));
+    assert_clean(&run);
+}
+
 const ALL: u32 = sitecrew_ipc_schema::control::ALL_TARGETS;
 
 /// Child half of `cleanup_after_a_killed_process`: opens every service, then waits to be killed.

@@ -239,7 +239,9 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             let chunk = match rollouts.receive() {
                 Ok(Some(c)) => c,
                 Ok(None) => {
-                    rollouts.wait_timeout(Duration::from_millis(10)).map_err(ipc)?;
+                    // Woken at once by a chunk or a control record; swap requests (no event of
+                    // their own) are looked at every 20 ms.
+                    rollouts.wait_with_control(&control, Duration::from_millis(20)).map_err(ipc)?;
                     continue;
                 }
                 // Every connection with data has lent its two chunks: the held ones must go first.
