@@ -1205,8 +1205,8 @@ impl Ppo {
 /// restores the previous mode when dropped.
 ///
 /// Adam's moments of parameters whose gradients fade (units that no longer fire, a log σ at
-/// rest) decay geometrically into the subnormal range: after 15 minutes of training a quarter of
-/// them were subnormal, and arithmetic on subnormals takes microcode assists, which made every
+/// rest) decay geometrically into the subnormal range: after 15 minutes of training one in seven
+/// of them was subnormal, and arithmetic on subnormals takes microcode assists, which made every
 /// update slower the longer a run went. With FTZ/DAZ (x86's MXCSR bits 15 and 6) such values are
 /// zero instead; no value a network or the loss needs is within 10⁻³⁸ of zero.
 pub struct FlushSubnormals {
