@@ -250,9 +250,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
                     continue;
                 }
                 Err(e) => {
-                    acct.rejected += 1;
-                    acct.rejected_header += 1;
-                    tracing::warn!(error = %e, "rejected a rollout chunk");
+                    reject_header(&mut acct, &e);
                     continue;
                 }
             };
@@ -274,11 +272,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
                     }
                 }
                 Ok(None) | Err(IpcError::BorrowLimit) => break,
-                Err(e) => {
-                    acct.rejected += 1;
-                    acct.rejected_header += 1;
-                    tracing::warn!(error = %e, "rejected a rollout chunk");
-                }
+                Err(e) => reject_header(&mut acct, &e),
             }
         }
         deferred = held;
@@ -350,6 +344,13 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     write_line(&mut metrics, &metrics_path, &line)?;
     tracing::info!(version = ppo.version(), "learner stopped");
     Ok(())
+}
+
+/// Counts a chunk the bus check refused (schema, layout, size, header).
+fn reject_header(acct: &mut Accounting, e: &IpcError) {
+    acct.rejected += 1;
+    acct.rejected_header += 1;
+    tracing::warn!(error = %e, "rejected a rollout chunk");
 }
 
 /// Counts a chunk that passed the bus check: refuses it (counted) when another publisher speaks
