@@ -13,6 +13,7 @@ mod bench;
 mod chaos;
 mod cli;
 mod crash;
+mod join;
 mod no_loss;
 mod ops;
 mod parity;

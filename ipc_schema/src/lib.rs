@@ -14,6 +14,9 @@
 //! | [`status`] | `status` | actors, learner → orchestrator | latest wins (heartbeats) |
 //! | [`request`] | `requests`, `learner-requests` | CLI → orchestrator → learner | request-response, resent until answered |
 //!
+//! [`wire`] gives the messages as bytes for carrying them between hosts (the bridge): the same
+//! `#[repr(C)]` layouts, checked on arrival by the same validation.
+//!
 //! **What it receives:** a run id (`[a-z0-9-]{1,40}`) and the sizes of the messages
 //! ([`RolloutDims`], [`ModelDims`]). **What it produces:** an [`IpcContext`] per process (an
 //! iceoryx2 node whose config has the per-run prefix `sc_<run>_`, so two runs or two tests never
@@ -38,6 +41,7 @@ pub mod stats;
 pub mod status;
 mod wake;
 pub mod weights;
+pub mod wire;
 
 pub use control::{Command, Control, ControlPublisher, ControlSubscriber};
 pub use error::{IpcError, Result, SchemaError, check_schema};

@@ -605,6 +605,12 @@ pub struct RolloutPublisher {
     acked_by: HashSet<u128>,
     /// Chunks before this seq are settled: taken, or sent to a subscriber that is gone.
     settled: u64,
+    /// Forwarded chunks ([`Self::forward`]) not yet settled.
+    forwarded_in_flight: u64,
+    /// Taken acks for this publisher since [`Self::settled_forwards`] last ran.
+    taken_acks: u64,
+    /// A subscriber connected anew since [`Self::settled_forwards`] last ran.
+    reconnected: bool,
     _ack_service: AckFactory,
 }
 
@@ -664,6 +670,9 @@ impl RolloutPublisher {
             acks,
             acked_by: HashSet::new(),
             settled: 0,
+            forwarded_in_flight: 0,
+            taken_acks: 0,
+            reconnected: false,
             _ack_service: ack_service,
         })
     }
@@ -694,11 +703,26 @@ impl RolloutPublisher {
             }
             if ack.kind == AckKind::Taken as u32 {
                 self.settled = self.settled.max(ack.seq.saturating_add(1).min(self.next_seq));
+                self.taken_acks += 1;
             } else if self.acked_by.insert(join(ack.subscriber_lo, ack.subscriber_hi)) {
                 self.settled = self.next_seq;
+                self.reconnected = true;
             }
         }
         Ok(())
+    }
+
+    /// For a forwarding publisher ([`Self::forward`]): how many forwarded chunks have been
+    /// settled since the last call — taken out of the subscriber's buffer (in the order they were
+    /// forwarded: one subscriber's buffer is a queue), or, when a subscriber connected anew (a
+    /// restarted learner), every one in flight: whatever the last one did not take died with it.
+    pub fn settled_forwards(&mut self) -> Result<u64> {
+        self.drain_acks()?;
+        let n = if self.reconnected { self.forwarded_in_flight } else { self.taken_acks.min(self.forwarded_in_flight) };
+        self.forwarded_in_flight -= n;
+        self.taken_acks = 0;
+        self.reconnected = false;
+        Ok(n)
     }
 
     /// Chunks sent that no subscriber has taken out of its buffer yet.
@@ -776,6 +800,46 @@ impl RolloutPublisher {
         let mut sample = unsafe { sample.assume_init() };
         *sample.user_header_mut() = ChunkHeader { seq: self.next_seq, ..self.template };
         Ok(RolloutChunkMut { sample, owner: self })
+    }
+}
+
+impl RolloutPublisher {
+    /// Passes on a chunk another process sent (a bridge from another host's bus): `header` and
+    /// the payload's bytes exactly as they came, the sender's actor, incarnation, `seq` and
+    /// policy versions kept, so the learner's accounting sees the actor that filled it. The
+    /// header is checked against this end's layout first (an error names the first field that
+    /// differs). Returns how many subscribers got it: 0 when none was connected, and the caller
+    /// keeps the bytes to pass on again once one is ([`Self::wait_for_subscribers`]).
+    ///
+    /// This publisher's own sequence does not move: a forwarding publisher carries many actors'
+    /// sequences, and the learner checks each of them.
+    pub fn forward(&mut self, header: &ChunkHeader, payload: &[u8]) -> Result<usize> {
+        self.layout.validate(self.template.schema_version, header, payload.len() / size_of::<f32>())?;
+        let sample = self
+            .publisher
+            .loan_slice_uninit(self.layout.len())
+            .map_err(|e| IpcError::ipc("loan a rollout chunk", e))?;
+        // SAFETY: as in `loan_for_overwrite`: mapped, zero-filled shared memory only ever
+        // written with f32 values.
+        let mut sample = unsafe { sample.assume_init() };
+        if !crate::wire::f32s_from_bytes(payload, sample.payload_mut()) {
+            return Err(IpcError::InvalidMessage {
+                message: "forwarded rollout chunk",
+                field: "payload bytes",
+                expected: self.layout.bytes() as u64,
+                got: payload.len() as u64,
+            });
+        }
+        *sample.user_header_mut() = *header;
+        let seq = header.seq;
+        let receivers = sample
+            .send()
+            .map_err(|e| IpcError::ipc(format!("forward rollout chunk {seq} of actor {}", header.actor_id), e))?;
+        if receivers > 0 {
+            self.forwarded_in_flight += 1;
+        }
+        self.wake.notify()?;
+        Ok(receivers)
     }
 }
 
@@ -1035,6 +1099,11 @@ impl RolloutChunk {
     /// The whole payload.
     pub fn payload(&self) -> &[f32] {
         self.sample.payload()
+    }
+
+    /// The whole payload as bytes (see [`crate::wire`]).
+    pub fn payload_bytes(&self) -> &[u8] {
+        crate::wire::f32_bytes(self.sample.payload())
     }
 
     /// One array.

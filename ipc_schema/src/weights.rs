@@ -27,7 +27,7 @@ use crate::wake::{Wake, WakeListener};
 /// Subscribers (actors plus the orchestrator and spares) the weights service takes.
 pub const MAX_WEIGHTS_SUBSCRIBERS: usize = 68;
 
-/// The header of a weights message. `#[repr(C)]`, 64 bytes (4 of them trailing padding).
+/// The header of a weights message. `#[repr(C)]`, 64 bytes, no padding.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
 pub struct WeightsHeader {
@@ -47,6 +47,8 @@ pub struct WeightsHeader {
     pub published_unix_ns: u64,
     /// Network shapes.
     pub dims: ModelDims,
+    /// Reserved, 0 (where padding would be: every byte is a field, see [`crate::wire`]).
+    pub reserved: u32,
 }
 
 impl Default for WeightsHeader {
@@ -59,6 +61,7 @@ impl Default for WeightsHeader {
             len: 0,
             published_unix_ns: 0,
             dims: ModelDims { obs: 0, state: 0, hidden: 0, choices: 0, drive: 0 },
+            reserved: 0,
         }
     }
 }
@@ -178,6 +181,7 @@ impl WeightsPublisher {
             len: len as u64,
             published_unix_ns: 0,
             dims: self.dims,
+            reserved: 0,
         };
         fill(sample.payload_mut());
         sample.user_header_mut().published_unix_ns = unix_ns();

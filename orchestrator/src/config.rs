@@ -37,6 +37,9 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Checkpoint every this many updates.
     pub checkpoint_every: u64,
+    /// Zenoh endpoint where other hosts join the run (`sitecrew join`), e.g. `tcp/0.0.0.0:7447`;
+    /// none: this host only.
+    pub listen: Option<String>,
     /// When to stop.
     pub budget: Budget,
     /// Restarts of crashed processes.
@@ -96,6 +99,7 @@ impl Default for TrainConfig {
             hidden: 64,
             seed: 0,
             checkpoint_every: 10,
+            listen: None,
             budget: Budget::default(),
             supervision: Supervision::default(),
             ppo: PpoConfig::default(),
@@ -121,8 +125,10 @@ impl TrainConfig {
 
     /// Refuses values that cannot work, naming the key.
     pub fn validate(&self) -> Result<()> {
+        if self.actors == 0 && self.listen.is_none() {
+            bail!("config `actors`: must be at least 1 (0 only with `listen`, where other hosts bring the actors)");
+        }
         let positive = [
-            ("actors", self.actors),
             ("envs_per_actor", self.envs_per_actor),
             ("steps_per_chunk", self.steps_per_chunk),
             ("samples_per_update", self.samples_per_update),

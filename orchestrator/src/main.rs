@@ -2,8 +2,9 @@
 //!
 //! The command users run: it trains (`train` starts one learner and N actor processes that talk
 //! over iceoryx2 shared memory), lists scenarios, evaluates the baselines and learned checkpoints,
-//! renders an episode as SVG, plots a run's training curves and benchmarks. The actor and learner processes are this same binary started
-//! with the hidden `actor` and `learner` subcommands.
+//! renders an episode as SVG, plots a run's training curves and benchmarks; `join` brings the
+//! actors of another host into a run (`train --listen`). The actor, learner and bridge processes
+//! are this same binary started with the hidden `actor`, `learner` and `bridge` subcommands.
 //!
 //! It receives command-line arguments and scenario files, and produces tables or JSON on stdout
 //! and pictures on disk.
@@ -12,6 +13,7 @@ mod bench;
 mod ci;
 mod config;
 mod eval;
+mod join;
 mod learned;
 mod ops;
 mod plot;
@@ -51,6 +53,8 @@ enum Command {
     },
     /// Train a policy: one learner and N actor processes over iceoryx2 shared memory.
     Train(train::TrainArgs),
+    /// Run actors on this host for a run whose learner is on another (`train --listen`).
+    Join(join::JoinArgs),
     /// Show a run's processes, policy versions and rates.
     Status(ops::StatusArgs),
     /// Add or remove actor processes of a running training.
@@ -60,6 +64,12 @@ enum Command {
     /// An actor process (started by `train`).
     #[command(hide = true)]
     Actor(sitecrew_actor::ActorArgs),
+    /// One side of the bridge between hosts (started by `train --listen` and `join`).
+    #[command(hide = true)]
+    Bridge {
+        #[command(subcommand)]
+        side: join::BridgeCmd,
+    },
     /// The learner process (started by `train`).
     #[command(hide = true)]
     Learner(sitecrew_learner::args::LearnerArgs),
@@ -70,11 +80,21 @@ fn main() {
     // tools do, instead of panicking on the broken pipe.
     // SAFETY: setting a signal's disposition to its default before any thread is started.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    let cli = Cli::parse();
+    // Zenoh's own log stays quiet (its failures come back as our errors, with its message),
+    // except, on the learner's side of the bridge, the handshake failures it logs at debug: a
+    // host that presented a wrong key.
+    let default_filter = match &cli.command {
+        Command::Bridge { side: join::BridgeCmd::Listen(_) } => {
+            "warn,zenoh=off,zenoh_transport=off,zenoh_transport::unicast::establishment::accept=debug"
+        }
+        _ => "warn,zenoh=off,zenoh_transport=off",
+    };
     tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn")))
+        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default_filter)))
         .with_writer(std::io::stderr)
         .init();
-    if let Err(err) = run(Cli::parse()) {
+    if let Err(err) = run(cli) {
         eprintln!("error: {err:#}");
         std::process::exit(1);
     }
@@ -147,6 +167,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Plot(args) => plot::run(args),
         Command::Bench { what } => bench::run(what),
         Command::Train(args) => train::run(args),
+        Command::Join(args) => join::join(args),
+        Command::Bridge { side } => join::bridge(side),
         Command::Status(args) => ops::status(args),
         Command::Scale(args) => ops::scale(args),
         Command::Swap(args) => ops::swap(args),

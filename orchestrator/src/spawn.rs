@@ -84,3 +84,28 @@ pub fn start(name: &str, args: &[String], log: &Path) -> Result<Child> {
     }
     cmd.spawn().with_context(|| format!("cannot start the {name}"))
 }
+
+/// Waits until `deadline` for `child` to exit; kills it then (saying so, by `name`).
+pub fn wait_or_kill(child: &mut Child, deadline: std::time::Instant, name: &str) {
+    loop {
+        match child.try_wait() {
+            Ok(Some(_)) => return,
+            Ok(None) if std::time::Instant::now() < deadline => {
+                std::thread::sleep(std::time::Duration::from_millis(20))
+            }
+            _ => {
+                eprintln!("warning: the {name} did not stop in time; killing it");
+                let _ = child.kill();
+                let _ = child.wait();
+                return;
+            }
+        }
+    }
+}
+
+/// Asks `child` to end (SIGTERM), waits up to `grace` and kills it then.
+pub fn terminate(child: &mut Child, grace: std::time::Duration, name: &str) {
+    // SAFETY: signalling our own child by its pid.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    wait_or_kill(child, std::time::Instant::now() + grace, name);
+}

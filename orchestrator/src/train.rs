@@ -98,6 +98,10 @@ pub struct TrainArgs {
     /// Run directory (default: runs/<run id>).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// Let actors of other hosts join over Zenoh at this endpoint (e.g. `tcp/0.0.0.0:7447`);
+    /// prints the `sitecrew join` command. With it, `--actors 0` is allowed.
+    #[arg(long)]
+    pub listen: Option<String>,
     /// Test only: actor 0 writes a NaN reward into every K-th chunk.
     #[arg(long, hide = true)]
     pub inject_nan_every: Option<u64>,
@@ -141,7 +145,7 @@ impl TrainArgs {
         }
         set!(scenario => scenario, actors => actors, envs_per_actor => envs_per_actor,
             steps_per_chunk => steps_per_chunk, samples_per_update => samples_per_update, hidden => hidden,
-            checkpoint_every => checkpoint_every, seed => seed, updates => budget.updates,
+            checkpoint_every => checkpoint_every, seed => seed, listen => listen, updates => budget.updates,
             samples => budget.samples, minutes => budget.minutes, target_success => budget.target_success,
             target_logic => budget.target_logic);
         if let Some(path) = &self.ppo_config {
@@ -245,6 +249,8 @@ pub fn train(args: TrainArgs) -> Result<Value> {
 enum Role {
     Learner,
     Actor(u32),
+    /// The learner's side of the bridge to other hosts (`--listen`).
+    Bridge,
 }
 
 /// One supervised process: the child of its current incarnation, its restarts, its last
@@ -298,6 +304,7 @@ impl Slot {
         match self.role {
             Role::Learner => "learner".into(),
             Role::Actor(i) => format!("actor {i}"),
+            Role::Bridge => "bridge".into(),
         }
     }
 
@@ -334,6 +341,7 @@ impl Slot {
                 v["episodes"] = json!(b.map(|b| b.count));
                 v["retiring"] = json!(self.retiring);
             }
+            Role::Bridge => {}
             Role::Learner => {
                 v["updates"] = json!(b.map(|b| b.count));
                 v["lag_mean"] = json!(b.map(|b| b.lag_mean));
@@ -364,6 +372,8 @@ struct Supervisor {
     learner_requests: RequestClient,
     learner: Slot,
     actors: Vec<Slot>,
+    /// The bridge to other hosts, with `--listen`, and its command line.
+    bridge: Option<(Slot, Vec<String>)>,
     /// First incarnation of each actor id (a resumed run continues above the checkpoint's).
     first_incarnation: Vec<u32>,
     /// Actors wanted (changed by `scale`).
@@ -415,6 +425,7 @@ impl Supervisor {
             learner_requests,
             learner: Slot::new(Role::Learner, None, 0),
             actors: Vec::new(),
+            bridge: None,
             target_actors: cfg.actors,
             first_incarnation: Vec::new(),
             next_actor_id: 0,
@@ -432,7 +443,49 @@ impl Supervisor {
         for _ in 0..cfg.actors {
             me.add_actor()?;
         }
+        if let Some(endpoint) = &cfg.listen {
+            let args = me.bridge_args(endpoint)?;
+            let child = spawn::start("bridge", &args, &me.run_dir.join("bridge.log"))?;
+            me.bridge = Some((Slot::new(Role::Bridge, Some(child), 0), args));
+        }
         Ok(me)
+    }
+
+    /// Writes the run's key (kept across a resume) and its description for joiners, and returns
+    /// the bridge's command line; prints the command other hosts join with.
+    fn bridge_args(&self, endpoint: &str) -> Result<Vec<String>> {
+        use sitecrew_bridge::key::RunKey;
+        let key_file = self.run_dir.join("run.key");
+        if !key_file.exists() {
+            RunKey::generate()?.write(&key_file)?;
+        }
+        RunKey::read(&key_file)?;
+        let scenario_toml = match sitecrew_env::config::EMBEDDED.iter().find(|(n, _)| *n == self.cfg.scenario) {
+            Some((_, text)) => text.to_string(),
+            None => std::fs::read_to_string(&self.cfg.scenario)
+                .with_context(|| format!("cannot read the scenario {}", self.cfg.scenario))?,
+        };
+        let info = crate::join::run_info(&self.run_id, &self.cfg, scenario_toml, self.model, self.rdims);
+        let info_path = self.run_dir.join("bridge.json");
+        write_atomic(&info_path, serde_json::to_string_pretty(&info)?.as_bytes())?;
+        let abs = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf()).display().to_string();
+        eprintln!(
+            "sitecrew train: other hosts join with\n  sitecrew join --connect {} --key-file {} --actors 2",
+            endpoint.replace("0.0.0.0", "<this host>"),
+            abs(&key_file)
+        );
+        Ok(vec![
+            "bridge".into(),
+            "listen".into(),
+            "--run".into(),
+            self.run_id.clone(),
+            "--endpoint".into(),
+            endpoint.to_string(),
+            "--key-file".into(),
+            abs(&key_file),
+            "--info".into(),
+            abs(&info_path),
+        ])
     }
 
     fn shape(&self) -> RunShape<'_> {
@@ -541,7 +594,8 @@ impl Supervisor {
         let sup = self.cfg.supervision.clone();
         let mut any_dead = false;
         let now = Instant::now();
-        for slot in std::iter::once(&mut self.learner).chain(self.actors.iter_mut()) {
+        let bridge = self.bridge.as_mut().map(|(slot, _)| slot);
+        for slot in std::iter::once(&mut self.learner).chain(self.actors.iter_mut()).chain(bridge) {
             let Some(child) = slot.child.as_mut() else { continue };
             let Ok(Some(exit)) = child.try_wait() else { continue };
             slot.child = None;
@@ -587,7 +641,10 @@ impl Supervisor {
         if self.learner.given_up {
             bail!("the learner kept failing — see {}", self.run_dir.join("learner.log").display());
         }
-        if self.live_actors() == 0 {
+        if self.bridge.as_ref().is_some_and(|(b, _)| b.given_up) {
+            bail!("the bridge to other hosts kept failing — see {}", self.run_dir.join("bridge.log").display());
+        }
+        if self.live_actors() == 0 && self.cfg.listen.is_none() {
             bail!("every actor kept failing — see the actor logs in {}", self.run_dir.display());
         }
         Ok(())
@@ -608,6 +665,16 @@ impl Supervisor {
                 "sitecrew train: restarted the learner{}",
                 ckpt.map(|p| format!(" from {}", p.display())).unwrap_or_else(|| " from scratch".into())
             );
+        }
+        if let Some((slot, args)) = self.bridge.as_mut()
+            && slot.restart_at.is_some_and(|t| now >= t)
+        {
+            slot.restart_at = None;
+            slot.child = Some(spawn::start("bridge", args, &self.run_dir.join("bridge.log"))?);
+            slot.incarnation += 1;
+            slot.restarts += 1;
+            slot.started = now;
+            self.restarts += 1;
         }
         for i in 0..self.actors.len() {
             if self.actors[i].restart_at.is_some_and(|t| now >= t) {
@@ -706,6 +773,7 @@ impl Supervisor {
             "target_actors": self.target_actors,
             "learner": self.learner.json(),
             "actors": self.actors.iter().map(Slot::json).collect::<Vec<_>>(),
+            "bridge": self.bridge.as_ref().map(|(b, _)| b.json()),
             "restarts": self.restarts,
             "recovery_s_max": self.recoveries.iter().copied().fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x)))),
             "last_metrics": last.map(|m| json!({
@@ -820,6 +888,7 @@ impl Supervisor {
         // in what they sent last before it exits.
         self.stop_all(ALL_ACTORS);
         self.stop_all(LEARNER);
+        self.stop_bridge();
         self.write_status("stopped", last.as_ref());
         let why = outcome?;
         let summary = json!({
@@ -835,6 +904,18 @@ impl Supervisor {
             "recovery_s_max": self.recoveries.iter().copied().fold(0.0, f64::max),
         });
         Ok(summary)
+    }
+
+    /// Ends the bridge to other hosts (SIGTERM: it closes its Zenoh session, and the joined
+    /// hosts see the run end); kills it after 5 s.
+    fn stop_bridge(&mut self) {
+        let Some((slot, _)) = self.bridge.as_mut() else { return };
+        slot.restart_at = None;
+        slot.stopped = true;
+        if let Some(child) = slot.child.as_mut() {
+            spawn::terminate(child, Duration::from_secs(5), "bridge");
+        }
+        slot.child = None;
     }
 
     /// Sends `Stop` to `target` and waits up to 20 s for its processes to exit; kills what is

@@ -158,3 +158,13 @@ pub fn start_run(dir: &Path, actors: usize, extra: &[&str]) -> (std::process::Ch
     let s = wait_status(dir, 60.0, "every actor acting", |s| running_actors(s) == actors);
     (child, s)
 }
+
+/// Waits for a `sitecrew train` child to end by itself and returns its summary line.
+pub fn wait_summary(child: std::process::Child) -> Value {
+    let out = child.wait_with_output().expect("train exits");
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "train failed:\n{stderr}");
+    let line =
+        stdout.lines().rev().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no summary:\n{stdout}\n{stderr}"));
+    serde_json::from_str(line).expect("the summary is JSON")
+}

@@ -1,0 +1,278 @@
+//! A joined host's side of the bridge: takes its actors' chunks and episodes off its own bus and
+//! sends them to the learner's host; republishes the learner's weights and the orchestrator's
+//! commands on its bus.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{TryRecvError, bounded};
+use sitecrew_ipc_schema::control::{ALL_ACTORS, ALL_TARGETS};
+use sitecrew_ipc_schema::wire;
+use sitecrew_ipc_schema::{
+    Command, Control, ControlPublisher, EpisodeSubscriber, IpcContext, IpcError, RolloutSubscriber, SCHEMA_VERSION,
+    WeightsPublisher, check_schema,
+};
+use zenoh::Wait;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+
+use crate::error::{BridgeError, Result};
+use crate::handshake::{self, JoinReply, JoinRequest, RunInfo};
+use crate::key::RunKey;
+use crate::listen::weights_frame;
+use crate::{BridgeCounts, link};
+
+/// What a joined host's side is started with.
+#[derive(Debug, Clone)]
+pub struct RemoteArgs {
+    /// This host's own run id (its iceoryx2 prefix here).
+    pub local_run: String,
+    /// The learner's side, e.g. `tcp/hostA:7447`.
+    pub endpoint: String,
+    /// The run's key file.
+    pub key_file: PathBuf,
+    /// What the handshake said.
+    pub info: RunInfo,
+    /// Chunks this host may have on their way that the learner has not taken yet: its actors
+    /// times their window (`chunks_in_flight`), so a remote actor's chunks are as fresh as a
+    /// local one's.
+    pub window: u64,
+}
+
+/// What comes down from the learner's side.
+enum Down {
+    Weights(Vec<u8>),
+    Control(Vec<u8>),
+    Credit(Vec<u8>),
+}
+
+/// Why the joined host's side ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum End {
+    /// The run sent stop to every actor: the run is over.
+    RunEnded,
+    /// The learner's side went away (closed, or silent for a lease).
+    LearnerGone,
+    /// This host was told to stop.
+    Stopped,
+}
+
+/// Chunks the joined host's bus holds per actor for the bridge.
+const LOCAL_BUFFER: usize = 4;
+
+/// How long it goes on after the run's stop, for the actors' last chunks and episodes.
+const AFTER_STOP: Duration = Duration::from_secs(2);
+
+/// Runs until the run ends, the learner's side goes away or `stop` is set.
+pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> {
+    let key = RunKey::read(&args.key_file)?;
+    let ctx = IpcContext::new(&args.local_run)?;
+    let (model, rdims) = (args.info.model_dims(), args.info.rollout_dims());
+    let rollouts = RolloutSubscriber::new(&ctx, rdims, LOCAL_BUFFER)?;
+    let episodes = EpisodeSubscriber::new(&ctx)?;
+    let mut weights = WeightsPublisher::new(&ctx, model)?;
+    let mut control = ControlPublisher::new(&ctx)?;
+
+    let session = link::open(link::joiner_config(&args.endpoint, &key)?, &args.endpoint)?;
+    let (run, host) = (args.info.run_id.as_str(), args.info.host);
+    let put = |key: String, what: &str| {
+        session
+            .declare_publisher(key)
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("declare the {what} publisher"), e))
+    };
+    let rollouts_out = put(link::rollout_key(run, host), "rollout")?;
+    let episodes_out = put(link::episode_key(run, host), "episode")?;
+
+    let (tx, rx) = bounded::<Down>(16);
+    let credit_key = link::credit_key(run, host);
+    let _down = session
+        .declare_subscriber(link::down_keys(run))
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str();
+            let bytes = sample.payload().to_bytes().into_owned();
+            let down = if key.ends_with("/weights") {
+                Down::Weights(bytes)
+            } else if key.ends_with("/control") {
+                Down::Control(bytes)
+            } else if key == credit_key {
+                Down::Credit(bytes)
+            } else {
+                return;
+            };
+            let _ = tx.send(down);
+        })
+        .wait()
+        .map_err(|e| BridgeError::zenoh("subscribe to the learner's side", e))?;
+    let gone = Arc::new(AtomicBool::new(false));
+    let seen = Arc::new(AtomicBool::new(false));
+    let (g, s) = (gone.clone(), seen.clone());
+    let _alive = session
+        .liveliness()
+        .declare_subscriber(link::learner_alive_key(run))
+        .history(true)
+        .callback(move |sample| match sample.kind() {
+            SampleKind::Put => s.store(true, Ordering::SeqCst),
+            SampleKind::Delete => g.store(true, Ordering::SeqCst),
+        })
+        .wait()
+        .map_err(|e| BridgeError::zenoh("follow the learner's liveliness", e))?;
+    // Now that the weights can arrive: ask for the newest, and start the credit count over.
+    let epoch = sitecrew_ipc_schema::unix_ns();
+    session
+        .put(link::hello_key(run, host), epoch.to_le_bytes().to_vec())
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(|e| BridgeError::zenoh("greet the learner's side", e))?;
+    tracing::info!(host, endpoint = %args.endpoint, "joined run {run}");
+
+    let mut counts = BridgeCounts::default();
+    let mut frame = Vec::new();
+    let mut stat_buf = Vec::new();
+    let mut stopped_at: Option<Instant> = None;
+    let (mut sent, mut credited) = (0u64, 0u64);
+    let window = args.window.max(1);
+    let end = loop {
+        if stop.load(Ordering::Relaxed) {
+            break End::Stopped;
+        }
+        if gone.load(Ordering::SeqCst) {
+            // After the run's stop, the learner's side going away is the run's end.
+            break if stopped_at.is_some() { End::RunEnded } else { End::LearnerGone };
+        }
+        if stopped_at.is_some_and(|t| t.elapsed() >= AFTER_STOP) {
+            break End::RunEnded;
+        }
+        let mut busy = false;
+        // Take a chunk off this host's bus only while the window has room: the actor waits for
+        // it to be taken, as it waits for a local learner.
+        let room = sent.saturating_sub(credited) < window;
+        match if room { rollouts.receive() } else { Ok(None) } {
+            Ok(Some(chunk)) => {
+                frame.clear();
+                frame.extend_from_slice(wire::as_bytes(chunk.header()));
+                frame.extend_from_slice(chunk.payload_bytes());
+                drop(chunk);
+                // Blocks while the link or the learner is behind.
+                rollouts_out.put(&frame[..]).wait().map_err(|e| BridgeError::zenoh("send a chunk", e))?;
+                counts.chunks += 1;
+                sent += 1;
+                busy = true;
+            }
+            Ok(None) => {}
+            Err(e @ (IpcError::Schema { .. } | IpcError::InvalidMessage { .. })) => {
+                counts.rejected += 1;
+                tracing::warn!("refused a chunk of this host's bus: {e}");
+            }
+            Err(e) => return Err(e.into()),
+        }
+        stat_buf.clear();
+        let (_, dropped) = episodes.drain_into(&mut stat_buf)?;
+        counts.rejected += dropped as u64;
+        for stat in &stat_buf {
+            episodes_out.put(wire::as_bytes(stat)).wait().map_err(|e| BridgeError::zenoh("send an episode", e))?;
+            counts.episodes += 1;
+            busy = true;
+        }
+        loop {
+            match rx.try_recv() {
+                Ok(Down::Credit(bytes)) => match <[u8; 16]>::try_from(bytes.as_slice()) {
+                    Ok(f) if u64::from_le_bytes(f[..8].try_into().unwrap_or_default()) == epoch => {
+                        credited = credited.max(u64::from_le_bytes(f[8..].try_into().unwrap_or_default()));
+                    }
+                    // Another epoch's (this bridge's predecessor's): not ours.
+                    Ok(_) => {}
+                    Err(_) => counts.rejected += 1,
+                },
+                Ok(Down::Weights(bytes)) => match weights_frame(&bytes, &model) {
+                    Some((header, floats)) => {
+                        weights.publish(header.version, &floats)?;
+                        counts.weights += 1;
+                    }
+                    None => {
+                        counts.rejected += 1;
+                        tracing::warn!(bytes = bytes.len(), "refused a weights frame");
+                    }
+                },
+                Ok(Down::Control(bytes)) => match control_frame(&bytes) {
+                    Some((command, target)) => {
+                        control.send(command, target)?;
+                        counts.controls += 1;
+                        if command == Command::Stop && (target == ALL_TARGETS || target == ALL_ACTORS) {
+                            stopped_at.get_or_insert_with(Instant::now);
+                        }
+                    }
+                    None => {
+                        counts.rejected += 1;
+                        tracing::warn!(bytes = bytes.len(), "refused a control frame");
+                    }
+                },
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => return Err(BridgeError::zenoh("receive", "the session ended")),
+            }
+            busy = true;
+        }
+        weights.update_connections()?;
+        if !busy {
+            if room {
+                rollouts.wait_timeout(Duration::from_millis(5))?;
+            } else {
+                std::thread::sleep(Duration::from_micros(500));
+            }
+        }
+    };
+    if !seen.load(Ordering::SeqCst) && end == End::Stopped {
+        tracing::warn!("stopped before the learner's side was ever seen");
+    }
+    session.close().wait().map_err(|e| BridgeError::zenoh("close the session", e))?;
+    Ok((end, counts))
+}
+
+/// The join handshake: opens a session with the key, asks the run at `endpoint` to let this host
+/// in, and returns what the run answered.
+pub fn ask_to_join(endpoint: &str, key: &RunKey, request: &JoinRequest) -> Result<RunInfo> {
+    let session = link::open(link::joiner_config(endpoint, key)?, endpoint)?;
+    let replies = session
+        .get(link::JOIN_KEY)
+        .payload(handshake::encode(request))
+        .timeout(Duration::from_secs(10))
+        .wait()
+        .map_err(|e| BridgeError::zenoh(format!("send the join request to {endpoint}"), e))?;
+    let answer = replies.recv().ok().map(|reply| match reply.result() {
+        Ok(sample) => handshake::decode::<JoinReply>(&sample.payload().to_bytes()).map_err(|e| e.to_string()),
+        Err(e) => Err(format!("an error: {}", e.payload().try_to_string().unwrap_or_default())),
+    });
+    let _ = session.close().wait();
+    match answer {
+        None => Err(BridgeError::Handshake(format!("no run answered at {endpoint} within 10 s"))),
+        Some(Err(e)) => Err(BridgeError::Handshake(format!("the answer from {endpoint} is unusable: {e}"))),
+        Some(Ok(JoinReply::Refused(why))) => Err(BridgeError::Refused(why)),
+        Some(Ok(JoinReply::Accepted(info))) => Ok(info),
+    }
+}
+
+/// A control frame's command and target, if it is one.
+fn control_frame(bytes: &[u8]) -> Option<(Command, u32)> {
+    let c = wire::from_bytes::<Control>(bytes)?;
+    check_schema(SCHEMA_VERSION, c.schema_version).ok()?;
+    Some((c.command().ok()?, c.target))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn control_frames_are_checked() {
+        let good = Control { schema_version: SCHEMA_VERSION, command: 1, seq: 1, target: ALL_TARGETS, reserved: 0 };
+        assert_eq!(control_frame(wire::as_bytes(&good)), Some((Command::Stop, ALL_TARGETS)));
+        let other = Control { schema_version: SCHEMA_VERSION + 1, ..good };
+        assert_eq!(control_frame(wire::as_bytes(&other)), None);
+        let unknown = Control { command: 77, ..good };
+        assert_eq!(control_frame(wire::as_bytes(&unknown)), None);
+        assert_eq!(control_frame(&[0u8; 3]), None);
+    }
+}

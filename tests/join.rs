@@ -1,0 +1,98 @@
+//! More than one machine, on one: a run with no actors of its own listens on a loopback port
+//! (`train --actors 0 --listen`), and a second host — its own iceoryx2 bus, its own bridge and
+//! actors, as on another machine — joins it over Zenoh with the run's key. Its chunks reach the
+//! learner, accounted exactly like a local actor's; a host with a wrong key is refused on both
+//! sides and the run goes on; both buses are gone afterwards.
+
+use std::os::unix::fs::PermissionsExt;
+
+use crate::common;
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+#[test]
+fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
+    let _cores = common::beside();
+    let dir = common::run_dir("join");
+    let host_dir = common::run_dir("join-host");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let child = common::spawn_train(&[
+        "--scenario",
+        "default",
+        "--actors",
+        "0",
+        "--envs-per-actor",
+        "8",
+        "--steps-per-chunk",
+        "16",
+        "--samples-per-update",
+        "768",
+        "--updates",
+        "30",
+        "--minutes",
+        "2",
+        "--listen",
+        &endpoint,
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    let key = dir.join("run.key");
+    let start = std::time::Instant::now();
+    while !key.exists() && start.elapsed().as_secs() < 30 {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    assert_eq!(std::fs::metadata(&key).expect("the run wrote its key").permissions().mode() & 0o777, 0o600);
+
+    // A host with another key: refused with a message saying so; the run is not disturbed.
+    let bad = host_dir.with_extension("bad.key");
+    std::fs::write(&bad, format!("sitecrew:{}\n", "0".repeat(64))).unwrap();
+    std::fs::set_permissions(&bad, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let (ok, _, err) =
+        common::sitecrew(&["join", "--connect", &endpoint, "--key-file", bad.to_str().unwrap(), "--actors", "1"]);
+    assert!(!ok && err.contains("not this run's"), "{err}");
+
+    let (ok, out, err) = common::sitecrew(&[
+        "join",
+        "--connect",
+        &endpoint,
+        "--key-file",
+        key.to_str().unwrap(),
+        "--actors",
+        "2",
+        "--run-dir",
+        host_dir.to_str().unwrap(),
+    ]);
+    assert!(ok, "join failed:\n{err}");
+    let joined: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(joined["why"], "the run ended", "{joined}");
+    assert_eq!(joined["leftover_files"], 0, "{joined}");
+    assert_eq!(joined["host"], 1, "{joined}");
+
+    let s = common::wait_summary(child);
+    assert!(s["updates"].as_u64().unwrap() >= 30, "{s}");
+    let last = common::json_lines(&dir.join("metrics.jsonl"))
+        .into_iter()
+        .rev()
+        .find(|m| m["final"] == true)
+        .expect("final line");
+    let c = &last["chunks"];
+    let get = |k: &str| c[k].as_u64().unwrap();
+    assert!(get("received") >= 60, "{c}");
+    assert_eq!(get("duplicates"), 0, "{c}");
+    assert_eq!(get("missing"), 0, "{c}");
+    assert_eq!(get("rejected"), 0, "{c}");
+    // Every episode came from the joined host's actors (ids 1000 and 1001).
+    let episodes = common::json_lines(&dir.join("episodes.jsonl"));
+    assert!(!episodes.is_empty());
+    assert!(episodes.iter().all(|e| (1000..1002).contains(&e["actor"].as_u64().unwrap())));
+    // The learner's side logged the refused key too.
+    let log = std::fs::read_to_string(dir.join("bridge.log")).unwrap();
+    assert!(log.contains("Invalid password"), "{log}");
+
+    let run = s["run"].as_str().unwrap();
+    assert!(common::leftovers(run).is_empty());
+    assert!(common::leftovers(joined["bus"].as_str().unwrap()).is_empty());
+    let _ = std::fs::remove_file(&bad);
+}
