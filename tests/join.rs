@@ -30,7 +30,7 @@ fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
         "--samples-per-update",
         "768",
         "--updates",
-        "30",
+        "60",
         "--minutes",
         "2",
         "--listen",
@@ -53,25 +53,29 @@ fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
         common::sitecrew(&["join", "--connect", &endpoint, "--key-file", bad.to_str().unwrap(), "--actors", "1"]);
     assert!(!ok && err.contains("not this run's"), "{err}");
 
-    let (ok, out, err) = common::sitecrew(&[
-        "join",
-        "--connect",
-        &endpoint,
-        "--key-file",
-        key.to_str().unwrap(),
-        "--actors",
-        "2",
-        "--run-dir",
-        host_dir.to_str().unwrap(),
-    ]);
-    assert!(ok, "join failed:\n{err}");
-    let joined: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let join = std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
+        .args(["join", "--connect", &endpoint, "--key-file", key.to_str().unwrap(), "--actors", "2"])
+        .args(["--run-dir", host_dir.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The run's status shows the joined host's actors, with their host.
+    common::wait_status(&dir, 60.0, "two running actors of host 1", |s| {
+        s["remote_actors"]
+            .as_array()
+            .is_some_and(|a| a.iter().filter(|a| a["host"] == 1 && a["state"] == "running").count() == 2)
+    });
+    let out = join.wait_with_output().unwrap();
+    let (stdout, err) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "join failed:\n{err}");
+    let joined: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
     assert_eq!(joined["why"], "the run ended", "{joined}");
     assert_eq!(joined["leftover_files"], 0, "{joined}");
     assert_eq!(joined["host"], 1, "{joined}");
 
     let s = common::wait_summary(child);
-    assert!(s["updates"].as_u64().unwrap() >= 30, "{s}");
+    assert!(s["updates"].as_u64().unwrap() >= 60, "{s}");
     let last = common::json_lines(&dir.join("metrics.jsonl"))
         .into_iter()
         .rev()
@@ -79,7 +83,7 @@ fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
         .expect("final line");
     let c = &last["chunks"];
     let get = |k: &str| c[k].as_u64().unwrap();
-    assert!(get("received") >= 60, "{c}");
+    assert!(get("received") >= 120, "{c}");
     assert_eq!(get("duplicates"), 0, "{c}");
     assert_eq!(get("missing"), 0, "{c}");
     assert_eq!(get("rejected"), 0, "{c}");

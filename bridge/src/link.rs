@@ -20,6 +20,11 @@ pub fn episode_key(run: &str, host: u32) -> String {
     format!("sitecrew/{run}/up/{host}/episode")
 }
 
+/// `sitecrew/<run>/up/<host>/status`: a joined host's actors' heartbeats.
+pub fn status_key(run: &str, host: u32) -> String {
+    format!("sitecrew/{run}/up/{host}/status")
+}
+
 /// `sitecrew/<run>/up/**`: everything the joined hosts send.
 pub fn up_keys(run: &str) -> String {
     format!("sitecrew/{run}/up/**")

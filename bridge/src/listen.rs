@@ -9,8 +9,8 @@ use std::time::Duration;
 use crossbeam_channel::{RecvTimeoutError, bounded};
 use sitecrew_ipc_schema::wire::{self, Plain};
 use sitecrew_ipc_schema::{
-    ChunkHeader, ControlSubscriber, EpisodePublisher, EpisodeStat, IpcContext, RolloutPublisher, SCHEMA_VERSION,
-    WeightsHeader, WeightsSubscriber,
+    ChunkHeader, ControlSubscriber, EpisodePublisher, EpisodeStat, Heartbeat, IpcContext, RolloutPublisher,
+    SCHEMA_VERSION, StatusPublisher, WeightsHeader, WeightsSubscriber,
 };
 use zenoh::Wait;
 use zenoh::qos::{CongestionControl, Priority};
@@ -38,6 +38,7 @@ pub struct ListenArgs {
 pub(crate) enum Up {
     Rollout(u32, Vec<u8>),
     Episode(Vec<u8>),
+    Status(Vec<u8>),
     /// A joined host's side started (its epoch): it wants the newest weights, and its credit
     /// count starts over.
     Hello(u32, u64),
@@ -126,6 +127,7 @@ pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
     let episodes = EpisodePublisher::new(&ctx)?;
     let weights = WeightsSubscriber::new(&ctx, model)?;
     let control = ControlSubscriber::new(&ctx)?;
+    let mut status = StatusPublisher::new(&ctx)?;
 
     let session = link::open(link::listener_config(&args.endpoint, &key, &args.key_file)?, &args.endpoint)?;
     let _alive = session
@@ -166,6 +168,8 @@ pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
                 Up::Rollout(host, bytes())
             } else if key.ends_with("/episode") {
                 Up::Episode(bytes())
+            } else if key.ends_with("/status") {
+                Up::Status(bytes())
             } else if key.ends_with("/hello") {
                 let b = bytes();
                 let Ok(epoch) = <[u8; 8]>::try_from(b.as_slice()) else { return };
@@ -210,6 +214,12 @@ pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
                     counts.episodes += 1;
                 }
                 _ => reject(&mut counts, "an episode frame", bytes.len()),
+            },
+            Ok(Up::Status(bytes)) => match wire::from_bytes::<Heartbeat>(&bytes) {
+                // A joined host's actors, for the orchestrator's status (it sends the time of
+                // arrival, not the other host's clock).
+                Some(beat) if beat.validate(SCHEMA_VERSION).is_ok() => status.send(&beat)?,
+                _ => reject(&mut counts, "a heartbeat frame", bytes.len()),
             },
             Ok(Up::Hello(host, epoch)) => {
                 tracing::info!(host, "a joined host's bridge is up");

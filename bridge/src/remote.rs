@@ -12,7 +12,7 @@ use sitecrew_ipc_schema::control::{ALL_ACTORS, ALL_TARGETS};
 use sitecrew_ipc_schema::wire;
 use sitecrew_ipc_schema::{
     Command, Control, ControlPublisher, EpisodeSubscriber, IpcContext, IpcError, RolloutSubscriber, SCHEMA_VERSION,
-    WeightsPublisher, check_schema,
+    StatusSubscriber, WeightsPublisher, check_schema,
 };
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
@@ -74,6 +74,7 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
     let episodes = EpisodeSubscriber::new(&ctx)?;
     let mut weights = WeightsPublisher::new(&ctx, model)?;
     let mut control = ControlPublisher::new(&ctx)?;
+    let status = StatusSubscriber::new(&ctx)?;
 
     let session = link::open(link::joiner_config(&args.endpoint, &key)?, &args.endpoint)?;
     let (run, host) = (args.info.run_id.as_str(), args.info.host);
@@ -86,6 +87,7 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
     };
     let rollouts_out = put(link::rollout_key(run, host), "rollout")?;
     let episodes_out = put(link::episode_key(run, host), "episode")?;
+    let status_out = put(link::status_key(run, host), "status")?;
 
     let (tx, rx) = bounded::<Down>(16);
     let credit_key = link::credit_key(run, host);
@@ -132,6 +134,7 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
     let mut counts = BridgeCounts::default();
     let mut frame = Vec::new();
     let mut stat_buf = Vec::new();
+    let mut beats = Vec::new();
     let mut stopped_at: Option<Instant> = None;
     let (mut sent, mut credited) = (0u64, 0u64);
     let window = args.window.max(1);
@@ -176,6 +179,11 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
             episodes_out.put(wire::as_bytes(stat)).wait().map_err(|e| BridgeError::zenoh("send an episode", e))?;
             counts.episodes += 1;
             busy = true;
+        }
+        beats.clear();
+        counts.rejected += status.drain_into(&mut beats)? as u64;
+        for beat in beats.iter().filter(|b| b.role == sitecrew_ipc_schema::status::ROLE_ACTOR) {
+            status_out.put(wire::as_bytes(beat)).wait().map_err(|e| BridgeError::zenoh("send a heartbeat", e))?;
         }
         loop {
             match rx.try_recv() {

@@ -20,6 +20,7 @@
 //!   normalization, version, seed), the file (safetensors), its validation, and finding the latest
 //!   checkpoint of a run directory.
 //! * [`bench`]: the update benchmark on synthetic batches.
+//! * [`batcher`]: chunks off the bus into the next update's batch, with per-actor quotas.
 //! * [`gather`]: chunk accounting by `(actor, incarnation, seq)`, the check of every chunk's
 //!   payload, and chunk → batch.
 //! * [`args`]: the learner process's command line.
@@ -29,6 +30,7 @@
 //! * [`sink`]: the learner's end of the bus without PPO, for the bus benchmarks.
 
 pub mod args;
+pub mod batcher;
 pub mod bench;
 pub mod checkpoint;
 pub mod gather;

@@ -27,19 +27,20 @@
 //! copy as the paper does: the learner's critic is the newest, and with value normalization the
 //! values must be denormalized with the current statistics anyway.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use sitecrew_ipc_schema::{
-    Channel, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, IpcError, ModelDims, Reply,
-    RequestKind, RequestServer, RolloutChunk, RolloutSubscriber, StatusPublisher, WeightsPublisher, status,
+    Channel, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, ModelDims, Reply, RequestKind,
+    RequestServer, RolloutSubscriber, StatusPublisher, WeightsPublisher, status,
 };
 
 use crate::args::LearnerArgs;
+use crate::batcher::{Batcher, Looked};
 use crate::checkpoint::{self, Counters};
-use crate::gather::{Accounting, Invalid, Senders, Seqs, check_chunk, empty_batch, fill_batch};
+use crate::gather::{Accounting, Seqs};
 use crate::metrics::{ChunkCounts, EpisodeLine, EpisodeSummary, FinalLine, MetricsLine, RobotLine, UpdateLine};
 use crate::ppo::{Ppo, PpoConfig};
 use crate::sink::sink;
@@ -164,14 +165,8 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     let chunks_per_update = args.samples_per_update.div_ceil(per_chunk).max(1);
     let mut acct = restored.chunks;
     acct.unused_at_stop += restored.held_chunks;
-    let mut seqs = Seqs::restore(&restored.seqs);
-    let mut senders = Senders::default();
+    let mut batcher = Batcher::new(rdims, chunks_per_update, config.max_lag, acct, Seqs::restore(&restored.seqs));
     let mut window = EpisodeWindow { recent: VecDeque::with_capacity(EpisodeWindow::LEN), total: restored.episodes };
-    // The batch under construction: each accepted chunk is copied into its column block at once,
-    // releasing its shared memory.
-    let mut batch = empty_batch(&rdims, chunks_per_update);
-    let mut filled = 0usize;
-    let mut deferred: Vec<RolloutChunk> = Vec::new();
     let mut stat_buf = Vec::new();
     let start = Instant::now();
     let elapsed_before = restored.elapsed_ms as f64 / 1e3;
@@ -185,104 +180,37 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     );
     tracing::info!(run = %args.run, chunks_per_update, "learner ready");
     'outer: loop {
-        // Gather. iceoryx2 hands out the chunks of the first connection that has data, so a fast
-        // actor could starve the others: each actor (incarnation) gets a quota per update, and
-        // its chunks beyond it wait (still borrowed, which makes iceoryx2 serve the other
-        // connections) for the next update — unless nothing else arrives for a while.
+        // Gather (the batcher), between the control, swap and episode checks.
         let gather_start = Instant::now();
-        let mut lags = Vec::with_capacity(chunks_per_update);
-        let publishers = rollouts.publishers().max(1);
-        let quota = chunks_per_update.div_ceil(publishers);
-        let mut taken: HashMap<(u32, u32), usize> = HashMap::new();
-        let mut idle_since = Instant::now();
-        let mut held = std::mem::take(&mut deferred);
-        let mut force_relax = false;
-        while filled < chunks_per_update {
+        batcher.start(rollouts.publishers());
+        while !batcher.is_full() {
             if control.latest_for(LEARNER_TARGET).map_err(ipc)? == Some(Command::Stop) {
-                deferred = held;
                 break 'outer;
             }
             if let Some(swapped) = serve_swaps(&mut requests, &ppo)? {
                 ppo = swapped;
                 weights.publish(ppo.version(), &ppo.weights()).map_err(ipc)?;
-                beat.tick(ppo.version(), updates, acct.used, samples_total, last_lag)?;
+                beat.tick(ppo.version(), updates, batcher.acct.used, samples_total, last_lag)?;
             }
-            // iceoryx2 lends two chunks per connection: once every actor's two are held, or
-            // nothing new came for a while, take held chunks over the quota.
-            let relax = force_relax || idle_since.elapsed() > Duration::from_millis(50) || held.len() >= 2 * publishers;
-            if let Some(k) = held.iter().position(|c| relax || taken.get(&key(c)).copied().unwrap_or(0) < quota) {
-                let chunk = held.remove(k);
-                force_relax = false;
-                if chunk.header().policy_version_max > ppo.version() {
-                    acct.ahead += 1;
-                    tracing::warn!(
-                        actor = chunk.header().actor_id,
-                        seq = chunk.header().seq,
-                        "dropped a chunk acted by a version this learner has not reached"
-                    );
-                    continue;
-                }
-                let lag = ppo.version().saturating_sub(chunk.header().policy_version_min);
-                if lag > config.max_lag {
-                    acct.dropped_lag += 1;
-                } else {
-                    *taken.entry(key(&chunk)).or_default() += 1;
-                    lags.push(lag);
-                    fill_batch(&mut batch, filled, chunks_per_update, &chunk.arrays(), &rdims);
-                    filled += 1;
-                }
+            if batcher.place_one(ppo.version()) {
                 continue;
             }
             weights.update_connections().map_err(ipc)?;
-            drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut acct)?;
-            beat.tick(ppo.version(), updates, acct.used, samples_total, last_lag)?;
-            let chunk = match rollouts.receive() {
-                Ok(Some(c)) => c,
-                Ok(None) => {
-                    // Woken at once by a chunk or a control record; swap requests (no event of
-                    // their own) are looked at every 20 ms.
-                    rollouts.wait_with_control(&control, Duration::from_millis(20)).map_err(ipc)?;
-                    continue;
-                }
-                // Every connection with data has lent its two chunks: the held ones must go first.
-                Err(IpcError::BorrowLimit) => {
-                    force_relax = true;
-                    continue;
-                }
-                Err(e) => {
-                    reject_header(&mut acct, &e);
-                    continue;
-                }
-            };
-            idle_since = Instant::now();
-            if let Some(chunk) = intake(chunk, &rollouts, &mut senders, &mut seqs, &mut acct) {
-                held.push(chunk);
+            drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut batcher.acct)?;
+            beat.tick(ppo.version(), updates, batcher.acct.used, samples_total, last_lag)?;
+            if batcher.look(&rollouts) == Looked::Nothing {
+                // Woken at once by a chunk or a control record; swap requests (no event of
+                // their own) are looked at every 20 ms.
+                rollouts.wait_with_control(&control, Duration::from_millis(20)).map_err(ipc)?;
             }
         }
-        // Take in what else waits on every connection before the update: invalid messages are
-        // counted and released now, chunks wait for the next update. iceoryx2 serves the first
-        // connection with data, and the actors' connections have data whenever a gather starts,
-        // so without this a publisher behind them would wait until the run ends. Bounded, so that
-        // a publisher that sends as fast as it is drained cannot hold the update back.
-        for _ in 0..4 * publishers + 8 {
-            match rollouts.receive() {
-                Ok(Some(chunk)) => {
-                    if let Some(chunk) = intake(chunk, &rollouts, &mut senders, &mut seqs, &mut acct) {
-                        held.push(chunk);
-                    }
-                }
-                Ok(None) | Err(IpcError::BorrowLimit) => break,
-                Err(e) => reject_header(&mut acct, &e),
-            }
-        }
-        deferred = held;
+        batcher.take_waiting(&rollouts);
         let gather_s = gather_start.elapsed().as_secs_f64();
         // Update.
-        acct.used += filled as u64;
-        filled = 0;
+        let (batch, lags) = batcher.take_batch();
         let update_start = Instant::now();
         ppo.set_lr_scale(budget_left.at([status::unix_ns() / 1_000_000, updates, samples_total]));
-        let stats = ppo.update(&batch)?;
+        let stats = ppo.update(batch)?;
         let update_s = update_start.elapsed().as_secs_f64();
         weights.publish(ppo.version(), &ppo.weights()).map_err(ipc)?;
         updates += 1;
@@ -290,8 +218,8 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         if !lags.is_empty() {
             last_lag = (lags.iter().sum::<u64>() / lags.len() as u64, *lags.iter().max().unwrap_or(&0));
         }
-        drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut acct)?;
-        beat.tick(ppo.version(), updates, acct.used, samples_total, last_lag)?;
+        drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut batcher.acct)?;
+        beat.tick(ppo.version(), updates, batcher.acct.used, samples_total, last_lag)?;
         let elapsed = elapsed_before + start.elapsed().as_secs_f64();
         let line = MetricsLine::Update(Box::new(UpdateLine {
             update: updates,
@@ -304,25 +232,26 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             lag_mean: last_lag.0,
             lag_max: last_lag.1,
             stats,
-            chunks: ChunkCounts::from(&acct),
+            chunks: ChunkCounts::from(&batcher.acct),
             episodes: window.summary(),
         }));
         write_line(&mut metrics, &metrics_path, &line)?;
         episode_log.flush()?;
         if args.checkpoint_every > 0 && updates.is_multiple_of(args.checkpoint_every) {
-            let counters = counters(updates, samples_total, elapsed, window.total, acct, deferred.len(), &seqs);
+            let counters =
+                counters(updates, samples_total, elapsed, window.total, batcher.acct, batcher.held(), &batcher.seqs);
             checkpoint::save_in(&args.run_dir, &ppo.to_checkpoint(counters)?)?;
         }
     }
     // The actors have stopped (the orchestrator stops them first): account for what they sent
     // last, so that sent = received holds.
-    acct.unused_at_stop += (filled + deferred.len()) as u64;
-    deferred.clear();
+    batcher.stop();
+    let (acct, seqs) = (&mut batcher.acct, &mut batcher.seqs);
     let mut quiet = Instant::now();
     while quiet.elapsed() < Duration::from_millis(200) {
         match rollouts.receive() {
             Ok(Some(chunk)) => {
-                if acct.observe(&mut seqs, chunk.header()) {
+                if acct.observe(seqs, chunk.header()) {
                     acct.unused_at_stop += 1;
                 }
                 quiet = Instant::now();
@@ -332,58 +261,18 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         }
     }
     let elapsed = elapsed_before + start.elapsed().as_secs_f64();
-    let counters = counters(updates, samples_total, elapsed, window.total, acct, 0, &seqs);
+    let counters = counters(updates, samples_total, elapsed, window.total, *acct, 0, seqs);
     checkpoint::save_in(&args.run_dir, &ppo.to_checkpoint(counters)?)?;
-    drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut acct)?;
+    drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, acct)?;
     episode_log.flush()?;
     let line = MetricsLine::Final(FinalLine {
         is_final: true,
         policy_version: ppo.version(),
-        chunks: ChunkCounts::from(&acct),
+        chunks: ChunkCounts::from(&*acct),
     });
     write_line(&mut metrics, &metrics_path, &line)?;
     tracing::info!(version = ppo.version(), "learner stopped");
     Ok(())
-}
-
-/// Counts a chunk the bus check refused (schema, layout, size, header).
-fn reject_header(acct: &mut Accounting, e: &IpcError) {
-    acct.rejected += 1;
-    acct.rejected_header += 1;
-    tracing::warn!(error = %e, "rejected a rollout chunk");
-}
-
-/// Counts a chunk that passed the bus check: refuses it (counted) when another publisher speaks
-/// for its actor ([`Senders`]), when it repeats a sequence number, or when its payload could not
-/// have come from an actor ([`check_chunk`]); returns it otherwise.
-fn intake(
-    chunk: RolloutChunk,
-    rollouts: &RolloutSubscriber,
-    senders: &mut Senders,
-    seqs: &mut Seqs,
-    acct: &mut Accounting,
-) -> Option<RolloutChunk> {
-    let h = *chunk.header();
-    if !senders.admit(&h, chunk.publisher(), |p| rollouts.is_live(p)) {
-        acct.rejected += 1;
-        acct.rejected_sender += 1;
-        tracing::warn!(actor = h.actor_id, incarnation = h.incarnation, "rejected a chunk from a second sender");
-        return None;
-    }
-    if !acct.observe(seqs, &h) {
-        return None;
-    }
-    if let Err(why) = check_chunk(&chunk.arrays(), &h) {
-        acct.rejected += 1;
-        match why {
-            Invalid::NonFinite => acct.rejected_non_finite += 1,
-            Invalid::Action(_) => acct.rejected_action += 1,
-            Invalid::Version(_) => acct.rejected_version += 1,
-        }
-        tracing::warn!(actor = h.actor_id, seq = h.seq, "rejected a rollout chunk with {why}");
-        return None;
-    }
-    Some(chunk)
 }
 
 /// Answers the orchestrator's swap requests: a checkpoint whose layout fits the running model
@@ -483,11 +372,6 @@ fn write_line(out: &mut impl Write, path: &std::path::Path, line: &impl serde::S
     let io = |message: String| LearnerError::Io { path: path.to_path_buf(), message };
     let text = serde_json::to_string(line).map_err(|e| io(e.to_string()))?;
     writeln!(out, "{text}").map_err(|e| io(e.to_string()))
-}
-
-/// Who sent a chunk: `(actor id, incarnation)`.
-fn key(c: &RolloutChunk) -> (u32, u32) {
-    (c.header().actor_id, c.header().incarnation)
 }
 
 fn drain_episodes(

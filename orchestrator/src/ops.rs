@@ -98,15 +98,18 @@ pub fn status(args: StatusArgs) -> Result<()> {
         100.0 * m["episodes"]["success_rate"].as_f64().unwrap_or(0.0),
     );
     println!(
-        "{:>5} {:>8} {:>5} {:>10} {:>8} {:>12} {:>9}",
-        "actor", "pid", "inc", "state", "version", "samples/s", "episodes"
+        "{:>5} {:>5} {:>8} {:>5} {:>10} {:>8} {:>12} {:>9}",
+        "actor", "host", "pid", "inc", "state", "version", "samples/s", "episodes"
     );
     let cell =
         |v: &Value| if v.is_null() { "-".to_string() } else { v.as_str().map_or_else(|| v.to_string(), String::from) };
-    for a in v["actors"].as_array().into_iter().flatten() {
+    // This host's actors (host 0), then the joined hosts'.
+    let local = v["actors"].as_array().into_iter().flatten();
+    for a in local.chain(v["remote_actors"].as_array().into_iter().flatten()) {
         println!(
-            "{:>5} {:>8} {:>5} {:>10} {:>8} {:>12.0} {:>9}",
+            "{:>5} {:>5} {:>8} {:>5} {:>10} {:>8} {:>12.0} {:>9}",
             cell(&a["id"]),
+            a["host"].as_u64().unwrap_or(0),
             cell(&a["pid"]),
             cell(&a["incarnation"]),
             cell(&a["state"]),

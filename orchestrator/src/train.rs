@@ -374,6 +374,8 @@ struct Supervisor {
     actors: Vec<Slot>,
     /// The bridge to other hosts, with `--listen`, and its command line.
     bridge: Option<(Slot, Vec<String>)>,
+    /// Actors of joined hosts: id → last heartbeat and when it came.
+    remote: std::collections::BTreeMap<u32, (Heartbeat, Instant)>,
     /// First incarnation of each actor id (a resumed run continues above the checkpoint's).
     first_incarnation: Vec<u32>,
     /// Actors wanted (changed by `scale`).
@@ -426,6 +428,7 @@ impl Supervisor {
             learner: Slot::new(Role::Learner, None, 0),
             actors: Vec::new(),
             bridge: None,
+            remote: Default::default(),
             target_actors: cfg.actors,
             first_incarnation: Vec::new(),
             next_actor_id: 0,
@@ -702,7 +705,12 @@ impl Supervisor {
                 status::ROLE_LEARNER => &mut self.learner,
                 _ => match self.actors.iter_mut().find(|a| a.role == Role::Actor(b.id)) {
                     Some(s) => s,
-                    None => continue,
+                    None => {
+                        if b.id >= sitecrew_bridge::handshake::ACTOR_IDS_PER_HOST {
+                            self.remote.insert(b.id, (*b, Instant::now()));
+                        }
+                        continue;
+                    }
                 },
             };
             if b.role == status::ROLE_LEARNER && b.pid == slot.pid().unwrap_or(0) {
@@ -774,6 +782,7 @@ impl Supervisor {
             "learner": self.learner.json(),
             "actors": self.actors.iter().map(Slot::json).collect::<Vec<_>>(),
             "bridge": self.bridge.as_ref().map(|(b, _)| b.json()),
+            "remote_actors": self.remote.iter().map(|(id, (b, at))| remote_json(*id, b, *at)).collect::<Vec<_>>(),
             "restarts": self.restarts,
             "recovery_s_max": self.recoveries.iter().copied().fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x)))),
             "last_metrics": last.map(|m| json!({
@@ -948,6 +957,32 @@ impl Supervisor {
             slot.child = None;
         }
     }
+}
+
+/// A joined host's actor in `status.json`: what its last heartbeat said ("silent" when none came
+/// for 5 s).
+fn remote_json(id: u32, b: &Heartbeat, at: Instant) -> Value {
+    let age = at.elapsed();
+    let state = match b.state {
+        _ if age > Duration::from_secs(5) => "silent",
+        status::STATE_RUNNING => "running",
+        status::STATE_PAUSED => "paused",
+        status::STATE_STOPPING => "stopping",
+        _ => "starting",
+    };
+    json!({
+        "id": id,
+        "host": id / sitecrew_bridge::handshake::ACTOR_IDS_PER_HOST,
+        "pid": b.pid,
+        "incarnation": b.incarnation,
+        "state": state,
+        "policy_version": b.policy_version,
+        "samples": b.samples,
+        "samples_per_s": b.samples_per_s,
+        "chunks": b.chunks,
+        "episodes": b.count,
+        "heartbeat_age_ms": age.as_millis() as u64,
+    })
 }
 
 fn progress_bar(budget: &crate::config::Budget) -> ProgressBar {
