@@ -100,3 +100,145 @@ fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
     assert!(common::leftovers(joined["bus"].as_str().unwrap()).is_empty());
     let _ = std::fs::remove_file(&bad);
 }
+
+#[test]
+fn a_joined_host_killed_outright_leaves_the_run_and_the_learner_goes_on() {
+    let _cores = common::beside();
+    let dir = common::run_dir("join-kill");
+    let host_dir = common::run_dir("join-kill-host");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let child = common::spawn_train(&[
+        "--scenario",
+        "default",
+        "--actors",
+        "1",
+        "--envs-per-actor",
+        "8",
+        "--steps-per-chunk",
+        "16",
+        "--samples-per-update",
+        "768",
+        "--updates",
+        "150",
+        "--minutes",
+        "3",
+        "--listen",
+        &endpoint,
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    common::wait_status(&dir, 60.0, "the local actor acting", |s| common::running_actors(s) == 1);
+    let key = dir.join("run.key");
+    let mut join = std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
+        .args(["join", "--connect", &endpoint, "--key-file", key.to_str().unwrap(), "--actors", "1"])
+        .args(["--run-dir", host_dir.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // It has sent chunks that the learner took (its window is one chunk) before it goes.
+    let s = common::wait_status(&dir, 60.0, "the joined host's actor sending", |s| {
+        s["remote_actors"].as_array().is_some_and(|a| a.iter().any(|a| a["chunks"].as_u64().unwrap_or(0) >= 5))
+    });
+    let updates_then = s["last_metrics"]["update"].as_u64().unwrap_or(0);
+    // The whole host at once: `join`, and with it (they die with it) its bridge and actor.
+    join.kill().unwrap();
+    join.wait().unwrap();
+    let s = common::wait_summary(child);
+    assert!(s["updates"].as_u64().unwrap() >= 150 && updates_then < 150, "{s} (at the kill: {updates_then})");
+    let last = common::json_lines(&dir.join("metrics.jsonl"))
+        .into_iter()
+        .rev()
+        .find(|m| m["final"] == true)
+        .expect("final line");
+    let c = &last["chunks"];
+    assert_eq!(c["missing"], 0, "{c}");
+    assert_eq!(c["duplicates"], 0, "{c}");
+    assert_eq!(c["rejected"], 0, "{c}");
+    let run = s["run"].as_str().unwrap();
+    assert!(common::leftovers(run).is_empty());
+    // The killed host's bus is left for its next start to remove, as a SIGKILLed train's is.
+    let _ = sitecrew_ipc_schema::cleanup(&format!("{run}-h1"));
+}
+
+/// Pids of processes whose command line holds every one of `parts`.
+fn pids_with(parts: &[&str]) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if parts.iter().all(|p| cmd.contains(p)) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+#[test]
+fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
+    let _cores = common::beside();
+    let dir = common::run_dir("join-freeze");
+    let host_dir = common::run_dir("join-freeze-host");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let child = common::spawn_train(&[
+        "--scenario",
+        "default",
+        "--actors",
+        "1",
+        "--envs-per-actor",
+        "8",
+        "--steps-per-chunk",
+        "16",
+        "--samples-per-update",
+        "768",
+        "--minutes",
+        "0.9",
+        "--listen",
+        &endpoint,
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    common::wait_status(&dir, 60.0, "the local actor acting", |s| common::running_actors(s) == 1);
+    let key = dir.join("run.key");
+    let join = std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
+        .args(["join", "--connect", &endpoint, "--key-file", key.to_str().unwrap(), "--actors", "1"])
+        .args(["--run-dir", host_dir.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let s = common::wait_status(&dir, 60.0, "the joined host's actor running", |s| {
+        s["remote_actors"].as_array().is_some_and(|a| a.iter().any(|a| a["state"] == "running"))
+    });
+    let run = s["run"].as_str().unwrap().to_string();
+    let listen = s["bridge"]["pid"].as_i64().expect("the bridge's pid") as i32;
+    let remote = pids_with(&["bridge", "remote", &format!("{run}-h1")]);
+    assert_eq!(remote.len(), 1, "{remote:?}");
+    for pid in [remote[0], listen] {
+        // SAFETY: signalling processes of this test's run.
+        unsafe { libc::kill(pid, libc::SIGSTOP) };
+        std::thread::sleep(std::time::Duration::from_secs(10));
+        unsafe { libc::kill(pid, libc::SIGCONT) };
+        std::thread::sleep(std::time::Duration::from_secs(3));
+    }
+    let episodes_before_end = common::json_lines(&dir.join("episodes.jsonl")).len();
+    let s = common::wait_summary(child);
+    let out = join.wait_with_output().unwrap();
+    let joined: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap())
+        .unwrap_or_else(|_| panic!("{}", String::from_utf8_lossy(&out.stderr)));
+    assert_eq!(joined["why"], "the run ended", "{joined}");
+    assert_eq!(joined["restarts"], 0, "the joined host's bridge never had to start again: {joined}");
+    let last = common::json_lines(&dir.join("metrics.jsonl"))
+        .into_iter()
+        .rev()
+        .find(|m| m["final"] == true)
+        .expect("final line");
+    let c = &last["chunks"];
+    assert_eq!(c["missing"], 0, "{c}");
+    assert_eq!(c["duplicates"], 0, "{c}");
+    assert_eq!(c["rejected"], 0, "{c}");
+    assert!(episodes_before_end > 0);
+    assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
+    assert!(common::leftovers(joined["bus"].as_str().unwrap()).is_empty());
+}

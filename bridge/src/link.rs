@@ -60,8 +60,14 @@ pub fn learner_alive_key(run: &str) -> String {
     format!("sitecrew/{run}/alive/learner")
 }
 
-/// Lease of a Zenoh link (ms): a host that vanishes without closing is noticed after this.
-pub const LEASE_MS: u64 = 3000;
+/// Lease of a Zenoh link (ms): a host that vanishes without closing is noticed after this, and a
+/// link that stalls for less (a process stopped for a while, a network hiccup) goes on where it
+/// stopped, nothing lost.
+pub const LEASE_MS: u64 = 15_000;
+
+/// How long a blocked send may wait for room before Zenoh gives the session up (µs; Zenoh's
+/// default is 5 s, shorter than a learner restarting from its checkpoint may take).
+pub const BLOCK_BEFORE_CLOSE_US: u64 = 60_000_000;
 
 fn set(config: &mut Config, key: &str, value: &str) -> Result<()> {
     config.insert_json5(key, value).map_err(|e| BridgeError::zenoh(format!("set {key} = {value}"), e))
@@ -72,6 +78,11 @@ fn common(config: &mut Config) -> Result<()> {
     set(config, "scouting/multicast/enabled", "false")?;
     set(config, "scouting/gossip/enabled", "false")?;
     set(config, "transport/link/tx/lease", &LEASE_MS.to_string())?;
+    set(
+        config,
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        &BLOCK_BEFORE_CLOSE_US.to_string(),
+    )?;
     Ok(())
 }
 
