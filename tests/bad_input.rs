@@ -24,8 +24,7 @@ fn a_nan_in_a_chunk_is_rejected_counted_and_training_goes_on() {
         dir.to_str().unwrap(),
     ]);
     assert_eq!(s["why"], "update budget reached", "{s}");
-    let last = common::json_lines(&dir.join("metrics.jsonl")).into_iter().rev().find(|m| m["final"] == true).unwrap();
-    let c = &last["chunks"];
+    let c = &common::final_chunks(&dir);
     let rejected = c["rejected"].as_u64().unwrap();
     assert!(rejected >= 3, "{c}");
     // Rejected chunks are received (in sequence) but never used.
@@ -103,8 +102,7 @@ fn two_runs_at_once_never_see_each_other() {
     let (oa, ob) = (ca.wait_with_output().unwrap(), cb.wait_with_output().unwrap());
     for (o, d) in [(&oa, &a), (&ob, &b)] {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let last = common::json_lines(&d.join("metrics.jsonl")).into_iter().rev().find(|m| m["final"] == true).unwrap();
-        let c = &last["chunks"];
+        let c = &common::final_chunks(d);
         // Each learner heard exactly its own one actor: no restart seen, no gap, no stranger.
         assert_eq!(
             (c["duplicates"].as_u64(), c["missing"].as_u64(), c["incarnations"].as_u64()),

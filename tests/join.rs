@@ -8,6 +8,17 @@ use std::os::unix::fs::PermissionsExt;
 
 use crate::common;
 
+/// `train` of the default site in small batches, `actors` actors of its own, listening at
+/// `endpoint` for hosts to join, with the budget flags `budget`.
+fn listening_run(dir: &std::path::Path, endpoint: &str, actors: usize, budget: &[&str]) -> std::process::Child {
+    let actors = actors.to_string();
+    let mut args = vec!["--scenario", "default", "--actors", &actors, "--envs-per-actor", "8"];
+    args.extend(["--steps-per-chunk", "16", "--samples-per-update", "768", "--listen", endpoint]);
+    args.extend(["--run-dir", dir.to_str().unwrap()]);
+    args.extend_from_slice(budget);
+    common::spawn_train(&args)
+}
+
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
@@ -18,26 +29,7 @@ fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
     let dir = common::run_dir("join");
     let host_dir = common::run_dir("join-host");
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let child = common::spawn_train(&[
-        "--scenario",
-        "default",
-        "--actors",
-        "0",
-        "--envs-per-actor",
-        "8",
-        "--steps-per-chunk",
-        "16",
-        "--samples-per-update",
-        "768",
-        "--updates",
-        "60",
-        "--minutes",
-        "2",
-        "--listen",
-        &endpoint,
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
+    let child = listening_run(&dir, &endpoint, 0, &["--updates", "60", "--minutes", "2"]);
     let key = dir.join("run.key");
     let start = std::time::Instant::now();
     while !key.exists() && start.elapsed().as_secs() < 30 {
@@ -76,12 +68,7 @@ fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
 
     let s = common::wait_summary(child);
     assert!(s["updates"].as_u64().unwrap() >= 60, "{s}");
-    let last = common::json_lines(&dir.join("metrics.jsonl"))
-        .into_iter()
-        .rev()
-        .find(|m| m["final"] == true)
-        .expect("final line");
-    let c = &last["chunks"];
+    let c = &common::final_chunks(&dir);
     let get = |k: &str| c[k].as_u64().unwrap();
     assert!(get("received") >= 120, "{c}");
     assert_eq!(get("duplicates"), 0, "{c}");
@@ -107,26 +94,7 @@ fn a_joined_host_killed_outright_leaves_the_run_and_the_learner_goes_on() {
     let dir = common::run_dir("join-kill");
     let host_dir = common::run_dir("join-kill-host");
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let child = common::spawn_train(&[
-        "--scenario",
-        "default",
-        "--actors",
-        "1",
-        "--envs-per-actor",
-        "8",
-        "--steps-per-chunk",
-        "16",
-        "--samples-per-update",
-        "768",
-        "--updates",
-        "150",
-        "--minutes",
-        "3",
-        "--listen",
-        &endpoint,
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
+    let child = listening_run(&dir, &endpoint, 1, &["--updates", "150", "--minutes", "3"]);
     common::wait_status(&dir, 60.0, "the local actor acting", |s| common::running_actors(s) == 1);
     let key = dir.join("run.key");
     let mut join = std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
@@ -146,12 +114,7 @@ fn a_joined_host_killed_outright_leaves_the_run_and_the_learner_goes_on() {
     join.wait().unwrap();
     let s = common::wait_summary(child);
     assert!(s["updates"].as_u64().unwrap() >= 150 && updates_then < 150, "{s} (at the kill: {updates_then})");
-    let last = common::json_lines(&dir.join("metrics.jsonl"))
-        .into_iter()
-        .rev()
-        .find(|m| m["final"] == true)
-        .expect("final line");
-    let c = &last["chunks"];
+    let c = &common::final_chunks(&dir);
     assert_eq!(c["missing"], 0, "{c}");
     assert_eq!(c["duplicates"], 0, "{c}");
     assert_eq!(c["rejected"], 0, "{c}");
@@ -181,24 +144,7 @@ fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
     let dir = common::run_dir("join-freeze");
     let host_dir = common::run_dir("join-freeze-host");
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let child = common::spawn_train(&[
-        "--scenario",
-        "default",
-        "--actors",
-        "1",
-        "--envs-per-actor",
-        "8",
-        "--steps-per-chunk",
-        "16",
-        "--samples-per-update",
-        "768",
-        "--minutes",
-        "0.9",
-        "--listen",
-        &endpoint,
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
+    let child = listening_run(&dir, &endpoint, 1, &["--minutes", "0.9"]);
     common::wait_status(&dir, 60.0, "the local actor acting", |s| common::running_actors(s) == 1);
     let key = dir.join("run.key");
     let join = std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
@@ -229,12 +175,7 @@ fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
         .unwrap_or_else(|_| panic!("{}", String::from_utf8_lossy(&out.stderr)));
     assert_eq!(joined["why"], "the run ended", "{joined}");
     assert_eq!(joined["restarts"], 0, "the joined host's bridge never had to start again: {joined}");
-    let last = common::json_lines(&dir.join("metrics.jsonl"))
-        .into_iter()
-        .rev()
-        .find(|m| m["final"] == true)
-        .expect("final line");
-    let c = &last["chunks"];
+    let c = &common::final_chunks(&dir);
     assert_eq!(c["missing"], 0, "{c}");
     assert_eq!(c["duplicates"], 0, "{c}");
     assert_eq!(c["rejected"], 0, "{c}");

@@ -34,12 +34,7 @@ fn every_chunk_sent_is_received_once_and_accounted() {
         .collect::<Vec<_>>()
         .iter()
         .sum();
-    let last = common::json_lines(&dir.join("metrics.jsonl"))
-        .into_iter()
-        .rev()
-        .find(|m| m["final"] == true)
-        .expect("final line");
-    let c = &last["chunks"];
+    let c = &common::final_chunks(&dir);
     let get = |k: &str| c[k].as_u64().unwrap();
     assert!(sent > 25, "only {sent} chunks sent");
     assert_eq!(get("received"), sent, "{c}");

@@ -65,8 +65,7 @@ fn a_rogue_on_the_bus_is_refused_message_by_message_and_training_goes_on() {
     let summary = common::terminate(child);
     assert_eq!(summary["restarts"], 0, "{summary}");
 
-    let last = common::json_lines(&dir.join("metrics.jsonl")).into_iter().rev().find(|m| m["final"] == true).unwrap();
-    let c = &last["chunks"];
+    let c = &common::final_chunks(&dir);
     let get = |v: &Value, k: &str| v[k].as_u64().unwrap_or_else(|| panic!("no `{k}` in {v}"));
     let why = &c["rejected_by_reason"];
     assert_eq!(

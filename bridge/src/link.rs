@@ -45,6 +45,23 @@ pub fn credit_key(run: &str, host: u32) -> String {
     format!("sitecrew/{run}/down/{host}/credit")
 }
 
+/// A credit frame: the epoch of the joined host's bridge and the running total of its chunks the
+/// learner has settled, u64 little-endian each.
+pub fn credit_frame(epoch: u64, total: u64) -> [u8; 16] {
+    let mut f = [0u8; 16];
+    f[..8].copy_from_slice(&epoch.to_le_bytes());
+    f[8..].copy_from_slice(&total.to_le_bytes());
+    f
+}
+
+/// `(epoch, total)` of a credit frame; `None` for anything but 16 bytes.
+pub fn parse_credit(bytes: &[u8]) -> Option<(u64, u64)> {
+    let f: [u8; 16] = bytes.try_into().ok()?;
+    let word =
+        |i: usize| u64::from_le_bytes([f[i], f[i + 1], f[i + 2], f[i + 3], f[i + 4], f[i + 5], f[i + 6], f[i + 7]]);
+    Some((word(0), word(8)))
+}
+
 /// `sitecrew/<run>/up/<host>/hello`: a joined host's bridge has started (payload: its epoch).
 pub fn hello_key(run: &str, host: u32) -> String {
     format!("sitecrew/{run}/up/{host}/hello")

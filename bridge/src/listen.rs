@@ -7,12 +7,13 @@ use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::time::Duration;
 
 use crossbeam_channel::{RecvTimeoutError, bounded};
-use sitecrew_ipc_schema::wire::{self, Plain};
+use sitecrew_ipc_schema::wire;
 use sitecrew_ipc_schema::{
-    ChunkHeader, ControlSubscriber, EpisodePublisher, EpisodeStat, Heartbeat, IpcContext, RolloutPublisher,
-    SCHEMA_VERSION, StatusPublisher, WeightsHeader, WeightsSubscriber,
+    ChunkHeader, ControlSubscriber, EpisodePublisher, EpisodeStat, Heartbeat, IpcContext, IpcError, RolloutPublisher,
+    SCHEMA_VERSION, StatusPublisher, WeightsSubscriber,
 };
 use zenoh::Wait;
+use zenoh::bytes::ZBytes;
 use zenoh::qos::{CongestionControl, Priority};
 
 use crate::error::{BridgeError, Result};
@@ -36,7 +37,8 @@ pub struct ListenArgs {
 /// What arrives from the joined hosts, by the last part of its key.
 #[derive(Debug)]
 pub(crate) enum Up {
-    Rollout(u32, Vec<u8>),
+    /// Still Zenoh's buffer: the bus thread copies it once, into shared memory.
+    Rollout(u32, ZBytes),
     Episode(Vec<u8>),
     Status(Vec<u8>),
     /// A joined host's side started (its epoch): it wants the newest weights, and its credit
@@ -101,17 +103,14 @@ impl Credits {
         }
     }
 
-    /// `(host, frame)` for every host whose total changed: epoch and total, u64 LE each.
+    /// `(host, credit frame)` for every host whose total changed.
     fn take_dirty(&mut self) -> Vec<(u32, [u8; 16])> {
         let dirty = std::mem::take(&mut self.dirty);
         dirty
             .into_iter()
             .filter_map(|host| {
                 let (epoch, total) = *self.hosts.get(&host)?;
-                let mut f = [0u8; 16];
-                f[..8].copy_from_slice(&epoch.to_le_bytes());
-                f[8..].copy_from_slice(&total.to_le_bytes());
-                Some((host, f))
+                Some((host, link::credit_frame(epoch, total)))
             })
             .collect()
     }
@@ -165,7 +164,7 @@ pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
             let bytes = || sample.payload().to_bytes().into_owned();
             let Some(host) = host_of(key) else { return };
             let up = if key.ends_with("/rollout") {
-                Up::Rollout(host, bytes())
+                Up::Rollout(host, sample.payload().clone())
             } else if key.ends_with("/episode") {
                 Up::Episode(bytes())
             } else if key.ends_with("/status") {
@@ -202,7 +201,7 @@ pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
         let mut resend = false;
         match rx.recv_timeout(Duration::from_millis(2)) {
             Ok(Up::Rollout(host, bytes)) => {
-                if pass_chunk(&mut rollouts, &bytes, &mut counts, stop)? {
+                if pass_chunk(&mut rollouts, &bytes.to_bytes(), &mut counts, stop)? {
                     credits.forwarded(host);
                 } else {
                     credits.settle_now(host);
@@ -270,56 +269,34 @@ fn reject(counts: &mut BridgeCounts, what: &str, len: usize) {
     tracing::warn!(bytes = len, "refused {what} that does not pass the bus's checks");
 }
 
-/// Splits a rollout frame into its header and payload.
-pub(crate) fn split<T: Plain>(bytes: &[u8]) -> Option<(T, &[u8])> {
-    let n = size_of::<T>();
-    if bytes.len() < n {
-        return None;
-    }
-    Some((wire::from_bytes::<T>(&bytes[..n])?, &bytes[n..]))
-}
-
 /// Passes one chunk onto the learner's bus, waiting for a learner while none is connected (it
-/// is never sent to nobody); false when it was refused (or the bridge stopped first).
+/// is never sent to nobody); false when it was refused — `forward` checks it as the learner's
+/// bus checks a local chunk — or the bridge stopped first.
 fn pass_chunk(out: &mut RolloutPublisher, bytes: &[u8], counts: &mut BridgeCounts, stop: &AtomicBool) -> Result<bool> {
-    let Some((header, payload)) = split::<ChunkHeader>(bytes) else {
+    let Some((header, payload)) = wire::split::<ChunkHeader>(bytes) else {
         reject(counts, "a rollout frame shorter than its header", bytes.len());
         return Ok(false);
     };
-    if let Err(e) = out.layout().validate(SCHEMA_VERSION, &header, payload.len() / size_of::<f32>()) {
-        reject(counts, &format!("a rollout chunk of actor {} ({e})", header.actor_id), bytes.len());
-        return Ok(false);
-    }
-    if payload.len() != out.layout().bytes() {
-        reject(counts, "a rollout frame of the wrong length", bytes.len());
-        return Ok(false);
-    }
     while !stop.load(Ordering::Relaxed) {
-        if out.forward(&header, payload)? > 0 {
-            counts.chunks += 1;
-            return Ok(true);
+        match out.forward(&header, payload) {
+            Ok(0) => {}
+            Ok(_) => {
+                counts.chunks += 1;
+                return Ok(true);
+            }
+            Err(e @ (IpcError::Schema { .. } | IpcError::InvalidMessage { .. })) => {
+                reject(counts, &format!("a rollout chunk of actor {} ({e})", header.actor_id), bytes.len());
+                return Ok(false);
+            }
+            Err(e) => return Err(e.into()),
         }
         // No learner connected now (restarting): wait for it, then send again.
         match out.wait_for_subscribers(1, Duration::from_secs(1)) {
-            Ok(()) | Err(sitecrew_ipc_schema::IpcError::Timeout { .. }) => {}
+            Ok(()) | Err(IpcError::Timeout { .. }) => {}
             Err(e) => return Err(e.into()),
         }
     }
     Ok(false)
-}
-
-/// A weights frame: header and policy, checked as the learner's bus checks them.
-pub(crate) fn weights_frame(bytes: &[u8], model: &sitecrew_ipc_schema::ModelDims) -> Option<(WeightsHeader, Vec<f32>)> {
-    let (header, payload) = split::<WeightsHeader>(bytes)?;
-    if payload.len() % size_of::<f32>() != 0 {
-        return None;
-    }
-    let mut floats = vec![0.0f32; payload.len() / size_of::<f32>()];
-    if !wire::f32s_from_bytes(payload, &mut floats) {
-        return None;
-    }
-    sitecrew_ipc_schema::weights::validate_weights(SCHEMA_VERSION, model, &header, floats.len()).ok()?;
-    Some((header, floats))
 }
 
 #[cfg(test)]
@@ -338,9 +315,7 @@ mod tests {
         c.forwarded(1);
         c.settled(2);
         let frames = c.take_dirty();
-        let total = |f: &[u8; 16]| {
-            (u64::from_le_bytes(f[..8].try_into().unwrap()), u64::from_le_bytes(f[8..].try_into().unwrap()))
-        };
+        let total = |f: &[u8; 16]| link::parse_credit(f).unwrap();
         assert_eq!(frames.iter().map(|(h, f)| (*h, total(f))).collect::<Vec<_>>(), vec![(1, (10, 1)), (2, (20, 1))]);
         assert!(c.take_dirty().is_empty());
         // Host 1's bridge restarts: its old chunk in flight no longer counts for it.
@@ -349,15 +324,5 @@ mod tests {
         assert!(c.take_dirty().is_empty());
         c.settle_now(1);
         assert_eq!(c.take_dirty().iter().map(|(h, f)| (*h, total(f))).collect::<Vec<_>>(), vec![(1, (11, 1))]);
-    }
-
-    #[test]
-    fn frames_shorter_than_their_header_do_not_split() {
-        assert!(split::<ChunkHeader>(&[0u8; 87]).is_none());
-        let h = ChunkHeader { seq: 5, ..Default::default() };
-        let mut bytes = wire::as_bytes(&h).to_vec();
-        bytes.extend([1, 2, 3, 4]);
-        let (back, rest) = split::<ChunkHeader>(&bytes).unwrap();
-        assert_eq!((back.seq, rest), (5, &[1u8, 2, 3, 4][..]));
     }
 }

@@ -9,10 +9,11 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::{TryRecvError, bounded};
 use sitecrew_ipc_schema::control::{ALL_ACTORS, ALL_TARGETS};
+use sitecrew_ipc_schema::weights::validate_weights;
 use sitecrew_ipc_schema::wire;
 use sitecrew_ipc_schema::{
-    Command, Control, ControlPublisher, EpisodeSubscriber, IpcContext, IpcError, RolloutSubscriber, SCHEMA_VERSION,
-    StatusSubscriber, WeightsPublisher, check_schema,
+    Command, Control, ControlPublisher, EpisodeSubscriber, IpcContext, IpcError, ModelDims, RolloutSubscriber,
+    SCHEMA_VERSION, StatusSubscriber, WeightsHeader, WeightsPublisher, check_schema,
 };
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
@@ -21,7 +22,6 @@ use zenoh::sample::SampleKind;
 use crate::error::{BridgeError, Result};
 use crate::handshake::{self, JoinReply, JoinRequest, RunInfo};
 use crate::key::RunKey;
-use crate::listen::weights_frame;
 use crate::{BridgeCounts, link};
 
 /// What a joined host's side is started with.
@@ -187,17 +187,17 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         }
         loop {
             match rx.try_recv() {
-                Ok(Down::Credit(bytes)) => match <[u8; 16]>::try_from(bytes.as_slice()) {
-                    Ok(f) if u64::from_le_bytes(f[..8].try_into().unwrap_or_default()) == epoch => {
-                        credited = credited.max(u64::from_le_bytes(f[8..].try_into().unwrap_or_default()));
-                    }
+                Ok(Down::Credit(bytes)) => match link::parse_credit(&bytes) {
+                    Some((their_epoch, total)) if their_epoch == epoch => credited = credited.max(total),
                     // Another epoch's (this bridge's predecessor's): not ours.
-                    Ok(_) => {}
-                    Err(_) => counts.rejected += 1,
+                    Some(_) => {}
+                    None => counts.rejected += 1,
                 },
                 Ok(Down::Weights(bytes)) => match weights_frame(&bytes, &model) {
-                    Some((header, floats)) => {
-                        weights.publish(header.version, &floats)?;
+                    Some((header, payload)) => {
+                        weights.publish_with(header.version, |out| {
+                            wire::f32s_from_bytes(payload, out);
+                        })?;
                         counts.weights += 1;
                     }
                     None => {
@@ -260,6 +260,16 @@ pub fn ask_to_join(endpoint: &str, key: &RunKey, request: &JoinRequest) -> Resul
         Some(Ok(JoinReply::Refused(why))) => Err(BridgeError::Refused(why)),
         Some(Ok(JoinReply::Accepted(info))) => Ok(info),
     }
+}
+
+/// A weights frame's header and policy bytes, checked as the learner's bus checks weights.
+fn weights_frame<'b>(bytes: &'b [u8], model: &ModelDims) -> Option<(WeightsHeader, &'b [u8])> {
+    let (header, payload) = wire::split::<WeightsHeader>(bytes)?;
+    if !payload.len().is_multiple_of(size_of::<f32>()) {
+        return None;
+    }
+    validate_weights(SCHEMA_VERSION, model, &header, payload.len() / size_of::<f32>()).ok()?;
+    Some((header, payload))
 }
 
 /// A control frame's command and target, if it is one.

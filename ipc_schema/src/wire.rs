@@ -43,6 +43,16 @@ pub fn from_bytes<T: Plain>(bytes: &[u8]) -> Option<T> {
     Some(unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast::<T>()) })
 }
 
+/// A frame of a `T` followed by a payload: the `T` and the payload's bytes; `None` when the frame
+/// is shorter than a `T`.
+pub fn split<T: Plain>(frame: &[u8]) -> Option<(T, &[u8])> {
+    let n = size_of::<T>();
+    if frame.len() < n {
+        return None;
+    }
+    Some((from_bytes::<T>(&frame[..n])?, &frame[n..]))
+}
+
 /// The bytes of a float payload.
 pub fn f32_bytes(values: &[f32]) -> &[u8] {
     // SAFETY: f32 has no padding; u8 has alignment 1.
@@ -170,6 +180,10 @@ mod tests {
         assert_eq!(from_bytes::<Control>(&b), Some(c));
         assert_eq!(from_bytes::<Control>(&b[..23]), None);
         assert_eq!(from_bytes::<Control>(&[b.as_slice(), &[0]].concat()), None);
+
+        assert!(split::<Control>(&b[..23]).is_none());
+        let framed = [b.as_slice(), &[1, 2, 3, 4]].concat();
+        assert_eq!(split::<Control>(&framed), Some((c, &[1u8, 2, 3, 4][..])));
 
         let xs = [1.5f32, -0.0, f32::NAN, 3.0];
         let mut out = [0.0f32; 4];

@@ -168,3 +168,9 @@ pub fn wait_summary(child: std::process::Child) -> Value {
         stdout.lines().rev().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no summary:\n{stdout}\n{stderr}"));
     serde_json::from_str(line).expect("the summary is JSON")
 }
+
+/// The chunk accounting of the learner's final line in a run's `metrics.jsonl`.
+pub fn final_chunks(dir: &Path) -> Value {
+    let last = json_lines(&dir.join("metrics.jsonl")).into_iter().rev().find(|m| m["final"] == true);
+    last.expect("the learner's final line")["chunks"].clone()
+}
