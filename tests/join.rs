@@ -19,6 +19,52 @@ fn listening_run(dir: &std::path::Path, endpoint: &str, actors: usize, budget: &
     common::spawn_train(&args)
 }
 
+/// `sitecrew join` of the run at `endpoint` with its key `key`, logging to `host_dir`, with
+/// `args` (`--actors N` and more); its output piped.
+fn join_host(endpoint: &str, key: &std::path::Path, host_dir: &std::path::Path, args: &[&str]) -> std::process::Child {
+    std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
+        .args(["join", "--connect", endpoint, "--key-file", key.to_str().unwrap()])
+        .args(["--run-dir", host_dir.to_str().unwrap()])
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// A listening run `name` with one local actor for `minutes`, and a host joined to it with
+/// `join_args`: the run's directory, its `train` and the `join`.
+fn run_with_a_joined_host(
+    name: &str,
+    minutes: &str,
+    join_args: &[&str],
+) -> (std::path::PathBuf, std::process::Child, std::process::Child) {
+    let dir = common::run_dir(name);
+    let host_dir = common::run_dir(&format!("{name}-host"));
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let child = listening_run(&dir, &endpoint, 1, &["--minutes", minutes]);
+    common::wait_status(&dir, 60.0, "the local actor acting", |s| common::running_actors(s) == 1);
+    let join = join_host(&endpoint, &dir.join("run.key"), &host_dir, join_args);
+    (dir, child, join)
+}
+
+/// Waits for both to end and checks that nothing was lost, doubled or refused, that the joined
+/// host ended with the run and that neither bus left a file; returns `join`'s summary line.
+fn both_end_clean(dir: &std::path::Path, child: std::process::Child, join: std::process::Child) -> serde_json::Value {
+    let s = common::wait_summary(child);
+    let out = join.wait_with_output().unwrap();
+    let joined: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap())
+        .unwrap_or_else(|_| panic!("{}", String::from_utf8_lossy(&out.stderr)));
+    assert_eq!(joined["why"], "the run ended", "{joined}");
+    let c = &common::final_chunks(dir);
+    assert_eq!(c["missing"], 0, "{c}");
+    assert_eq!(c["duplicates"], 0, "{c}");
+    assert_eq!(c["rejected"], 0, "{c}");
+    assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
+    assert!(common::leftovers(joined["bus"].as_str().unwrap()).is_empty(), "the spool is gone too");
+    joined
+}
+
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
@@ -45,13 +91,7 @@ fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
         common::sitecrew(&["join", "--connect", &endpoint, "--key-file", bad.to_str().unwrap(), "--actors", "1"]);
     assert!(!ok && err.contains("not this run's"), "{err}");
 
-    let join = std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
-        .args(["join", "--connect", &endpoint, "--key-file", key.to_str().unwrap(), "--actors", "2"])
-        .args(["--run-dir", host_dir.to_str().unwrap()])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let join = join_host(&endpoint, &key, &host_dir, &["--actors", "2"]);
     // The run's status shows the joined host's actors, with their host.
     common::wait_status(&dir, 60.0, "two running actors of host 1", |s| {
         s["remote_actors"]
@@ -141,19 +181,7 @@ fn pids_with(parts: &[&str]) -> Vec<i32> {
 #[test]
 fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
     let _cores = common::beside();
-    let dir = common::run_dir("join-freeze");
-    let host_dir = common::run_dir("join-freeze-host");
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let child = listening_run(&dir, &endpoint, 1, &["--minutes", "0.9"]);
-    common::wait_status(&dir, 60.0, "the local actor acting", |s| common::running_actors(s) == 1);
-    let key = dir.join("run.key");
-    let join = std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
-        .args(["join", "--connect", &endpoint, "--key-file", key.to_str().unwrap(), "--actors", "1"])
-        .args(["--run-dir", host_dir.to_str().unwrap()])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let (dir, child, join) = run_with_a_joined_host("join-freeze", "0.9", &["--actors", "1"]);
     let s = common::wait_status(&dir, 60.0, "the joined host's actor running", |s| {
         s["remote_actors"].as_array().is_some_and(|a| a.iter().any(|a| a["state"] == "running"))
     });
@@ -169,17 +197,56 @@ fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
         std::thread::sleep(std::time::Duration::from_secs(3));
     }
     let episodes_before_end = common::json_lines(&dir.join("episodes.jsonl")).len();
-    let s = common::wait_summary(child);
-    let out = join.wait_with_output().unwrap();
-    let joined: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap())
-        .unwrap_or_else(|_| panic!("{}", String::from_utf8_lossy(&out.stderr)));
-    assert_eq!(joined["why"], "the run ended", "{joined}");
+    let joined = both_end_clean(&dir, child, join);
     assert_eq!(joined["restarts"], 0, "the joined host's bridge never had to start again: {joined}");
-    let c = &common::final_chunks(&dir);
-    assert_eq!(c["missing"], 0, "{c}");
-    assert_eq!(c["duplicates"], 0, "{c}");
-    assert_eq!(c["rejected"], 0, "{c}");
     assert!(episodes_before_end > 0);
-    assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
-    assert!(common::leftovers(joined["bus"].as_str().unwrap()).is_empty());
+}
+
+#[test]
+fn a_joined_host_scales_and_a_bridge_killed_on_either_side_starts_again_and_loses_nothing() {
+    let _cores = common::beside();
+    let (dir, child, join) =
+        run_with_a_joined_host("join-bridge-kill", "1.3", &["--actors", "1", "--host-name", "site-b"]);
+    let sending = |at_least: u64| {
+        move |s: &serde_json::Value| {
+            s["remote_actors"]
+                .as_array()
+                .is_some_and(|a| a.iter().any(|a| a["chunks"].as_u64().unwrap_or(0) >= at_least))
+        }
+    };
+    common::wait_status(&dir, 60.0, "the joined host's actor sending", sending(5));
+    // `scale --host` reaches the joined host's supervisor through the bridge, by number or name.
+    let running = |n: usize| {
+        move |s: &serde_json::Value| {
+            s["remote_actors"].as_array().is_some_and(|a| a.iter().filter(|a| a["state"] == "running").count() == n)
+        }
+    };
+    let run_dir = dir.to_str().unwrap();
+    let (ok, out, err) = common::sitecrew(&["scale", "--run", run_dir, "--host", "1", "--actors", "2"]);
+    assert!(ok && out.contains("now 2"), "{out}{err}");
+    common::wait_status(&dir, 60.0, "two actors on the joined host", running(2));
+    let (ok, out, err) = common::sitecrew(&["scale", "--run", run_dir, "--host", "site-b", "--actors", "1"]);
+    assert!(ok && out.contains("now 1"), "{out}{err}");
+    let (ok, _, err) = common::sitecrew(&["scale", "--run", run_dir, "--host", "nowhere", "--actors", "1"]);
+    assert!(!ok && err.contains("no host nowhere") && err.contains("1 site-b"), "{err}");
+    let s = common::wait_status(&dir, 60.0, "one actor on the joined host again", running(1));
+    let run = s["run"].as_str().unwrap().to_string();
+    let chunks = |s: &serde_json::Value| {
+        s["remote_actors"].as_array().and_then(|a| a.iter().filter_map(|a| a["chunks"].as_u64()).max()).unwrap_or(0)
+    };
+    // The joined host's side first, then the learner's: each is started again by its supervisor
+    // (`join`, `train`), and the joined host's actor goes on sending through the new one.
+    let remote = pids_with(&["bridge", "remote", &format!("{run}-h1")]);
+    assert_eq!(remote.len(), 1, "{remote:?}");
+    // SAFETY: signalling a process of this test's run.
+    unsafe { libc::kill(remote[0], libc::SIGKILL) };
+    let s = common::wait_status(&dir, 60.0, "chunks through the joined host's new bridge", sending(chunks(&s) + 5));
+    let listen = s["bridge"]["pid"].as_i64().expect("the bridge's pid") as i32;
+    // SAFETY: as above.
+    unsafe { libc::kill(listen, libc::SIGKILL) };
+    common::wait_status(&dir, 60.0, "chunks through the learner's new bridge", |t| {
+        t["bridge"]["pid"].as_i64().is_some_and(|p| p as i32 != listen) && sending(chunks(&s) + 5)(t)
+    });
+    let joined = both_end_clean(&dir, child, join);
+    assert!(joined["restarts"].as_u64().unwrap() >= 2, "its bridge started again after each kill: {joined}");
 }

@@ -3,8 +3,9 @@
 //! garbage headers, NaN in each field in turn, impossible or masked choices, fractional, future
 //! and ancient policy versions, replayed and out-of-order sequence numbers, a live actor's
 //! identity and a forged restart of another, bogus episode stats. The run must keep training
-//! without a restart, account for every rogue message (rejected, duplicate or dropped), let none
-//! reach a gradient, and keep the real actors' accounting exact.
+//! without a restart, account for every rogue message, let none reach a gradient, and keep the
+//! real actors' accounting exact. A process the run did not start speaks for no actor: every
+//! chunk with a valid header is refused as from the wrong sender, whatever its payload.
 
 use std::time::{Duration, Instant};
 
@@ -22,20 +23,10 @@ use crate::common;
 struct Sent {
     /// Refused by the bus check (size, header).
     header: u64,
-    /// A NaN somewhere.
-    non_finite: u64,
-    /// An impossible or masked choice, a flag other than 0/1.
-    action: u64,
-    /// A fractional policy version.
-    version: u64,
-    /// Another publisher's actor id.
+    /// Refused as from a sender that does not speak for the actor: every other chunk (a NaN
+    /// somewhere, impossible or masked choices, fractional, future and ancient versions,
+    /// replayed sequence numbers, a live actor's identity, a forged restart).
     sender: u64,
-    /// A sequence number seen before.
-    duplicates: u64,
-    /// Acted by a version the learner has not reached.
-    ahead: u64,
-    /// Acted by a version older than the lag bound.
-    ancient: u64,
     /// Episode stats that cannot be.
     episodes: u64,
 }
@@ -70,23 +61,18 @@ fn a_rogue_on_the_bus_is_refused_message_by_message_and_training_goes_on() {
     let why = &c["rejected_by_reason"];
     assert_eq!(
         [get(why, "header"), get(why, "non_finite"), get(why, "action"), get(why, "version"), get(why, "sender")],
-        [sent.header, sent.non_finite, sent.action, sent.version, sent.sender],
+        [sent.header, 0, 0, 0, sent.sender],
         "rejected by reason, rogue sent {sent:?}: {c}"
     );
-    assert!(sent.header > 0 && sent.non_finite >= 12 && sent.action > 0 && sent.version > 0 && sent.sender > 0);
-    assert_eq!(get(c, "duplicates"), sent.duplicates, "{c}");
-    assert_eq!(get(c, "ahead"), sent.ahead, "{c}");
-    assert!(get(c, "dropped_lag") >= sent.ancient, "{c}");
+    assert!(sent.header > 0 && sent.sender >= 100, "{sent:?}");
+    assert_eq!([get(c, "duplicates"), get(c, "ahead"), get(c, "missing")], [0, 0, 0], "{c}");
     assert_eq!(get(c, "episodes_rejected"), sent.episodes, "{c}");
-    assert_eq!(get(c, "missing"), 0, "{c}");
-    // The real actors' chunks are exactly what was received less the rogue's that passed the
-    // header and sender checks (payload-rejected, ahead, ancient; duplicates are not received).
+    // What was received is exactly the real actors' chunks.
     let real: u64 = (0..2)
         .flat_map(|i| common::json_lines(&dir.join(format!("actor-{i}.log"))))
         .filter_map(|l| l["chunks_sent"].as_u64())
         .sum();
-    let rogue_received = sent.non_finite + sent.action + sent.version + sent.ahead + sent.ancient;
-    assert_eq!(get(c, "received"), real + rogue_received, "{c}");
+    assert_eq!(get(c, "received"), real, "{c}");
     // Nothing of the rogue's reached an update: what was used came from the real actors.
     assert!(get(c, "used") <= real, "{c}");
     assert!(common::leftovers(&run).is_empty());
@@ -132,11 +118,11 @@ fn rogue(run: &str, dims: RolloutDims, period: Duration) -> Sent {
                 let f = Field::ALL[(k / 12) % Field::ALL.len()];
                 let r = field_range(f);
                 let ok = send(&mut own, next_seq, 20.0, &|p| p[r.start] = f32::NAN);
-                (ok, &mut sent.non_finite)
+                (ok, &mut sent.sender)
             }
             1 => {
                 let r = field_range(Field::Choice);
-                (send(&mut own, next_seq, 20.0, &|p| p[r.start] = c as f32), &mut sent.action)
+                (send(&mut own, next_seq, 20.0, &|p| p[r.start] = c as f32), &mut sent.sender)
             }
             2 => {
                 let (rm, rc) = (field_range(Field::Mask), field_range(Field::Choice));
@@ -144,23 +130,23 @@ fn rogue(run: &str, dims: RolloutDims, period: Duration) -> Sent {
                     p[rm.start + 1] = 0.0;
                     p[rc.start] = 1.0;
                 });
-                (ok, &mut sent.action)
+                (ok, &mut sent.sender)
             }
             3 => {
                 let r = field_range(Field::Steered);
-                (send(&mut own, next_seq, 20.0, &|p| p[r.start] = 2.0), &mut sent.action)
+                (send(&mut own, next_seq, 20.0, &|p| p[r.start] = 2.0), &mut sent.sender)
             }
             4 => {
                 let r = field_range(Field::PolicyVersion);
-                (send(&mut own, next_seq, 20.0, &|p| p[r.start + t_n - 1] = 20.5), &mut sent.version)
+                (send(&mut own, next_seq, 20.0, &|p| p[r.start + t_n - 1] = 20.5), &mut sent.sender)
             }
-            5 => (send(&mut own, next_seq, 1e9, &|_| {}), &mut sent.ahead),
-            6 => (send(&mut own, next_seq, 0.0, &|_| {}), &mut sent.ancient),
+            5 => (send(&mut own, next_seq, 1e9, &|_| {}), &mut sent.sender),
+            6 => (send(&mut own, next_seq, 0.0, &|_| {}), &mut sent.sender),
             // Replayed and out-of-order: sequence numbers the learner has seen.
             7 => {
                 let seq = next_seq.saturating_sub(1 + (k / 12) as u64 % 3);
                 let ok = next_seq > 0 && send(&mut own, seq, 0.0, &|_| {});
-                (ok, &mut sent.duplicates)
+                (ok, &mut sent.sender)
             }
             8 => (send(&mut copy, 1_000_000 + k as u64, 20.0, &|_| {}), &mut sent.sender),
             9 => (send(&mut restart, k as u64, 20.0, &|_| {}), &mut sent.sender),
@@ -191,8 +177,7 @@ fn rogue(run: &str, dims: RolloutDims, period: Duration) -> Sent {
         let (ok, count) = delivered;
         if ok {
             *count += 1;
-            // The sequence of its own id moves on with every chunk the learner counted as
-            // received (payload-rejected, ahead and ancient ones).
+            // It numbers its own id's chunks as an actor would.
             if matches!(k % 12, 0..=6) {
                 next_seq += 1;
             }

@@ -37,6 +37,12 @@ pub enum BridgeError {
     /// The handshake did not complete (no answer, an answer that does not decode).
     #[error("join handshake: {0}")]
     Handshake(String),
+    /// `sitecrew scale --host` did not get its host scaled.
+    #[error("scale: {0}")]
+    Scale(String),
+    /// A file of the bridge's own (the spool) could not be used.
+    #[error("{0}")]
+    Io(String),
     /// The local iceoryx2 bus failed.
     #[error(transparent)]
     Ipc(#[from] IpcError),

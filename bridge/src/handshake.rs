@@ -18,8 +18,7 @@ pub const MAX_MESSAGE: usize = 1 << 20;
 /// Most actors one joined host may bring.
 pub const MAX_ACTORS_PER_HOST: u32 = 64;
 
-/// Actor ids of joined host `h` start at `h × ACTOR_IDS_PER_HOST` (host 0 is the learner's).
-pub const ACTOR_IDS_PER_HOST: u32 = 1000;
+pub use sitecrew_ipc_schema::ACTOR_IDS_PER_HOST;
 
 /// Most hosts that may join one run.
 pub const MAX_HOSTS: u32 = 1000;
@@ -94,6 +93,22 @@ pub enum JoinReply {
     /// Welcome: act in the run as described.
     Accepted(RunInfo),
     /// Not let in, and why.
+    Refused(String),
+}
+
+/// `sitecrew scale --host`: the number of actors a joined host should run.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ScaleRequest {
+    /// Actors wanted on the host.
+    pub actors: u32,
+}
+
+/// A joined host's answer to a [`ScaleRequest`].
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ScaleReply {
+    /// Scaling to this many actors.
+    Done(u32, String),
+    /// Not done, and why.
     Refused(String),
 }
 

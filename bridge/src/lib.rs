@@ -45,6 +45,7 @@ pub mod key;
 pub mod link;
 pub mod listen;
 pub mod remote;
+pub mod spool;
 
 pub use error::{BridgeError, Result};
 
@@ -65,4 +66,6 @@ pub struct BridgeCounts {
     pub controls: u64,
     /// Frames refused on arrival (wrong size, failed validation).
     pub rejected: u64,
+    /// Chunks sent again from the spool (see [`spool`]) after a bridge started anew.
+    pub resent: u64,
 }

@@ -67,6 +67,11 @@ pub fn hello_key(run: &str, host: u32) -> String {
     format!("sitecrew/{run}/up/{host}/hello")
 }
 
+/// `sitecrew/<run>/scale/<host>`: a joined host's queryable for `sitecrew scale --host`.
+pub fn scale_key(run: &str, host: u32) -> String {
+    format!("sitecrew/{run}/scale/{host}")
+}
+
 /// `sitecrew/<run>/down/**`: everything the learner's side sends.
 pub fn down_keys(run: &str) -> String {
     format!("sitecrew/{run}/down/**")

@@ -46,6 +46,37 @@ pub(crate) enum Up {
     Hello(u32, u64),
 }
 
+/// The file beside the run's key that lists the hosts that joined, a line `<number> <name>` each.
+pub const HOSTS_FILE: &str = "joined-hosts";
+
+/// The hosts of a [`HOSTS_FILE`]: `(number, name)` in the order they joined (none when the file
+/// is missing or unreadable; lines that do not parse are skipped).
+pub fn read_hosts(path: &std::path::Path) -> Vec<(u32, String)> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    text.lines()
+        .filter_map(|l| {
+            let (n, name) = l.split_once(' ').unwrap_or((l, ""));
+            Some((n.trim().parse().ok()?, name.trim().to_string()))
+        })
+        .collect()
+}
+
+/// The last host number given in this run (0 when none was).
+fn last_host(path: &std::path::Path) -> u32 {
+    read_hosts(path).iter().map(|h| h.0).max().unwrap_or(0)
+}
+
+/// Adds host `host` called `name` to the file (rewritten whole: a reader sees the old list or the
+/// new one).
+fn note_host(path: &std::path::Path, host: u32, name: &str) -> std::io::Result<()> {
+    let mut text = std::fs::read_to_string(path).unwrap_or_default();
+    let name: String = name.chars().map(|c| if c.is_whitespace() || c.is_control() { '_' } else { c }).collect();
+    text.push_str(&format!("{host} {name}\n"));
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
+
 /// Frames the Zenoh thread may hold for the bus thread before it waits (backpressure).
 const UP_QUEUE: usize = 2;
 
@@ -135,7 +166,9 @@ pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
         .wait()
         .map_err(|e| BridgeError::zenoh("declare the learner's liveliness token", e))?;
 
-    let hosts = Arc::new(AtomicU32::new(0));
+    // Host numbers are never given twice in a run, also across a restart of this process.
+    let hosts_file = args.key_file.with_file_name(HOSTS_FILE);
+    let hosts = Arc::new(AtomicU32::new(last_host(&hosts_file)));
     let template = args.info.clone();
     let _join = session
         .declare_queryable(link::JOIN_KEY)
@@ -145,7 +178,12 @@ pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
             let reply = handshake::answer(&request, host, &template);
             match &reply {
                 handshake::JoinReply::Accepted(info) => {
-                    tracing::info!(host = info.host, actor_id_base = info.actor_id_base, "a host joined the run")
+                    tracing::info!(host = info.host, actor_id_base = info.actor_id_base, "a host joined the run");
+                    let name =
+                        handshake::decode::<handshake::JoinRequest>(&request).map(|r| r.host).unwrap_or_default();
+                    if let Err(e) = note_host(&hosts_file, host, &name) {
+                        tracing::warn!("could not note host {host} in {}: {e}", hosts_file.display());
+                    }
                 }
                 handshake::JoinReply::Refused(why) => tracing::warn!("refused a host: {why}"),
             }
@@ -302,6 +340,18 @@ fn pass_chunk(out: &mut RolloutPublisher, bytes: &[u8], counts: &mut BridgeCount
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn host_numbers_are_noted_and_read_back() {
+        let path = std::env::temp_dir().join(format!("sitecrew-hosts-{}", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        assert_eq!(last_host(&path), 0);
+        note_host(&path, 1, "site b").unwrap();
+        note_host(&path, 2, "c").unwrap();
+        assert_eq!(read_hosts(&path), vec![(1, "site_b".to_string()), (2, "c".to_string())]);
+        assert_eq!(last_host(&path), 2);
+        std::fs::remove_file(&path).unwrap();
+    }
 
     #[test]
     fn credits_follow_each_hosts_epoch() {

@@ -12,16 +12,18 @@ use sitecrew_ipc_schema::control::{ALL_ACTORS, ALL_TARGETS};
 use sitecrew_ipc_schema::weights::validate_weights;
 use sitecrew_ipc_schema::wire;
 use sitecrew_ipc_schema::{
-    Command, Control, ControlPublisher, EpisodeSubscriber, IpcContext, IpcError, ModelDims, RolloutSubscriber,
-    SCHEMA_VERSION, StatusSubscriber, WeightsHeader, WeightsPublisher, check_schema,
+    Channel, Command, Control, ControlPublisher, EpisodeSubscriber, IpcContext, IpcError, ModelDims, Request,
+    RequestClient, RequestKind, RolloutSubscriber, SCHEMA_VERSION, StatusSubscriber, WeightsHeader, WeightsPublisher,
+    check_schema,
 };
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
 use crate::error::{BridgeError, Result};
-use crate::handshake::{self, JoinReply, JoinRequest, RunInfo};
+use crate::handshake::{self, JoinReply, JoinRequest, RunInfo, ScaleReply, ScaleRequest};
 use crate::key::RunKey;
+use crate::spool::{self, Spool};
 use crate::{BridgeCounts, link};
 
 /// What a joined host's side is started with.
@@ -76,6 +78,17 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
     let mut control = ControlPublisher::new(&ctx)?;
     let status = StatusSubscriber::new(&ctx)?;
 
+    let window = args.window.max(1);
+    // What a predecessor sent and the learner had not taken when it ended: sent again first.
+    let frame_len = size_of::<sitecrew_ipc_schema::ChunkHeader>() + rollouts.layout().bytes();
+    // Room for what a predecessor left and a window of new chunks.
+    let (mut spool, left) = Spool::open(&spool::path(&args.local_run)?, frame_len, 2 * window as usize)?;
+    // The actors' flow control reaches the learner: a chunk counts as taken when the learner has
+    // taken it, so it never waits in this bridge's buffer (where a killed bridge would lose it).
+    rollouts.defer_taken_acks();
+    // The actor's publisher and seq of each spooled frame, oldest first (none for a
+    // predecessor's frames: their actors already counted them settled when this bridge connected).
+    let mut owners: std::collections::VecDeque<Option<(u128, u64)>> = left.iter().map(|_| None).collect();
     let session = link::open(link::joiner_config(&args.endpoint, &key)?, &args.endpoint)?;
     let (run, host) = (args.info.run_id.as_str(), args.info.host);
     let put = |key: String, what: &str| {
@@ -122,6 +135,26 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         })
         .wait()
         .map_err(|e| BridgeError::zenoh("follow the learner's liveliness", e))?;
+    // `sitecrew scale --host`: passed to this host's supervisor (`join`) on its bus, from a
+    // thread of its own (iceoryx2 ports belong to one thread, and the answer takes a moment).
+    let (local_run, scale_key) = (args.local_run.clone(), link::scale_key(run, host));
+    let _scale = session
+        .declare_queryable(scale_key.clone())
+        .callback(move |query| {
+            let (local_run, scale_key) = (local_run.clone(), scale_key.clone());
+            std::thread::spawn(move || {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let reply = match handshake::decode::<ScaleRequest>(&bytes) {
+                    Ok(req) => ask_supervisor(&local_run, req.actors),
+                    Err(e) => ScaleReply::Refused(format!("an unreadable scale request: {e}")),
+                };
+                if let Err(e) = query.reply(scale_key, handshake::encode(&reply)).wait() {
+                    tracing::warn!("could not answer a scale request: {e}");
+                }
+            });
+        })
+        .wait()
+        .map_err(|e| BridgeError::zenoh("declare the scale queryable", e))?;
     // Now that the weights can arrive: ask for the newest, and start the credit count over.
     let epoch = sitecrew_ipc_schema::unix_ns();
     session
@@ -136,8 +169,15 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
     let mut stat_buf = Vec::new();
     let mut beats = Vec::new();
     let mut stopped_at: Option<Instant> = None;
-    let (mut sent, mut credited) = (0u64, 0u64);
-    let window = args.window.max(1);
+    // Chunks of this bridge's epoch the learner has taken (or that never reach it).
+    let mut credited = 0u64;
+    for f in &left {
+        rollouts_out.put(&f[..]).wait().map_err(|e| BridgeError::zenoh("send a chunk again", e))?;
+        counts.resent += 1;
+    }
+    if !left.is_empty() {
+        tracing::info!(chunks = left.len(), "sent again what the spool held");
+    }
     let end = loop {
         if stop.load(Ordering::Relaxed) {
             break End::Stopped;
@@ -150,19 +190,21 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
             break End::RunEnded;
         }
         let mut busy = false;
-        // Take a chunk off this host's bus only while the window has room: the actor waits for
-        // it to be taken, as it waits for a local learner.
-        let room = sent.saturating_sub(credited) < window;
+        // Take every chunk off this host's bus at once (the actors wait for the learner to take
+        // it, as they wait for a local learner); the spool's room is only a guard.
+        let room = (spool.len() as u64) < 2 * window;
         match if room { rollouts.receive() } else { Ok(None) } {
             Ok(Some(chunk)) => {
                 frame.clear();
                 frame.extend_from_slice(wire::as_bytes(chunk.header()));
                 frame.extend_from_slice(chunk.payload_bytes());
+                // Kept until the learner has taken it, in a file that outlives this process.
+                spool.push(&frame)?;
+                owners.push_back(Some((chunk.publisher(), chunk.header().seq)));
                 drop(chunk);
                 // Blocks while the link or the learner is behind.
                 rollouts_out.put(&frame[..]).wait().map_err(|e| BridgeError::zenoh("send a chunk", e))?;
                 counts.chunks += 1;
-                sent += 1;
                 busy = true;
             }
             Ok(None) => {}
@@ -188,7 +230,14 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         loop {
             match rx.try_recv() {
                 Ok(Down::Credit(bytes)) => match link::parse_credit(&bytes) {
-                    Some((their_epoch, total)) if their_epoch == epoch => credited = credited.max(total),
+                    Some((their_epoch, total)) if their_epoch == epoch && total > credited => {
+                        spool.settle(total - credited)?;
+                        let n = ((total - credited) as usize).min(owners.len());
+                        for (publisher, seq) in owners.drain(..n).flatten() {
+                            rollouts.ack_taken(publisher, seq)?;
+                        }
+                        credited = total;
+                    }
                     // Another epoch's (this bridge's predecessor's): not ours.
                     Some(_) => {}
                     None => counts.rejected += 1,
@@ -236,29 +285,72 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         tracing::warn!("stopped before the learner's side was ever seen");
     }
     session.close().wait().map_err(|e| BridgeError::zenoh("close the session", e))?;
+    // The spool is for a bridge started anew to reach the learner again; otherwise nobody
+    // needs what it holds.
+    if end != End::LearnerGone {
+        spool.remove()?;
+    }
     Ok((end, counts))
 }
 
-/// The join handshake: opens a session with the key, asks the run at `endpoint` to let this host
-/// in, and returns what the run answered.
-pub fn ask_to_join(endpoint: &str, key: &RunKey, request: &JoinRequest) -> Result<RunInfo> {
+/// One question to the run at `endpoint`: opens a session with the key, queries `key_expr` with
+/// `request` and returns the first answer, decoded (`None` when none came within `timeout`; an
+/// error text when it could not be read).
+fn ask<Q: serde::Serialize, A: for<'de> serde::Deserialize<'de>>(
+    endpoint: &str,
+    key: &RunKey,
+    key_expr: &str,
+    request: &Q,
+    timeout: Duration,
+) -> Result<Option<std::result::Result<A, String>>> {
     let session = link::open(link::joiner_config(endpoint, key)?, endpoint)?;
     let replies = session
-        .get(link::JOIN_KEY)
+        .get(key_expr)
         .payload(handshake::encode(request))
-        .timeout(Duration::from_secs(10))
+        .timeout(timeout)
         .wait()
-        .map_err(|e| BridgeError::zenoh(format!("send the join request to {endpoint}"), e))?;
+        .map_err(|e| BridgeError::zenoh(format!("send a request to {endpoint}"), e))?;
     let answer = replies.recv().ok().map(|reply| match reply.result() {
-        Ok(sample) => handshake::decode::<JoinReply>(&sample.payload().to_bytes()).map_err(|e| e.to_string()),
+        Ok(sample) => handshake::decode::<A>(&sample.payload().to_bytes()).map_err(|e| e.to_string()),
         Err(e) => Err(format!("an error: {}", e.payload().try_to_string().unwrap_or_default())),
     });
     let _ = session.close().wait();
-    match answer {
+    Ok(answer)
+}
+
+/// The join handshake: asks the run at `endpoint` to let this host in, and returns what the run
+/// answered.
+pub fn ask_to_join(endpoint: &str, key: &RunKey, request: &JoinRequest) -> Result<RunInfo> {
+    match ask(endpoint, key, link::JOIN_KEY, request, Duration::from_secs(10))? {
         None => Err(BridgeError::Handshake(format!("no run answered at {endpoint} within 10 s"))),
         Some(Err(e)) => Err(BridgeError::Handshake(format!("the answer from {endpoint} is unusable: {e}"))),
         Some(Ok(JoinReply::Refused(why))) => Err(BridgeError::Refused(why)),
         Some(Ok(JoinReply::Accepted(info))) => Ok(info),
+    }
+}
+
+/// Asks this host's supervisor on bus `local_run` to run `actors` actors.
+fn ask_supervisor(local_run: &str, actors: u32) -> ScaleReply {
+    let asked = IpcContext::new(local_run).and_then(|ctx| {
+        let mut client = RequestClient::new(&ctx, Channel::Requests)?;
+        client.call(&Request::new(RequestKind::Scale, u64::from(actors), ""), Duration::from_secs(10))
+    });
+    match asked {
+        Ok(r) if r.is_ok() => ScaleReply::Done(r.value as u32, r.text()),
+        Ok(r) => ScaleReply::Refused(r.text()),
+        Err(e) => ScaleReply::Refused(format!("this host's supervisor did not answer: {e}")),
+    }
+}
+
+/// `sitecrew scale --host`: through the run's bridge at `endpoint`, asks joined host `host` of
+/// run `run` to run `actors` actors; returns how many it scales to and its message.
+pub fn ask_scale(endpoint: &str, key: &RunKey, run: &str, host: u32, actors: u32) -> Result<(u32, String)> {
+    let request = ScaleRequest { actors };
+    match ask(endpoint, key, &link::scale_key(run, host), &request, Duration::from_secs(15))? {
+        None => Err(BridgeError::Scale(format!("host {host} of run {run} did not answer within 15 s (is it joined?)"))),
+        Some(Err(e)) => Err(BridgeError::Scale(format!("host {host}'s answer is unusable: {e}"))),
+        Some(Ok(ScaleReply::Refused(why))) => Err(BridgeError::Scale(format!("host {host} refused: {why}"))),
+        Some(Ok(ScaleReply::Done(n, text))) => Ok((n, text)),
     }
 }
 

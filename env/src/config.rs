@@ -334,6 +334,10 @@ pub struct CollisionConfig {
     /// `terminate` or `penalize`.
     #[serde(default)]
     pub on_collision: OnCollision,
+    /// The protective stop's field, metres (see `safety.rs`): within it, a drive that would bring
+    /// a robot closer to anything is replaced by a stop. 0 switches it off.
+    #[serde(default)]
+    pub protective_stop: f32,
 }
 
 /// Reward weights, named after the paper's letters (see `reward.rs` for each term).
@@ -582,6 +586,10 @@ impl Scenario {
         positive("site.height", s.height)?;
         positive("robot.radius", self.robot.radius)?;
         positive("site.grid_resolution", s.grid_resolution)?;
+        let field = self.collision.protective_stop;
+        if !(field.is_finite() && (0.0..=1.0).contains(&field)) {
+            return bad("collision.protective_stop", format!("must be 0 (off) to 1 m, got {field}"));
+        }
         if s.grid_resolution > self.robot.radius {
             return bad("site.grid_resolution", format!("must not exceed robot.radius ({})", self.robot.radius));
         }

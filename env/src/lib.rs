@@ -24,6 +24,7 @@ pub mod metrics;
 pub mod physics;
 pub mod policy;
 pub mod reward;
+pub mod safety;
 pub mod scan;
 pub mod schedule;
 pub mod vec_env;

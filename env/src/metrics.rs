@@ -45,6 +45,8 @@ pub struct EpisodeMetrics {
     pub idle_fraction: f32,
     /// Contacts that started, by kind (see [`COLLISION_KINDS`]); a robot–robot contact counts once.
     pub collisions: [u32; 4],
+    /// Robot-steps whose drive the protective stop replaced by a stop.
+    pub protective_stops: u32,
     /// Task choices penalized with −b (wrong order).
     pub wrong_order: u32,
     /// Task choices penalized with −c (no corresponding task).

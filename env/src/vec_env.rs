@@ -717,7 +717,25 @@ fn pre_step(
         let serving = matches!(r.phase, Phase::Serving(_)) || parked;
         match sc.action.mode {
             ActionMode::Drive => {
-                let (v, om) = if serving { (0.0, 0.0) } else { (a0 * sc.robot.max_speed, a1 * sc.robot.max_turn_rate) };
+                let (mut v, om) =
+                    if serving { (0.0, 0.0) } else { (a0 * sc.robot.max_speed, a1 * sc.robot.max_turn_rate) };
+                let dir = if v < 0.0 { -r.facing } else { r.facing };
+                let field = sc.collision.protective_stop;
+                if v != 0.0
+                    && crate::safety::stops(
+                        &site.scanner.statics,
+                        &env.dyn_shapes,
+                        i,
+                        r.pos,
+                        dir,
+                        v.abs() * sc.dt,
+                        sc.robot.radius,
+                        field,
+                    )
+                {
+                    v = 0.0;
+                    env.metrics.protective_stops += 1;
+                }
                 r.steered = !serving;
                 r.v = v;
                 r.w = om;

@@ -201,7 +201,8 @@ impl ControlSubscriber {
         self.subscriber.has_samples().map_err(|e| IpcError::ipc("look for control records", e))
     }
 
-    pub(crate) fn wake(&self) -> &WakeListener {
+    /// The event the orchestrator notifies with every record (for a [`crate::WaitSet`]).
+    pub fn wake(&self) -> &WakeListener {
         &self.wake
     }
 

@@ -51,9 +51,12 @@ pub use rollout::{
     AckKind, ChunkHeader, Field, RolloutArrays, RolloutArraysMut, RolloutChunk, RolloutChunkMut, RolloutDims,
     RolloutLayout, RolloutOptions, RolloutPublisher, RolloutSubscriber, SeqCheck, SeqTracker,
 };
-pub use run::{Channel, CleanupReport, IpcContext, cleanup, leftover_files, run_config, run_prefix, validate_run_id};
+pub use run::{
+    Channel, CleanupReport, IpcContext, SPOOL_SUFFIX, cleanup, leftover_files, run_config, run_prefix, validate_run_id,
+};
 pub use stats::{EpisodePublisher, EpisodeStat, EpisodeSubscriber, MAX_ROBOTS, MAX_TERMS};
 pub use status::{Heartbeat, StatusPublisher, StatusSubscriber, unix_ns};
+pub use wake::{WaitSet, Waiter, WakeListener};
 pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscriber};
 
 /// The iceoryx2 this crate is built on, for services it does not wrap.
@@ -61,6 +64,16 @@ pub use iceoryx2;
 
 /// Version of the shared-memory message layouts. A process refuses a peer whose version differs.
 pub const SCHEMA_VERSION: u32 = 7;
+
+/// Actor ids of joined host `h` start at `h × ACTOR_IDS_PER_HOST`; the learner's own host has
+/// ids below it. The learner counts a remote actor's chunk it already had as resent by a bridge
+/// (the spool), not as a duplicate.
+pub const ACTOR_IDS_PER_HOST: u32 = 1000;
+
+/// Whether `actor_id` is an actor of a joined host.
+pub fn is_remote_actor(actor_id: u32) -> bool {
+    actor_id >= ACTOR_IDS_PER_HOST
+}
 
 #[cfg(test)]
 mod tests {

@@ -7,6 +7,7 @@
 //! up, and [`RequestServer::serve`] answers a repeated id with the reply it gave before instead of
 //! doing the work twice.
 
+use std::cell::RefCell;
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
@@ -17,6 +18,7 @@ use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFact
 
 use crate::error::{IpcError, Result, check_schema};
 use crate::run::{Channel, IpcContext};
+use crate::wake::{Wake, WakeListener};
 
 /// Bytes of text a request or reply carries (a path, an error message).
 pub const MAX_TEXT: usize = 480;
@@ -181,8 +183,18 @@ fn open(ctx: &IpcContext, channel: Channel) -> Result<Factory> {
 pub struct RequestServer {
     schema_version: u32,
     server: Server<ipc::Service, Request, (), Reply, ()>,
-    answered: VecDeque<Reply>,
+    answered: RefCell<VecDeque<Reply>>,
+    wake: WakeListener,
     _service: Factory,
+}
+
+/// The event a client notifies after sending on a request channel.
+fn ready_channel(channel: Channel) -> Result<Channel> {
+    match channel {
+        Channel::Requests => Ok(Channel::RequestsReady),
+        Channel::LearnerRequests => Ok(Channel::LearnerRequestsReady),
+        other => Err(IpcError::ipc(format!("open {} as a request channel", other.name()), "it is not one")),
+    }
 }
 
 impl RequestServer {
@@ -193,17 +205,35 @@ impl RequestServer {
             .server_builder()
             .create()
             .map_err(|e| IpcError::ipc(format!("create a server on {}", ctx.service_name(channel)), e))?;
-        Ok(Self { schema_version: ctx.schema_version(), server, answered: VecDeque::new(), _service: service })
+        let wake = WakeListener::new(ctx, ready_channel(channel)?)?;
+        Ok(Self {
+            schema_version: ctx.schema_version(),
+            server,
+            answered: RefCell::new(VecDeque::new()),
+            wake,
+            _service: service,
+        })
+    }
+
+    /// Whether a request waits.
+    pub fn has_requests(&self) -> Result<bool> {
+        self.server.has_requests().map_err(|e| IpcError::ipc("look for requests", e))
+    }
+
+    /// The event clients notify after sending (for a [`crate::WaitSet`]).
+    pub fn wake(&self) -> &WakeListener {
+        &self.wake
     }
 
     /// Answers every waiting request with `handle` (a repeated id gets its earlier reply; a
     /// request of another schema version or an unknown kind is refused, naming why). Returns
     /// how many requests were handled anew.
-    pub fn serve(&mut self, mut handle: impl FnMut(RequestKind, &Request) -> Reply) -> Result<usize> {
+    pub fn serve(&self, mut handle: impl FnMut(RequestKind, &Request) -> Reply) -> Result<usize> {
         let mut handled = 0;
+        let mut answered = self.answered.borrow_mut();
         while let Some(active) = self.server.receive().map_err(|e| IpcError::ipc("receive a request", e))? {
             let req = *active.payload();
-            let reply = if let Some(r) = self.answered.iter().find(|r| r.id == req.id) {
+            let reply = if let Some(r) = answered.iter().find(|r| r.id == req.id) {
                 *r
             } else {
                 let reply = match check_schema(self.schema_version, req.schema_version) {
@@ -217,10 +247,10 @@ impl RequestServer {
                     },
                 };
                 let reply = Reply { schema_version: self.schema_version, id: req.id, ..reply };
-                if self.answered.len() == 16 {
-                    self.answered.pop_front();
+                if answered.len() == 16 {
+                    answered.pop_front();
                 }
-                self.answered.push_back(reply);
+                answered.push_back(reply);
                 reply
             };
             // The client may be gone (it gave up): nothing to do then.
@@ -237,6 +267,7 @@ pub struct RequestClient {
     client: Client<ipc::Service, Request, (), Reply, ()>,
     channel: Channel,
     next_id: u64,
+    wake: Wake,
     _service: Factory,
 }
 
@@ -250,7 +281,8 @@ impl RequestClient {
             .map_err(|e| IpcError::ipc(format!("create a client on {}", ctx.service_name(channel)), e))?;
         // Ids unique across clients: the time and the process id.
         let next_id = crate::status::unix_ns() ^ ((std::process::id() as u64) << 40);
-        Ok(Self { schema_version: ctx.schema_version(), client, channel, next_id, _service: service })
+        let wake = Wake::new(ctx, ready_channel(channel)?)?;
+        Ok(Self { schema_version: ctx.schema_version(), client, channel, next_id, wake, _service: service })
     }
 
     /// Sends `request` and waits up to `timeout` for its reply, resending it every 100 ms until
@@ -261,6 +293,7 @@ impl RequestClient {
         let start = Instant::now();
         while start.elapsed() < timeout {
             let pending = self.client.send_copy(req).map_err(|e| IpcError::ipc("send a request", e))?;
+            self.wake.notify()?;
             let sent = Instant::now();
             while sent.elapsed() < Duration::from_millis(100) && start.elapsed() < timeout {
                 if let Some(resp) = pending.receive().map_err(|e| IpcError::ipc("receive a reply", e))? {

@@ -931,6 +931,8 @@ pub struct RolloutSubscriber {
     acked: RefCell<HashSet<u128>>,
     receives: Cell<u32>,
     last_connect: Cell<Instant>,
+    /// Taken acks are sent by the receiver ([`RolloutSubscriber::ack_taken`]), not on receipt.
+    defer_taken: Cell<bool>,
     _ack_service: AckFactory,
 }
 
@@ -969,6 +971,7 @@ impl RolloutSubscriber {
             acked: RefCell::new(HashSet::new()),
             receives: Cell::new(0),
             last_connect: Cell::new(Instant::now()),
+            defer_taken: Cell::new(false),
             _ack_service: ack_service,
         };
         sub.connect()?;
@@ -1033,6 +1036,21 @@ impl RolloutSubscriber {
         live
     }
 
+    /// The id of the process that registered publisher `id` ([`RolloutChunk::publisher`]), read
+    /// from iceoryx2's record of its node (the sender does not write it); `None` when the
+    /// publisher is not registered now.
+    pub fn publisher_pid(&self, id: u128) -> Option<u32> {
+        let mut pid = None;
+        self.service.dynamic_config().list_publishers(|d| {
+            if d.publisher_id.value() != id {
+                return CallbackProgression::Continue;
+            }
+            pid = d.node_id.pid::<ipc::Service>().ok().and_then(|p| u32::try_from(p.value()).ok());
+            CallbackProgression::Stop
+        });
+        pid
+    }
+
     /// The next chunk, if one is waiting. A chunk whose header disagrees with this end's layout or
     /// schema version is released and returned as an error naming the field.
     pub fn receive(&self) -> Result<Option<RolloutChunk>> {
@@ -1050,10 +1068,27 @@ impl RolloutSubscriber {
             self.connect()?;
             return Ok(None);
         };
-        // Taken out of the buffer, whatever its content: the actor may start its next chunk.
-        self.send_ack(AckKind::Taken, sample.header().publisher_id().value(), sample.user_header().seq)?;
-        self.layout.validate(self.schema_version, sample.user_header(), sample.payload().len())?;
+        // Taken out of the buffer, whatever its content: the actor may start its next chunk —
+        // unless its acks are deferred, for a chunk that passes the check.
+        let checked = self.layout.validate(self.schema_version, sample.user_header(), sample.payload().len());
+        if !self.defer_taken.get() || checked.is_err() {
+            self.send_ack(AckKind::Taken, sample.header().publisher_id().value(), sample.user_header().seq)?;
+        }
+        checked?;
         Ok(Some(RolloutChunk { sample, layout: self.layout }))
+    }
+
+    /// From now on [`Self::receive`] does not acknowledge a chunk as taken (one that fails the
+    /// check still is): the receiver calls [`Self::ack_taken`] when the chunk has really been
+    /// taken further on. A joined host's bridge does, once the learner has taken the chunk, so
+    /// its actors' flow control reaches across the link and a chunk never waits in its buffer.
+    pub fn defer_taken_acks(&self) {
+        self.defer_taken.set(true);
+    }
+
+    /// Acknowledges chunk `seq` of `publisher` as taken (see [`Self::defer_taken_acks`]).
+    pub fn ack_taken(&self, publisher: u128, seq: u64) -> Result<()> {
+        self.send_ack(AckKind::Taken, publisher, seq)
     }
 
     /// Whether a chunk is waiting.
@@ -1068,12 +1103,9 @@ impl RolloutSubscriber {
         self.wake.wait_until(timeout, || self.has_chunks())
     }
 
-    /// Sleeps until a chunk or a control record is waiting — one WaitSet over the actors' and the
-    /// orchestrator's events — or `timeout` passes; returns whether either is waiting.
-    pub fn wait_with_control(&self, control: &crate::ControlSubscriber, timeout: Duration) -> Result<bool> {
-        crate::wake::wait_any_until(&[&self.wake, control.wake()], timeout, || {
-            Ok(self.has_chunks()? || control.has_records()?)
-        })
+    /// The event the actors notify with every chunk (for a [`crate::WaitSet`]).
+    pub fn wake(&self) -> &WakeListener {
+        &self.wake
     }
 }
 

@@ -25,6 +25,10 @@ pub const SCHEMA_ATTRIBUTE: &str = "sitecrew.schema";
 /// Where shared-memory segments live on Linux.
 pub const SHM_DIR: &str = "/dev/shm";
 
+/// The end of the name of a joined host's bridge spool in [`SHM_DIR`] (after the run's prefix):
+/// [`cleanup`] removes it with the run's other files once no process of the run is alive.
+pub const SPOOL_SUFFIX: &str = "bridge.spool";
+
 /// The channels of a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Channel {
@@ -50,11 +54,15 @@ pub enum Channel {
     Requests,
     /// Request-response, orchestrator → learner: swap in a checkpoint ([`crate::request`]).
     LearnerRequests,
+    /// Event, clients → the orchestrator: a request was sent on [`Channel::Requests`].
+    RequestsReady,
+    /// Event, the orchestrator → the learner: a request was sent on [`Channel::LearnerRequests`].
+    LearnerRequestsReady,
 }
 
 impl Channel {
     /// Every channel.
-    pub const ALL: [Channel; 11] = [
+    pub const ALL: [Channel; 13] = [
         Channel::Rollouts,
         Channel::RolloutsReady,
         Channel::RolloutsAck,
@@ -66,6 +74,8 @@ impl Channel {
         Channel::Status,
         Channel::Requests,
         Channel::LearnerRequests,
+        Channel::RequestsReady,
+        Channel::LearnerRequestsReady,
     ];
 
     /// The last part of its service name.
@@ -82,6 +92,8 @@ impl Channel {
             Channel::Status => "status",
             Channel::Requests => "requests",
             Channel::LearnerRequests => "learner-requests",
+            Channel::RequestsReady => "requests-ready",
+            Channel::LearnerRequestsReady => "learner-requests-ready",
         }
     }
 }
@@ -146,8 +158,8 @@ impl IpcContext {
         Self::with_signal_handling(run, SignalHandlingMode::Disabled)
     }
 
-    /// A context whose node handles SIGINT/SIGTERM the iceoryx2 way: the first blocking wait
-    /// installs handlers and waits then end with [`IpcError::Interrupted`].
+    /// A context whose node handles SIGINT/SIGTERM the iceoryx2 way: a [`crate::WaitSet`] wait
+    /// then ends with [`IpcError::Interrupted`] at a termination request (other waits go on).
     pub fn with_signal_handling(run: &str, mode: SignalHandlingMode) -> Result<Self> {
         let config = run_config(run)?;
         let node = NodeBuilder::new()
@@ -271,8 +283,11 @@ pub fn cleanup(run: &str) -> Result<CleanupReport> {
     if report.alive_nodes == 0 {
         let prefix = run_prefix(run)?;
         for path in files_with_prefix(Path::new(SHM_DIR), &prefix, false) {
-            let is_mgmt = path.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.ends_with("global_mgmt"));
-            if is_mgmt && std::fs::remove_file(&path).is_ok() {
+            let ours = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.ends_with("global_mgmt") || n.ends_with(SPOOL_SUFFIX));
+            if ours && std::fs::remove_file(&path).is_ok() {
                 report.files_removed.push(path);
             }
         }

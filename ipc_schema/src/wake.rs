@@ -50,9 +50,9 @@ impl Wake {
     }
 }
 
-/// The waiting side of a wake-up event.
+/// The waiting side of a wake-up event (attach it to a [`WaitSet`] to wait on several at once).
 #[derive(Debug)]
-pub(crate) struct WakeListener {
+pub struct WakeListener {
     listener: Listener<ipc::Service>,
     _service: EventFactory<ipc::Service>,
 }
@@ -71,8 +71,10 @@ impl WakeListener {
     /// passes; returns whether it holds. Stale notifications only cost one more check.
     pub(crate) fn wait_until(&self, timeout: Duration, ready: impl FnMut() -> Result<bool>) -> Result<bool> {
         until(timeout, ready, |left| match self.listener.timed_wait(|_| {}, left) {
-            Ok(_) => Ok(()),
-            Err(ListenerWaitError::InterruptSignal) => Err(IpcError::Interrupted),
+            // A signal cut the wait short (SIGCONT after SIGSTOP, SIGCHLD, …): look again. A
+            // process that stops on a signal notes it in a flag of its own, and every wait here
+            // is short.
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
             Err(e) => Err(IpcError::ipc("wait on a listener", e)),
         })
     }
@@ -98,49 +100,75 @@ fn until(
     }
 }
 
-/// Sleeps until `ready()` holds (checked first, then after every notification on any of
-/// `listeners`) or `timeout` passes; returns whether it holds. One iceoryx2 WaitSet waits on
-/// every listener at once (its signal handling off: SIGINT and SIGTERM keep their actions); the
-/// notifications that woke it are taken, so a stale one costs one more check only.
-pub(crate) fn wait_any_until(
-    listeners: &[&WakeListener],
-    timeout: Duration,
-    ready: impl FnMut() -> Result<bool>,
-) -> Result<bool> {
-    let waitset = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| IpcError::ipc("create a wait set", e))?;
-    let guards = listeners
-        .iter()
-        .map(|l| waitset.attach_notification(&l.listener))
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| IpcError::ipc("attach a listener to a wait set", e))?;
-    until(timeout, ready, |left| {
-        let mut failed = None;
-        let woke = |id: WaitSetAttachmentId<ipc::Service>| {
-            for (guard, l) in guards.iter().zip(listeners) {
-                if id.has_event_from(guard)
-                    && let Err(e) = l.listener.try_wait(|_| {})
-                {
-                    failed = Some(e);
+/// One iceoryx2 WaitSet over several event listeners, created once and waited on many times
+/// (its signal handling off: SIGINT and SIGTERM keep their actions). Attach the listeners with
+/// [`WaitSet::attach`].
+#[derive(Debug)]
+pub struct WaitSet {
+    inner: iceoryx2::waitset::WaitSet<ipc::Service>,
+}
+
+impl WaitSet {
+    /// An empty wait set.
+    pub fn new() -> Result<Self> {
+        let inner = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| IpcError::ipc("create a wait set", e))?;
+        Ok(Self { inner })
+    }
+
+    /// A [`Waiter`] on `listeners` (e.g. [`crate::RolloutSubscriber::wake`]).
+    pub fn attach<'a>(&'a self, listeners: &[&'a WakeListener]) -> Result<Waiter<'a>> {
+        let guards = listeners
+            .iter()
+            .map(|l| self.inner.attach_notification(&l.listener))
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| IpcError::ipc("attach a listener to a wait set", e))?;
+        Ok(Waiter { set: self, guards, listeners: listeners.to_vec() })
+    }
+}
+
+/// Listeners attached to a [`WaitSet`].
+pub struct Waiter<'a> {
+    set: &'a WaitSet,
+    guards: Vec<iceoryx2::waitset::WaitSetGuard<'a, 'a, ipc::Service>>,
+    listeners: Vec<&'a WakeListener>,
+}
+
+impl std::fmt::Debug for Waiter<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Waiter").field("listeners", &self.listeners.len()).finish()
+    }
+}
+
+impl Waiter<'_> {
+    /// Sleeps until `ready()` holds (checked first, then after every notification on any of the
+    /// listeners) or `timeout` passes; returns whether it holds. The notifications that woke it
+    /// are taken, so a stale one costs one more check only.
+    pub fn wait_until(&self, timeout: Duration, ready: impl FnMut() -> Result<bool>) -> Result<bool> {
+        until(timeout, ready, |left| {
+            let mut failed = None;
+            let woke = |id: WaitSetAttachmentId<ipc::Service>| {
+                for (guard, l) in self.guards.iter().zip(&self.listeners) {
+                    if id.has_event_from(guard)
+                        && let Err(e) = l.listener.try_wait(|_| {})
+                    {
+                        failed = Some(e);
+                    }
                 }
+                CallbackProgression::Continue
+            };
+            match self.set.inner.wait_and_process_once_with_timeout(woke, left) {
+                Ok(iceoryx2::waitset::WaitSetRunResult::TerminationRequest) => return Err(IpcError::Interrupted),
+                // A signal cut the wait short (as in `WakeListener::wait_until`): look again.
+                Ok(_) => {}
+                Err(e) => return Err(IpcError::ipc("wait on a wait set", e)),
             }
-            CallbackProgression::Continue
-        };
-        match waitset.wait_and_process_once_with_timeout(woke, left) {
-            Ok(
-                iceoryx2::waitset::WaitSetRunResult::Interrupt
-                | iceoryx2::waitset::WaitSetRunResult::TerminationRequest,
-            ) => {
-                return Err(IpcError::Interrupted);
+            match failed {
+                Some(e) => Err(IpcError::ipc("take a notification", e)),
+                None => Ok(()),
             }
-            Ok(_) => {}
-            Err(e) => return Err(IpcError::ipc("wait on a wait set", e)),
-        }
-        match failed {
-            Some(e) => Err(IpcError::ipc("take a notification", e)),
-            None => Ok(()),
-        }
-    })
+        })
+    }
 }

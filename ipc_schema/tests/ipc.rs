@@ -424,42 +424,55 @@ fn episodes_and_control_round_trip() {
     assert_clean(&run);
 }
 
-/// The learner's gather wait: one WaitSet over the rollouts' and the control's events wakes at
-/// once for either, and not for nothing.
+/// The learner's gather wait: one WaitSet, built once, over the rollouts', the control's and the
+/// swap requests' events wakes at once for each, and not for nothing.
 #[test]
-fn one_wait_wakes_for_a_chunk_or_a_control_record() {
+fn one_wait_wakes_for_a_chunk_a_control_record_or_a_request() {
     let run = run_id("waitset");
     let ctx = IpcContext::new(&run).unwrap();
     let rollouts = RolloutSubscriber::new(&ctx, dims(), 2).unwrap();
     let control_sub = ControlSubscriber::new(&ctx).unwrap();
-    let start = Instant::now();
-    assert!(!rollouts.wait_with_control(&control_sub, Duration::from_millis(60)).unwrap(), "nothing came");
-    assert!(start.elapsed() >= Duration::from_millis(55), "{:?}", start.elapsed());
-    let run2 = run.clone();
-    let sender = std::thread::spawn(move || {
-        let ctx = IpcContext::new(&run2).unwrap();
-        let mut control = ControlPublisher::new(&ctx).unwrap();
-        control.update_connections().unwrap();
-        std::thread::sleep(Duration::from_millis(100));
-        control.send(Command::Pause, ALL).unwrap();
-        std::thread::sleep(Duration::from_millis(200));
-        let mut publisher = RolloutPublisher::new(&ctx, dims(), 3, 0).unwrap();
-        publisher.wait_for_subscribers(1, Duration::from_secs(5)).unwrap();
-        std::thread::sleep(Duration::from_millis(100));
-        publisher.loan().unwrap().send().unwrap();
-        std::thread::sleep(Duration::from_millis(300));
-    });
-    let start = Instant::now();
-    assert!(rollouts.wait_with_control(&control_sub, Duration::from_secs(10)).unwrap());
-    let waited = start.elapsed();
-    assert!(waited < Duration::from_secs(2), "woken by the control record: {waited:?}");
-    assert_eq!(control_sub.latest_for(1).unwrap(), Some(Command::Pause));
-    let start = Instant::now();
-    assert!(rollouts.wait_with_control(&control_sub, Duration::from_secs(10)).unwrap());
-    assert!(start.elapsed() < Duration::from_secs(3), "woken by the chunk: {:?}", start.elapsed());
-    assert_eq!(rollouts.receive().unwrap().expect("the chunk").header().actor_id, 3);
-    sender.join().unwrap();
-    drop((rollouts, control_sub, ctx));
+    let requests = RequestServer::new(&ctx, Channel::LearnerRequests).unwrap();
+    {
+        let waitset = sitecrew_ipc_schema::WaitSet::new().unwrap();
+        let waiter = waitset.attach(&[rollouts.wake(), control_sub.wake(), requests.wake()]).unwrap();
+        let ready = || Ok(rollouts.has_chunks()? || control_sub.has_records()? || requests.has_requests()?);
+        let start = Instant::now();
+        assert!(!waiter.wait_until(Duration::from_millis(60), ready).unwrap(), "nothing came");
+        assert!(start.elapsed() >= Duration::from_millis(55), "{:?}", start.elapsed());
+        let run2 = run.clone();
+        let sender = std::thread::spawn(move || {
+            let ctx = IpcContext::new(&run2).unwrap();
+            let mut control = ControlPublisher::new(&ctx).unwrap();
+            control.update_connections().unwrap();
+            std::thread::sleep(Duration::from_millis(100));
+            control.send(Command::Pause, ALL).unwrap();
+            std::thread::sleep(Duration::from_millis(200));
+            let mut client = RequestClient::new(&ctx, Channel::LearnerRequests).unwrap();
+            let reply = client.call(&Request::new(RequestKind::Swap, 0, "x"), Duration::from_secs(10)).unwrap();
+            assert!(reply.is_ok(), "{}", reply.text());
+            let mut publisher = RolloutPublisher::new(&ctx, dims(), 3, 0).unwrap();
+            publisher.wait_for_subscribers(1, Duration::from_secs(5)).unwrap();
+            std::thread::sleep(Duration::from_millis(100));
+            publisher.loan().unwrap().send().unwrap();
+            std::thread::sleep(Duration::from_millis(300));
+        });
+        let start = Instant::now();
+        assert!(waiter.wait_until(Duration::from_secs(10), ready).unwrap());
+        assert!(start.elapsed() < Duration::from_secs(2), "woken by the control record: {:?}", start.elapsed());
+        assert_eq!(control_sub.latest_for(1).unwrap(), Some(Command::Pause));
+        let start = Instant::now();
+        assert!(waiter.wait_until(Duration::from_secs(10), ready).unwrap());
+        assert!(start.elapsed() < Duration::from_secs(2), "woken by the request: {:?}", start.elapsed());
+        assert_eq!(requests.serve(|_, _| Reply::done(0, "ok")).unwrap(), 1);
+        let start = Instant::now();
+        // The wait for the chunk also takes the time the request's client needs to see its reply.
+        assert!(waiter.wait_until(Duration::from_secs(10), ready).unwrap());
+        assert!(start.elapsed() < Duration::from_secs(3), "woken by the chunk: {:?}", start.elapsed());
+        assert_eq!(rollouts.receive().unwrap().expect("the chunk").header().actor_id, 3);
+        sender.join().unwrap();
+    }
+    drop((rollouts, control_sub, requests, ctx));
     assert_clean(&run);
 }
 
@@ -547,7 +560,7 @@ fn requests_get_one_reply_each_even_when_resent() {
         let server = std::thread::spawn(move || {
             let _ctx = server_ctx;
             let ctx = IpcContext::new(&run2).unwrap();
-            let mut server = RequestServer::new(&ctx, Channel::Requests).unwrap();
+            let server = RequestServer::new(&ctx, Channel::Requests).unwrap();
             while !stop2.load(Ordering::SeqCst) {
                 let n = server
                     .serve(|kind, req| match kind {

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use sitecrew_ipc_schema::{IpcError, RolloutChunk, RolloutDims, RolloutSubscriber};
 
-use crate::gather::{Accounting, Invalid, Senders, Seqs, check_chunk, empty_batch, fill_batch};
+use crate::gather::{Accounting, Invalid, Senders, Seqs, check_chunk, empty_batch, fill_batch, started_by_the_run};
 use crate::ppo::Batch;
 
 /// Without a new chunk for this long, held chunks over their quota are taken.
@@ -77,10 +77,12 @@ impl Batcher {
         }
     }
 
-    /// Starts gathering the next batch, with `publishers` connections on the bus.
+    /// Starts gathering the next batch, with `publishers` connections on the bus. The quota
+    /// shares the batch among the actors that fed the last one, or the connections if there are
+    /// more of them (a bridge is one connection for all of its host's actors).
     pub fn start(&mut self, publishers: usize) {
         self.publishers = publishers.max(1);
-        self.quota = self.chunks_per_update.div_ceil(self.publishers);
+        self.quota = self.chunks_per_update.div_ceil(self.publishers.max(self.taken.len()));
         self.taken.clear();
         self.lags.clear();
         self.idle_since = Instant::now();
@@ -196,10 +198,15 @@ impl Batcher {
     fn admit(&mut self, chunk: RolloutChunk, rollouts: &RolloutSubscriber) {
         let h = *chunk.header();
         let acct = &mut self.acct;
-        if !self.senders.admit(&h, chunk.publisher(), |p| rollouts.is_live(p)) {
+        let trusted = |p| rollouts.publisher_pid(p).is_some_and(started_by_the_run);
+        if !self.senders.admit(&h, chunk.publisher(), |p| rollouts.is_live(p), trusted) {
             acct.rejected += 1;
             acct.rejected_sender += 1;
-            tracing::warn!(actor = h.actor_id, incarnation = h.incarnation, "rejected a chunk from a second sender");
+            tracing::warn!(
+                actor = h.actor_id,
+                incarnation = h.incarnation,
+                "rejected a chunk from a sender that does not speak for its actor"
+            );
             return;
         }
         if !acct.observe(&mut self.seqs, &h) {

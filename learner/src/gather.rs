@@ -50,14 +50,17 @@ pub struct Accounting {
     /// … of them with a per-step policy version that is not a whole number within the header's
     /// range.
     pub rejected_version: u64,
-    /// … of them sent under an actor id whose chunks come from another publisher: the same
-    /// incarnation from a second process, or a new incarnation while the actor's publisher is
-    /// still registered (see [`Senders`]).
+    /// … of them sent under an actor id whose chunks come from another publisher, or by a
+    /// process the run did not start (see [`Senders`]).
     pub rejected_sender: u64,
     /// Episode stats refused as invalid (schema, counts out of range, non-finite values).
     pub episodes_rejected: u64,
     /// Chunks received twice.
     pub duplicates: u64,
+    /// A joined host's chunks received again, which its bridge sent again from its spool after
+    /// a bridge started anew (it cannot know which ones the learner had): dropped, as
+    /// duplicates are, and counted apart from them.
+    pub resent: u64,
     /// Chunks missing in a sequence (sum of gap sizes).
     pub missing: u64,
     /// Chunks a previous learner received after its last checkpoint and died with: the gap
@@ -83,7 +86,11 @@ impl Accounting {
             SeqCheck::InOrder => {}
             SeqCheck::NewIncarnation => self.incarnations += 1,
             SeqCheck::Duplicate { .. } => {
-                self.duplicates += 1;
+                if sitecrew_ipc_schema::is_remote_actor(header.actor_id) {
+                    self.resent += 1;
+                } else {
+                    self.duplicates += 1;
+                }
                 return false;
             }
             SeqCheck::Gap { expected, got } if first_since_restore => {
@@ -151,11 +158,14 @@ impl Seqs {
 
 /// Which publisher speaks for each actor id. An actor's chunks all come from its one iceoryx2
 /// publisher (the id iceoryx2 stamps on every sample, which the sender cannot choose); a restarted
-/// actor is a new process, so a new publisher, with a higher incarnation. A chunk is admitted
-/// when its actor id is new, or comes from the publisher bound to it, or is a restart: a higher
-/// incarnation while the bound publisher is gone from the service. Everything else — a second
-/// process reusing a live actor's id, an incarnation going back — is refused before it can touch
-/// that actor's sequence accounting.
+/// actor is a new process, so a new publisher, with a higher incarnation. A publisher is bound to
+/// an actor id only when its process is one the run started — a sibling of this process (a
+/// child of the same supervisor), its parent, or itself ([`started_by_the_run`]) — and the id is
+/// new, or the bound publisher is gone from the service and the incarnation is not lower: a
+/// restarted actor, or a remote actor whose chunks come through a bridge started anew. Chunks from the bound publisher are admitted. Everything else — another process of
+/// the same user claiming an id, a second process reusing a live actor's id, a forged restart
+/// of an actor that died and is not back yet, an incarnation going back — is refused before it
+/// can touch that actor's sequence accounting.
 #[derive(Debug, Default)]
 pub struct Senders {
     /// actor id → (incarnation, publisher id).
@@ -164,19 +174,44 @@ pub struct Senders {
 
 impl Senders {
     /// Whether a chunk of `header` from `publisher` may be counted; `live` says whether a
-    /// publisher is still registered. Admitting rebinds the actor id to `publisher`.
-    pub fn admit(&mut self, header: &ChunkHeader, publisher: u128, live: impl Fn(u128) -> bool) -> bool {
+    /// publisher is still registered, `trusted` whether a publisher's process is one the run
+    /// started (asked only before binding). Admitting rebinds the actor id to `publisher`.
+    pub fn admit(
+        &mut self,
+        header: &ChunkHeader,
+        publisher: u128,
+        live: impl Fn(u128) -> bool,
+        trusted: impl Fn(u128) -> bool,
+    ) -> bool {
         let (actor, inc) = (header.actor_id, header.incarnation);
         let ok = match self.bound.get(&actor) {
-            None => true,
             Some(&(_, p)) if p == publisher => true,
-            Some(&(bound_inc, p)) => inc > bound_inc && !live(p),
+            None => trusted(publisher),
+            // A restarted actor (a higher incarnation), or the same actor through a bridge that
+            // was started anew (the same incarnation from the run's new bridge publisher).
+            Some(&(bound_inc, p)) => inc >= bound_inc && !live(p) && trusted(publisher),
         };
         if ok {
             self.bound.insert(actor, (inc, publisher));
         }
         ok
     }
+}
+
+/// Whether process `pid` is one this run started: this process, its parent (a test or tool that
+/// runs the learner), or a sibling (the supervisor's other children: actors, the bridge).
+pub fn started_by_the_run(pid: u32) -> bool {
+    let me = std::process::id();
+    let parent = std::os::unix::process::parent_id();
+    pid == me || pid == parent || parent_of(pid) == Some(parent)
+}
+
+/// The parent of process `pid`, from `/proc/<pid>/stat` (whose second field, the command name in
+/// parentheses, may itself hold spaces and parentheses).
+fn parent_of(pid: u32) -> Option<u32> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let rest = &stat[stat.rfind(')')? + 1..];
+    rest.split_whitespace().nth(1)?.parse().ok()
 }
 
 /// Why a chunk's payload was refused.
@@ -462,5 +497,18 @@ mod tests {
         }
         xs[7777] = f32::MAX;
         assert!(all_finite(&xs) && all_finite(&[]) && all_finite(&[f32::MIN, -0.0, f32::MIN_POSITIVE / 2.0]));
+    }
+
+    #[test]
+    fn the_run_started_this_process_and_its_parent_but_not_a_child_of_it() {
+        use super::{parent_of, started_by_the_run};
+        assert!(started_by_the_run(std::process::id()));
+        assert!(started_by_the_run(std::os::unix::process::parent_id()));
+        let mut child = std::process::Command::new("sleep").arg("5").spawn().unwrap();
+        assert_eq!(parent_of(child.id()), Some(std::process::id()));
+        assert!(!started_by_the_run(child.id()), "a process this one started is not a sibling");
+        child.kill().unwrap();
+        child.wait().unwrap();
+        assert!(!started_by_the_run(u32::MAX), "no such process");
     }
 }

@@ -31,6 +31,7 @@ pub struct RejectedByReason {
 
 /// The chunk accounting of a metrics line (see [`Accounting`] for what each counts).
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct ChunkCounts {
     /// Chunks received with a valid header.
     pub received: u64,
@@ -42,6 +43,8 @@ pub struct ChunkCounts {
     pub rejected: u64,
     /// Chunks received twice.
     pub duplicates: u64,
+    /// A joined host's chunks received again from its bridge's spool.
+    pub resent: u64,
     /// Chunks missing in a sequence.
     pub missing: u64,
     /// Actor restarts seen.
@@ -66,6 +69,7 @@ impl From<&Accounting> for ChunkCounts {
             dropped_lag: a.dropped_lag,
             rejected: a.rejected,
             duplicates: a.duplicates,
+            resent: a.resent,
             missing: a.missing,
             incarnations: a.incarnations,
             unused_at_stop: a.unused_at_stop,

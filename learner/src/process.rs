@@ -34,7 +34,7 @@ use std::time::{Duration, Instant};
 
 use sitecrew_ipc_schema::{
     Channel, Command, ControlSubscriber, EpisodeStat, EpisodeSubscriber, IpcContext, ModelDims, Reply, RequestKind,
-    RequestServer, RolloutSubscriber, StatusPublisher, WeightsPublisher, status,
+    RequestServer, RolloutSubscriber, StatusPublisher, WaitSet, WeightsPublisher, status,
 };
 
 use crate::args::LearnerArgs;
@@ -160,7 +160,10 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     let episodes = EpisodeSubscriber::new(&ctx).map_err(ipc)?;
     let control = ControlSubscriber::new(&ctx).map_err(ipc)?;
     let mut beat = LearnerBeat::new(&ctx, ppo.version())?;
-    let mut requests = RequestServer::new(&ctx, Channel::LearnerRequests).map_err(ipc)?;
+    let requests = RequestServer::new(&ctx, Channel::LearnerRequests).map_err(ipc)?;
+    // One wait for a chunk, a control record or a swap request, whichever comes first.
+    let waitset = WaitSet::new().map_err(ipc)?;
+    let waiter = waitset.attach(&[rollouts.wake(), control.wake(), requests.wake()]).map_err(ipc)?;
     let per_chunk = (args.steps * args.envs * args.robots) as usize;
     let chunks_per_update = args.samples_per_update.div_ceil(per_chunk).max(1);
     let mut acct = restored.chunks;
@@ -187,7 +190,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             if control.latest_for(LEARNER_TARGET).map_err(ipc)? == Some(Command::Stop) {
                 break 'outer;
             }
-            if let Some(swapped) = serve_swaps(&mut requests, &ppo)? {
+            if let Some(swapped) = serve_swaps(&requests, &ppo)? {
                 ppo = swapped;
                 weights.publish(ppo.version(), &ppo.weights()).map_err(ipc)?;
                 beat.tick(ppo.version(), updates, batcher.acct.used, samples_total, last_lag)?;
@@ -199,9 +202,13 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
             drain_episodes(&episodes, &mut stat_buf, &mut window, &mut episode_log, &mut batcher.acct)?;
             beat.tick(ppo.version(), updates, batcher.acct.used, samples_total, last_lag)?;
             if batcher.look(&rollouts) == Looked::Nothing {
-                // Woken at once by a chunk or a control record; swap requests (no event of
-                // their own) are looked at every 20 ms.
-                rollouts.wait_with_control(&control, Duration::from_millis(20)).map_err(ipc)?;
+                // Woken at once by a chunk, a control record or a swap request; at the latest
+                // when the next heartbeat is due.
+                waiter
+                    .wait_until(status::HEARTBEAT_PERIOD / 2, || {
+                        Ok(rollouts.has_chunks()? || control.has_records()? || requests.has_requests()?)
+                    })
+                    .map_err(ipc)?;
             }
         }
         batcher.take_waiting(&rollouts);
@@ -279,7 +286,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
 /// replaces the learner's state (weights, Adam moments, value normalization; the running PPO
 /// config stays) as the next version, which the caller publishes; one that does not fit is
 /// refused with the reason, and the running policy stays.
-fn serve_swaps(requests: &mut RequestServer, ppo: &Ppo) -> Result<Option<Ppo>, LearnerError> {
+fn serve_swaps(requests: &RequestServer, ppo: &Ppo) -> Result<Option<Ppo>, LearnerError> {
     let mut swapped = None;
     requests
         .serve(|kind, req| match kind {

@@ -16,12 +16,15 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use serde_json::json;
-use sitecrew_bridge::handshake::{JoinRequest, RunInfo};
+use sitecrew_bridge::handshake::{JoinRequest, MAX_ACTORS_PER_HOST, RunInfo};
 use sitecrew_bridge::key::RunKey;
 use sitecrew_bridge::{listen, remote};
 use sitecrew_env::Scenario;
 use sitecrew_ipc_schema::control::ALL_ACTORS;
-use sitecrew_ipc_schema::{Command as Ctl, ControlPublisher, IpcContext, cleanup, leftover_files, validate_run_id};
+use sitecrew_ipc_schema::{
+    Channel, Command as Ctl, ControlPublisher, IpcContext, Reply, RequestKind, RequestServer, cleanup, leftover_files,
+    validate_run_id,
+};
 
 use crate::spawn::{self, RunShape};
 
@@ -244,12 +247,56 @@ pub fn join(args: JoinArgs) -> Result<()> {
         let id = info.actor_id_base + k;
         actors.push((id, Proc::new(format!("actor {id}"), actor_cmd(id, 0)?)));
     }
+    // `sitecrew scale --host` arrives through the bridge as a request on this host's bus.
+    let requests = RequestServer::new(&ctx, Channel::Requests)?;
+    // Actors scaled away, until they have stopped (killed after 10 s).
+    let mut leaving: Vec<(Proc, Instant)> = Vec::new();
+    // The last incarnation of every actor id this host ran: one started again gets a higher one.
+    let mut last_incarnation = std::collections::HashMap::new();
     let mut restarts = 0u32;
     let mut learner_gone_since: Option<Instant> = None;
     let why = loop {
         if stop.load(Ordering::SeqCst) {
             break "interrupted";
         }
+        let mut want = None;
+        requests.serve(|kind, req| match kind {
+            RequestKind::Scale if (1..=u64::from(MAX_ACTORS_PER_HOST)).contains(&req.value) => {
+                want = Some(req.value as u32);
+                Reply::done(req.value, &format!("host {} scaling to {} actors", info.host, req.value))
+            }
+            RequestKind::Scale => {
+                Reply::refused(&format!("a joined host runs 1..={MAX_ACTORS_PER_HOST} actors, not {}", req.value))
+            }
+            other => Reply::refused(&format!("a joined host does not serve {other:?} requests")),
+        })?;
+        if let Some(n) = want {
+            eprintln!("sitecrew join: scaling to {n} actors");
+            while actors.len() < n as usize {
+                let id = info.actor_id_base + actors.len() as u32;
+                let incarnation = last_incarnation.get(&id).map_or(0, |i: &u32| i + 1);
+                let mut p = Proc::new(format!("actor {id}"), actor_cmd(id, incarnation)?);
+                p.incarnation = incarnation;
+                actors.push((id, p));
+            }
+            while actors.len() > n as usize {
+                let (id, p) = actors.pop().expect("more actors than wanted");
+                last_incarnation.insert(id, p.incarnation);
+                control.send(Ctl::Stop, id)?;
+                leaving.push((p, Instant::now() + Duration::from_secs(10)));
+            }
+        }
+        leaving.retain_mut(|(p, deadline)| {
+            let Some(child) = p.child.as_mut() else { return false };
+            match child.try_wait() {
+                Ok(None) if Instant::now() < *deadline => true,
+                Ok(None) => {
+                    spawn::terminate(child, Duration::from_secs(1), &p.name);
+                    false
+                }
+                _ => false,
+            }
+        });
         if let Some(child) = bridge.child.as_mut()
             && let Ok(Some(exit)) = child.try_wait()
         {
@@ -307,9 +354,15 @@ pub fn join(args: JoinArgs) -> Result<()> {
             spawn::wait_or_kill(child, deadline, &p.name);
         }
     }
+    for (p, _) in leaving.iter_mut() {
+        if let Some(child) = p.child.as_mut() {
+            spawn::wait_or_kill(child, deadline, &p.name);
+        }
+    }
     if let Some(child) = bridge.child.as_mut() {
         spawn::terminate(child, Duration::from_secs(5), "bridge");
     }
+    drop(requests);
     drop(control);
     drop(ctx);
     let _ = cleanup(&local);
@@ -320,7 +373,7 @@ pub fn join(args: JoinArgs) -> Result<()> {
     println!(
         "{}",
         json!({ "why": why, "run": info.run_id, "host": info.host, "bus": local,
-                "actors": args.actors, "restarts": restarts, "leftover_files": left })
+                "actors": actors.len(), "restarts": restarts, "leftover_files": left })
     );
     Ok(())
 }

@@ -31,6 +31,14 @@ pub struct ScaleArgs {
     /// Actor processes wanted.
     #[arg(long)]
     pub actors: usize,
+    /// Scale a joined host instead of the learner's: its number, or the name it joined with
+    /// (`joined-hosts` in the run directory lists them).
+    #[arg(long)]
+    pub host: Option<String>,
+    /// The run's bridge endpoint to reach the host through (default: the run's `listen`, with an
+    /// address of 0.0.0.0 read as 127.0.0.1).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Option<String>,
 }
 
 /// Arguments of `sitecrew swap`.
@@ -145,8 +153,48 @@ fn ask(run_dir: &Path, request: Request, timeout: Duration) -> Result<(u64, Stri
 
 /// `sitecrew scale`.
 pub fn scale(args: ScaleArgs) -> Result<()> {
+    if let Some(host) = &args.host {
+        return scale_host(&args, host);
+    }
     let (n, text) = ask(&args.run, Request::new(RequestKind::Scale, args.actors as u64, ""), Duration::from_secs(10))?;
     println!("{text} (now {n})");
+    Ok(())
+}
+
+/// `sitecrew scale --host`: through the run's bridge to the joined host's supervisor.
+fn scale_host(args: &ScaleArgs, host: &str) -> Result<()> {
+    let status = read_status(&args.run)?;
+    let run = status["run"].as_str().context("status.json names no run")?.to_string();
+    if status["live"] != true {
+        bail!("run {run} in {} is not running", args.run.display());
+    }
+    let hosts = sitecrew_bridge::listen::read_hosts(&args.run.join(sitecrew_bridge::listen::HOSTS_FILE));
+    let number = match host.parse::<u32>() {
+        Ok(n) if hosts.iter().any(|h| h.0 == n) => n,
+        _ => match hosts.iter().find(|h| h.1 == host) {
+            Some(h) => h.0,
+            None => bail!(
+                "no host {host} joined run {run} (joined: {})",
+                hosts.iter().map(|(n, name)| format!("{n} {name}")).collect::<Vec<_>>().join(", ")
+            ),
+        },
+    };
+    let endpoint = match &args.connect {
+        Some(e) => e.clone(),
+        None => {
+            let path = args.run.join("config.toml");
+            let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+            let cfg: toml::Value = toml::from_str(&text).with_context(|| format!("{} is not TOML", path.display()))?;
+            let listen = cfg.get("listen").and_then(|v| v.as_str());
+            listen
+                .context("the run does not listen for other hosts (no `listen` in its config.toml)")?
+                .replace("0.0.0.0", "127.0.0.1")
+        }
+    };
+    let actors = u32::try_from(args.actors).context("--actors is out of range")?;
+    let key = sitecrew_bridge::key::RunKey::read(&args.run.join("run.key"))?;
+    let (n, text) = sitecrew_bridge::remote::ask_scale(&endpoint, &key, &run, number, actors)?;
+    println!("{text} (host {number}, now {n})");
     Ok(())
 }
 

@@ -737,7 +737,7 @@ impl Supervisor {
 
     /// Answers `sitecrew scale` / `swap`.
     fn serve_requests(&mut self) -> Result<()> {
-        let Some(mut server) = self.requests.take() else { return Ok(()) };
+        let Some(server) = self.requests.take() else { return Ok(()) };
         let served = server.serve(|kind, req| self.handle_request(kind, req));
         self.requests = Some(server);
         served?;

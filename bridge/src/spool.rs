@@ -1,0 +1,228 @@
+//! A joined host's spool: a copy of every chunk its bridge sent that the learner has not taken
+//! yet, in a file in `/dev/shm` that outlives the bridge process. A bridge started anew — after
+//! either side of the link crashed — sends what the spool holds again before anything else, so
+//! no chunk is lost with a bridge; the learner recognizes the ones it already had by
+//! `(actor, incarnation, seq)` and drops them as resent.
+//!
+//! Layout: a 32-byte file header (`SCSP`, version, slot length, slots), then `slots` slots of a
+//! 16-byte slot header (order, length) and `slot length` bytes. A frame is written before its
+//! slot header, so a process killed between the two leaves the slot empty, never half a frame;
+//! order 0 is an empty slot, higher orders are newer.
+
+use std::collections::VecDeque;
+use std::fs::{File, OpenOptions};
+use std::os::unix::fs::{FileExt, OpenOptionsExt};
+use std::path::{Path, PathBuf};
+
+use crate::error::{BridgeError, Result};
+
+const MAGIC: [u8; 4] = *b"SCSP";
+const VERSION: u32 = 1;
+const FILE_HEADER: u64 = 32;
+const SLOT_HEADER: u64 = 16;
+
+/// The spool file of a joined host's bus `local_run`; the iceoryx2 prefix of that bus starts its
+/// name, so a check for a run's leftover files sees it.
+pub fn path(local_run: &str) -> Result<PathBuf> {
+    let prefix = sitecrew_ipc_schema::run_prefix(local_run)?;
+    Ok(Path::new("/dev/shm").join(format!("{prefix}{}", sitecrew_ipc_schema::SPOOL_SUFFIX)))
+}
+
+/// Frames sent and not yet taken by the learner, oldest first.
+#[derive(Debug)]
+pub struct Spool {
+    file: File,
+    path: PathBuf,
+    slot_len: u64,
+    /// Slots holding a frame, oldest first.
+    held: VecDeque<u64>,
+    free: Vec<u64>,
+    next_order: u64,
+}
+
+impl Spool {
+    /// Opens the spool at `path` with `slots` slots for frames of up to `slot_len` bytes, and
+    /// returns the frames a predecessor left in it, oldest first (they stay held: send them
+    /// again). A spool file that cannot be read as one is reported and started anew.
+    pub fn open(path: &Path, slot_len: usize, slots: usize) -> Result<(Self, Vec<Vec<u8>>)> {
+        let io = |what: &str, e: std::io::Error| BridgeError::Io(format!("{what} {}: {e}", path.display()));
+        let left = match std::fs::read(path) {
+            Ok(bytes) => match parse(&bytes) {
+                Ok(frames) => frames,
+                Err(why) => {
+                    tracing::warn!(path = %path.display(), "the spool is unreadable ({why}); starting it anew");
+                    Vec::new()
+                }
+            },
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+            Err(e) => return Err(io("read", e)),
+        };
+        let slots = slots.max(left.len()).max(1) as u64;
+        let slot_len = slot_len.max(left.iter().map(Vec::len).max().unwrap_or(0)) as u64;
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(path)
+            .map_err(|e| io("create", e))?;
+        let mut header = [0u8; FILE_HEADER as usize];
+        header[..4].copy_from_slice(&MAGIC);
+        header[4..8].copy_from_slice(&VERSION.to_le_bytes());
+        header[8..16].copy_from_slice(&slot_len.to_le_bytes());
+        header[16..24].copy_from_slice(&slots.to_le_bytes());
+        file.write_all_at(&header, 0).map_err(|e| io("write", e))?;
+        file.set_len(FILE_HEADER + slots * (SLOT_HEADER + slot_len)).map_err(|e| io("size", e))?;
+        let mut spool = Spool {
+            file,
+            path: path.to_path_buf(),
+            slot_len,
+            held: VecDeque::new(),
+            free: (0..slots).rev().collect(),
+            next_order: 1,
+        };
+        for f in &left {
+            spool.push(f)?;
+        }
+        Ok((spool, left))
+    }
+
+    /// Frames held.
+    pub fn len(&self) -> usize {
+        self.held.len()
+    }
+
+    /// Whether it holds no frame.
+    pub fn is_empty(&self) -> bool {
+        self.held.is_empty()
+    }
+
+    /// Keeps a copy of `frame` until [`Spool::settle`] frees it.
+    pub fn push(&mut self, frame: &[u8]) -> Result<()> {
+        let Some(slot) = self.free.pop() else {
+            return Err(BridgeError::Io(format!("the spool {} is full", self.path.display())));
+        };
+        if frame.len() as u64 > self.slot_len {
+            self.free.push(slot);
+            return Err(BridgeError::Io(format!("a frame of {} bytes does not fit the spool's slots", frame.len())));
+        }
+        let at = self.offset(slot);
+        let io = |e: std::io::Error| BridgeError::Io(format!("write {}: {e}", self.path.display()));
+        self.file.write_all_at(frame, at + SLOT_HEADER).map_err(io)?;
+        let mut h = [0u8; SLOT_HEADER as usize];
+        h[..8].copy_from_slice(&self.next_order.to_le_bytes());
+        h[8..].copy_from_slice(&(frame.len() as u64).to_le_bytes());
+        self.file.write_all_at(&h, at).map_err(io)?;
+        self.next_order += 1;
+        self.held.push_back(slot);
+        Ok(())
+    }
+
+    /// Frees the `n` oldest frames (the learner took them, or they will never reach it).
+    pub fn settle(&mut self, n: u64) -> Result<()> {
+        for _ in 0..n {
+            let Some(slot) = self.held.pop_front() else { break };
+            self.file
+                .write_all_at(&[0u8; SLOT_HEADER as usize], self.offset(slot))
+                .map_err(|e| BridgeError::Io(format!("write {}: {e}", self.path.display())))?;
+            self.free.push(slot);
+        }
+        Ok(())
+    }
+
+    /// Removes the spool file.
+    pub fn remove(self) -> Result<()> {
+        match std::fs::remove_file(&self.path) {
+            Ok(()) => Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(BridgeError::Io(format!("remove {}: {e}", self.path.display()))),
+        }
+    }
+
+    fn offset(&self, slot: u64) -> u64 {
+        FILE_HEADER + slot * (SLOT_HEADER + self.slot_len)
+    }
+}
+
+/// The frames of a spool file, oldest first.
+fn parse(bytes: &[u8]) -> std::result::Result<Vec<Vec<u8>>, String> {
+    let u64_at = |at: usize| -> std::result::Result<u64, String> {
+        let b = bytes.get(at..at + 8).ok_or("it is cut short")?;
+        Ok(u64::from_le_bytes(b.try_into().expect("8 bytes")))
+    };
+    if bytes.len() < FILE_HEADER as usize || bytes[..4] != MAGIC {
+        return Err("no spool header".into());
+    }
+    let version = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes"));
+    if version != VERSION {
+        return Err(format!("spool version {version}, this bridge's is {VERSION}"));
+    }
+    let (slot_len, slots) = (u64_at(8)?, u64_at(16)?);
+    let stride = SLOT_HEADER.checked_add(slot_len).ok_or("slot length out of range")?;
+    let want = slots.checked_mul(stride).and_then(|b| b.checked_add(FILE_HEADER)).ok_or("size out of range")?;
+    if bytes.len() as u64 != want {
+        return Err(format!("{} bytes where its header says {want}", bytes.len()));
+    }
+    let mut frames = Vec::new();
+    for s in 0..slots {
+        let at = (FILE_HEADER + s * stride) as usize;
+        let (order, len) = (u64_at(at)?, u64_at(at + 8)?);
+        if order == 0 {
+            continue;
+        }
+        if len > slot_len {
+            return Err(format!("slot {s} says {len} bytes in a slot of {slot_len}"));
+        }
+        let start = at + SLOT_HEADER as usize;
+        frames.push((order, bytes[start..start + len as usize].to_vec()));
+    }
+    frames.sort_by_key(|(order, _)| *order);
+    Ok(frames.into_iter().map(|(_, f)| f).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn temp(name: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("sitecrew-spool-{name}-{}", std::process::id()))
+    }
+
+    #[test]
+    fn what_a_killed_bridge_left_comes_back_oldest_first_and_settled_frames_do_not() {
+        let path = temp("left");
+        let (mut s, left) = Spool::open(&path, 8, 3).unwrap();
+        assert!(left.is_empty());
+        for f in [b"one".as_slice(), b"two", b"three"] {
+            s.push(f).unwrap();
+        }
+        assert!(s.push(b"four").is_err(), "three slots");
+        s.settle(1).unwrap();
+        s.push(b"four").unwrap();
+        // The process dies here: nothing is flushed or closed on purpose.
+        std::mem::forget(s);
+        let (s, left) = Spool::open(&path, 8, 3).unwrap();
+        assert_eq!(left, vec![b"two".to_vec(), b"three".to_vec(), b"four".to_vec()]);
+        assert_eq!(s.len(), 3, "they stay held until settled");
+        drop(s);
+        std::fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn a_slot_whose_header_was_never_written_is_empty_and_a_spoiled_file_starts_anew() {
+        let path = temp("torn");
+        let (mut s, _) = Spool::open(&path, 4, 2).unwrap();
+        s.push(b"ab").unwrap();
+        // A frame written without its slot header (killed between the two writes).
+        s.file.write_all_at(b"zz", s.offset(1) + SLOT_HEADER).unwrap();
+        drop(s);
+        let (_, left) = Spool::open(&path, 4, 2).unwrap();
+        assert_eq!(left, vec![b"ab".to_vec()]);
+        std::fs::write(&path, b"not a spool").unwrap();
+        let (s, left) = Spool::open(&path, 4, 2).unwrap();
+        assert!(left.is_empty() && s.is_empty());
+        assert_eq!(parse(&std::fs::read(&path).unwrap()).unwrap(), Vec::<Vec<u8>>::new());
+        std::fs::remove_file(&path).unwrap();
+    }
+}
