@@ -103,6 +103,14 @@ fn print_config_is_a_valid_config_and_bad_files_name_the_key() {
     }
     let (ok, _, err) = common::sitecrew(&["train", "--config", "/nonexistent/x.toml"]);
     assert!(!ok && err.contains("/nonexistent/x.toml"), "{err}");
+    // A scenario that shapes its rewards for another discount than the learner's.
+    let default = sitecrew_env::config::EMBEDDED.iter().find(|(n, _)| *n == "default").unwrap().1;
+    let site = dir.join("site.toml");
+    std::fs::write(&site, format!("{default}\n[rewards]\nshaping_gamma = 0.9\n")).unwrap();
+    let run = dir.join("run");
+    let (ok, _, err) =
+        common::sitecrew(&["train", "--scenario", site.to_str().unwrap(), "--run-dir", run.to_str().unwrap()]);
+    assert!(!ok && err.contains("shaping_gamma = 0.9") && err.contains("gamma is 0.99"), "{err}");
     std::fs::remove_dir_all(dir).ok();
 }
 

@@ -395,6 +395,12 @@ pub struct RewardWeights {
     /// paper's goal).
     #[serde(default = "defaults::travel_weight")]
     pub travel_weight: f32,
+    /// γ of the r^h trained on, γΦ(s′) − Φ(s) (see `reward.rs`): 1 (the default) trains on
+    /// Φ(s′) − Φ(s), which for a discounting learner also charges (1 − γ)·w per metre of work
+    /// in front of a robot every step; the learner's own γ makes the shaping exact for it (Ng,
+    /// Harada & Russell 1999). Any other value must be the learner's γ.
+    #[serde(default = "defaults::shaping_gamma")]
+    pub shaping_gamma: f32,
 }
 
 impl Default for RewardWeights {
@@ -505,6 +511,9 @@ mod defaults {
     }
     pub fn travel_weight() -> f32 {
         0.1
+    }
+    pub fn shaping_gamma() -> f32 {
+        1.0
     }
 }
 
@@ -770,6 +779,9 @@ impl Scenario {
             ("rewards.travel_weight", w.travel_weight),
         ] {
             non_negative(key, v)?;
+        }
+        if !(w.shaping_gamma > 0.0 && w.shaping_gamma <= 1.0) {
+            return bad("rewards.shaping_gamma", format!("is a discount in (0, 1], got {}", w.shaping_gamma));
         }
         if w.idle_threshold > 1.0 {
             return bad(

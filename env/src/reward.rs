@@ -11,10 +11,14 @@
 //! r^h is potential-based shaping (Ng, Harada & Russell 1999): Φ = −w·(the path the robot has
 //! left to drive for the work in front of it: to its current goal and through the legs after
 //! it, or, without a task, to the nearest open task of its role), Φ = 0 when no work is left for
-//! it, and r^h = Φ(s′) − Φ(s), every jump included. Over an episode that gets the work done it
-//! sums to Φ(end) − Φ(start) = −Φ(start), the same for every policy from the same start, so it
-//! guides without changing which schedule earns the most; an episode that fails keeps the Φ of
-//! the work it left undone, and earns that much less.
+//! it, and every jump included. The term reported (per step, in episode returns, in evaluation)
+//! is r^h = Φ(s′) − Φ(s): over an episode that gets the work done it sums to −Φ(start), the same
+//! for every policy from the same start, so it guides without changing which schedule earns the
+//! most; an episode that fails keeps the Φ of the work it left undone, and earns that much less.
+//! The reward a learner trains on has r^h = γΦ(s′) − Φ(s) with γ = `shaping_gamma`: 1 by
+//! default (the same as reported), or the learner's discount, which makes the shaping exact for
+//! the γ-discounted return it maximizes (with γ = 1 that return also charges (1 − γ)·w per metre
+//! of work in front of a robot, every step). The two differ by (γ − 1)·Φ(s′) a step, only in r^h.
 //!
 //! Names used here for the paper's symbols: r_logic → `logic` (a, b, c), r_idle → `idle` (d, e),
 //! r^h → `heading`, r^o → `same_goal`, r^ob → `obstacle`, f/g → `goal`, h → `collision`,
@@ -111,9 +115,10 @@ pub fn potential(goal_distance: Option<f32>, w: &RewardWeights) -> f32 {
     goal_distance.map_or(0.0, |d| -w.progress * d)
 }
 
-/// r^h = Φ(s′) − Φ(s) (potentials from [`potential`]).
-pub fn heading(phi_before: f32, phi_after: f32) -> f32 {
-    phi_after - phi_before
+/// r^h = γΦ(s′) − Φ(s) (potentials from [`potential`]): with γ = `shaping_gamma` the reward
+/// trained on, with γ = 1 the term reported.
+pub fn heading(phi_before: f32, phi_after: f32, gamma: f32) -> f32 {
+    gamma * phi_after - phi_before
 }
 
 /// r^o: penalty for moving toward a goal that another robot also holds.

@@ -918,14 +918,18 @@ fn post_step(
         // remaining potential at once, sooner than driving there would.
         let phi = reward::potential(work_left(site, env, i), w);
         let r = &mut env.robots[i];
-        env.terms[i].heading += reward::heading(r.phi, phi);
+        // Reported (terms, episode returns): Φ(s′) − Φ(s), which telescopes over an episode.
+        // Trained on (`reward`): γΦ(s′) − Φ(s), which keeps the best policy of the discounted
+        // return the learner maximizes.
+        env.terms[i].heading += reward::heading(r.phi, phi, 1.0);
+        let discount_shaping = reward::heading(r.phi, phi, w.shaping_gamma) - reward::heading(r.phi, phi, 1.0);
         r.phi = phi;
         env.terms[i].obstacle += reward::obstacle(r.clearance, w);
         env.terms[i].idle += reward::idle(r.idle_s, env.t, w);
         env.terms[i].time += reward::time(dt + time_left, w);
         let a = e * n + i;
         let terms = env.terms[i];
-        out.reward[a] = terms.total();
+        out.reward[a] = terms.total() + discount_shaping;
         out.terms[a * k_terms..(a + 1) * k_terms].copy_from_slice(&terms.as_array());
         env.metrics.add(i, &terms);
     }

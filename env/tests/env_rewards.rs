@@ -79,6 +79,19 @@ fn heading_reward_is_progress_v_dt() {
 }
 
 #[test]
+fn the_reward_trained_on_shapes_with_the_learners_discount() {
+    // γ = 0.9: the reward is Σ terms (r^h reported as Φ(s′) − Φ(s)) plus (γ − 1)·Φ(s′).
+    let mut sim = far_sim(60.0, "", &[("progress", 2.0), ("shaping_gamma", 0.9)], "");
+    let w = sim.wait();
+    sim.step(&[(w, STOP), (0, FULL), (w, STOP)]);
+    let phi = sim.env.robot(0, D).phi;
+    assert!(phi < 0.0, "a goal ahead: {phi}");
+    let total: f32 = sim.terms(D).iter().sum();
+    close(sim.buf.reward[D], total + (0.9 - 1.0) * phi, TOL, "reward = Σ terms + (γ − 1)Φ(s′)");
+    close(sim.term(D, "heading"), 2.0 * STEP_M, TOL, "r^h reported undiscounted");
+}
+
+#[test]
 fn wrong_order_and_no_task_penalties_with_masking_off() {
     // Two steps (max_duration 0.4 s / dt 0.2 s), then the episode's metrics are readable.
     let mut sim = far_sim(0.4, "masking = false", &[], "");

@@ -175,6 +175,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
 pub fn train(args: TrainArgs) -> Result<Value> {
     let cfg = args.effective()?;
     let scenario = Scenario::load(&cfg.scenario)?;
+    // A discounted r^h is exact only with the learner's own γ.
+    let shaping = scenario.rewards.shaping_gamma;
+    if shaping != 1.0 && (shaping - cfg.ppo.gamma).abs() > 1e-6 {
+        bail!(
+            "[ppo] gamma is {} but scenario `{}` shapes its rewards with rewards.shaping_gamma = {}: set both to the same discount (or shaping_gamma to 1)",
+            cfg.ppo.gamma,
+            cfg.scenario,
+            scenario.rewards.shaping_gamma
+        );
+    }
     let (model, rdims) =
         sitecrew_actor::process::dims_for(&scenario, cfg.envs_per_actor, cfg.steps_per_chunk, cfg.hidden)?;
     let run_id = format!(
