@@ -832,6 +832,13 @@ pub struct UpdateStats {
     /// Mean entropy of the joint action distribution.
     #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub entropy: f32,
+    /// … of it, the task choice's alone (what the entropy bonus rewards); the rest is the
+    /// drive's Gaussian, `Σ (log_std + ½(1 + ln 2π))`.
+    #[serde(default, deserialize_with = "crate::metrics::nan_if_null")]
+    pub entropy_choice: f32,
+    /// The drive's state-independent log σ per dimension after the update.
+    #[serde(default)]
+    pub log_std: Vec<f32>,
     /// CleanRL's approx KL(old ‖ new).
     #[serde(deserialize_with = "crate::metrics::nan_if_null")]
     pub approx_kl: f32,
@@ -1082,7 +1089,7 @@ impl Ppo {
         // Epochs × minibatches.
         let mut rng = Pcg64Mcg::seed_from_u64(self.seed ^ self.version.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let mut order = fresh;
-        let mut sums = [0.0f64; 5];
+        let mut sums = [0.0f64; 6];
         let (mut gsum, mut gasum, mut gcsum, mut clipped) = (0.0f64, 0.0f64, 0.0f64, 0usize);
         // The critic's half of every minibatch step (gather, forward, value head, backward) runs on
         // a second thread beside the actor's half on this one: the two networks share no parameter
@@ -1170,8 +1177,14 @@ impl Ppo {
                     stats.time_forward_ms += (t1 - t0).as_secs_f64() * 1e3;
                     stats.time_backward_ms += (t2 - t1).as_secs_f64() * 1e3;
                     stats.time_step_ms += ms_since(t2);
-                    let part_values =
-                        [parts.policy_loss, parts.value_loss, parts.entropy, parts.approx_kl, parts.clip_fraction];
+                    let part_values = [
+                        parts.policy_loss,
+                        parts.value_loss,
+                        parts.entropy,
+                        parts.approx_kl,
+                        parts.clip_fraction,
+                        parts.entropy_choice,
+                    ];
                     for (acc, x) in sums.iter_mut().zip(part_values) {
                         *acc += x;
                     }
@@ -1190,6 +1203,8 @@ impl Ppo {
         stats.entropy = (sums[2] / k) as f32;
         stats.approx_kl = (sums[3] / k) as f32;
         stats.clip_fraction = (sums[4] / k) as f32;
+        stats.entropy_choice = (sums[5] / k) as f32;
+        stats.log_std = to_vec(self.policy.actor.log_std.val())?;
         stats.grad_norm = (gsum / k) as f32;
         stats.grad_norm_actor = (gasum / k) as f32;
         stats.grad_norm_critic = (gcsum / k) as f32;
