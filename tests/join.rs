@@ -32,17 +32,17 @@ fn join_host(endpoint: &str, key: &std::path::Path, host_dir: &std::path::Path, 
         .unwrap()
 }
 
-/// A listening run `name` with one local actor for `minutes`, and a host joined to it with
-/// `join_args`: the run's directory, its `train` and the `join`.
+/// A listening run `name` with one local actor and the budget flags `budget`, and a host joined
+/// to it with `join_args`: the run's directory, its `train` and the `join`.
 fn run_with_a_joined_host(
     name: &str,
-    minutes: &str,
+    budget: &[&str],
     join_args: &[&str],
 ) -> (std::path::PathBuf, std::process::Child, std::process::Child) {
     let dir = common::run_dir(name);
     let host_dir = common::run_dir(&format!("{name}-host"));
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let child = listening_run(&dir, &endpoint, 1, &["--minutes", minutes]);
+    let child = listening_run(&dir, &endpoint, 1, budget);
     common::wait_status(&dir, 60.0, "the local actor acting", |s| common::running_actors(s) == 1);
     let join = join_host(&endpoint, &dir.join("run.key"), &host_dir, join_args);
     (dir, child, join)
@@ -131,19 +131,8 @@ fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
 #[test]
 fn a_joined_host_killed_outright_leaves_the_run_and_the_learner_goes_on() {
     let _cores = common::beside();
-    let dir = common::run_dir("join-kill");
-    let host_dir = common::run_dir("join-kill-host");
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let child = listening_run(&dir, &endpoint, 1, &["--updates", "150", "--minutes", "3"]);
-    common::wait_status(&dir, 60.0, "the local actor acting", |s| common::running_actors(s) == 1);
-    let key = dir.join("run.key");
-    let mut join = std::process::Command::new(env!("CARGO_BIN_EXE_sitecrew"))
-        .args(["join", "--connect", &endpoint, "--key-file", key.to_str().unwrap(), "--actors", "1"])
-        .args(["--run-dir", host_dir.to_str().unwrap()])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let (dir, child, mut join) =
+        run_with_a_joined_host("join-kill", &["--updates", "150", "--minutes", "3"], &["--actors", "1"]);
     // It has sent chunks that the learner took (its window is one chunk) before it goes.
     let s = common::wait_status(&dir, 60.0, "the joined host's actor sending", |s| {
         s["remote_actors"].as_array().is_some_and(|a| a.iter().any(|a| a["chunks"].as_u64().unwrap_or(0) >= 5))
@@ -181,7 +170,7 @@ fn pids_with(parts: &[&str]) -> Vec<i32> {
 #[test]
 fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
     let _cores = common::beside();
-    let (dir, child, join) = run_with_a_joined_host("join-freeze", "0.9", &["--actors", "1"]);
+    let (dir, child, join) = run_with_a_joined_host("join-freeze", &["--minutes", "0.9"], &["--actors", "1"]);
     let s = common::wait_status(&dir, 60.0, "the joined host's actor running", |s| {
         s["remote_actors"].as_array().is_some_and(|a| a.iter().any(|a| a["state"] == "running"))
     });
@@ -206,7 +195,7 @@ fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
 fn a_joined_host_scales_and_a_bridge_killed_on_either_side_starts_again_and_loses_nothing() {
     let _cores = common::beside();
     let (dir, child, join) =
-        run_with_a_joined_host("join-bridge-kill", "1.3", &["--actors", "1", "--host-name", "site-b"]);
+        run_with_a_joined_host("join-bridge-kill", &["--minutes", "1.3"], &["--actors", "1", "--host-name", "site-b"]);
     let sending = |at_least: u64| {
         move |s: &serde_json::Value| {
             s["remote_actors"]

@@ -86,9 +86,6 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
     // The actors' flow control reaches the learner: a chunk counts as taken when the learner has
     // taken it, so it never waits in this bridge's buffer (where a killed bridge would lose it).
     rollouts.defer_taken_acks();
-    // The actor's publisher and seq of each spooled frame, oldest first (none for a
-    // predecessor's frames: their actors already counted them settled when this bridge connected).
-    let mut owners: std::collections::VecDeque<Option<(u128, u64)>> = left.iter().map(|_| None).collect();
     let session = link::open(link::joiner_config(&args.endpoint, &key)?, &args.endpoint)?;
     let (run, host) = (args.info.run_id.as_str(), args.info.host);
     let put = |key: String, what: &str| {
@@ -199,8 +196,7 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
                 frame.extend_from_slice(wire::as_bytes(chunk.header()));
                 frame.extend_from_slice(chunk.payload_bytes());
                 // Kept until the learner has taken it, in a file that outlives this process.
-                spool.push(&frame)?;
-                owners.push_back(Some((chunk.publisher(), chunk.header().seq)));
+                spool.push(&frame, Some((chunk.publisher(), chunk.header().seq)))?;
                 drop(chunk);
                 // Blocks while the link or the learner is behind.
                 rollouts_out.put(&frame[..]).wait().map_err(|e| BridgeError::zenoh("send a chunk", e))?;
@@ -231,9 +227,7 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
             match rx.try_recv() {
                 Ok(Down::Credit(bytes)) => match link::parse_credit(&bytes) {
                     Some((their_epoch, total)) if their_epoch == epoch && total > credited => {
-                        spool.settle(total - credited)?;
-                        let n = ((total - credited) as usize).min(owners.len());
-                        for (publisher, seq) in owners.drain(..n).flatten() {
+                        for (publisher, seq) in spool.settle(total - credited)? {
                             rollouts.ack_taken(publisher, seq)?;
                         }
                         credited = total;
@@ -336,7 +330,10 @@ fn ask_supervisor(local_run: &str, actors: u32) -> ScaleReply {
         client.call(&Request::new(RequestKind::Scale, u64::from(actors), ""), Duration::from_secs(10))
     });
     match asked {
-        Ok(r) if r.is_ok() => ScaleReply::Done(r.value as u32, r.text()),
+        Ok(r) if r.is_ok() => match u32::try_from(r.value) {
+            Ok(n) => ScaleReply::Done(n, r.text()),
+            Err(_) => ScaleReply::Refused(format!("this host's supervisor answered {} actors", r.value)),
+        },
         Ok(r) => ScaleReply::Refused(r.text()),
         Err(e) => ScaleReply::Refused(format!("this host's supervisor did not answer: {e}")),
     }

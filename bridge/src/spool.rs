@@ -28,14 +28,19 @@ pub fn path(local_run: &str) -> Result<PathBuf> {
     Ok(Path::new("/dev/shm").join(format!("{prefix}{}", sitecrew_ipc_schema::SPOOL_SUFFIX)))
 }
 
+/// Who waits for a spooled frame to be settled: the publisher id and `seq` of its chunk on the
+/// joined host's bus (none for a predecessor's frames, whose actors counted them settled when
+/// the new bridge connected).
+pub type Owner = Option<(u128, u64)>;
+
 /// Frames sent and not yet taken by the learner, oldest first.
 #[derive(Debug)]
 pub struct Spool {
     file: File,
     path: PathBuf,
     slot_len: u64,
-    /// Slots holding a frame, oldest first.
-    held: VecDeque<u64>,
+    /// Slots holding a frame, with the frame's owner, oldest first.
+    held: VecDeque<(u64, Owner)>,
     free: Vec<u64>,
     next_order: u64,
 }
@@ -83,7 +88,7 @@ impl Spool {
             next_order: 1,
         };
         for f in &left {
-            spool.push(f)?;
+            spool.push(f, None)?;
         }
         Ok((spool, left))
     }
@@ -98,8 +103,8 @@ impl Spool {
         self.held.is_empty()
     }
 
-    /// Keeps a copy of `frame` until [`Spool::settle`] frees it.
-    pub fn push(&mut self, frame: &[u8]) -> Result<()> {
+    /// Keeps a copy of `frame` until [`Spool::settle`] frees it and hands back its `owner`.
+    pub fn push(&mut self, frame: &[u8], owner: Owner) -> Result<()> {
         let Some(slot) = self.free.pop() else {
             return Err(BridgeError::Io(format!("the spool {} is full", self.path.display())));
         };
@@ -115,20 +120,23 @@ impl Spool {
         h[8..].copy_from_slice(&(frame.len() as u64).to_le_bytes());
         self.file.write_all_at(&h, at).map_err(io)?;
         self.next_order += 1;
-        self.held.push_back(slot);
+        self.held.push_back((slot, owner));
         Ok(())
     }
 
-    /// Frees the `n` oldest frames (the learner took them, or they will never reach it).
-    pub fn settle(&mut self, n: u64) -> Result<()> {
+    /// Frees the `n` oldest frames (the learner took them, or they will never reach it) and
+    /// returns the owners among them.
+    pub fn settle(&mut self, n: u64) -> Result<Vec<(u128, u64)>> {
+        let mut owners = Vec::new();
         for _ in 0..n {
-            let Some(slot) = self.held.pop_front() else { break };
+            let Some((slot, owner)) = self.held.pop_front() else { break };
             self.file
                 .write_all_at(&[0u8; SLOT_HEADER as usize], self.offset(slot))
                 .map_err(|e| BridgeError::Io(format!("write {}: {e}", self.path.display())))?;
             self.free.push(slot);
+            owners.extend(owner);
         }
-        Ok(())
+        Ok(owners)
     }
 
     /// Removes the spool file.
@@ -194,17 +202,18 @@ mod tests {
         let path = temp("left");
         let (mut s, left) = Spool::open(&path, 8, 3).unwrap();
         assert!(left.is_empty());
-        for f in [b"one".as_slice(), b"two", b"three"] {
-            s.push(f).unwrap();
+        for (seq, f) in [b"one".as_slice(), b"two", b"three"].into_iter().enumerate() {
+            s.push(f, Some((7, seq as u64))).unwrap();
         }
-        assert!(s.push(b"four").is_err(), "three slots");
-        s.settle(1).unwrap();
-        s.push(b"four").unwrap();
+        assert!(s.push(b"four", None).is_err(), "three slots");
+        assert_eq!(s.settle(1).unwrap(), vec![(7, 0)], "the owner of the oldest");
+        s.push(b"four", Some((7, 3))).unwrap();
         // The process dies here: nothing is flushed or closed on purpose.
         std::mem::forget(s);
-        let (s, left) = Spool::open(&path, 8, 3).unwrap();
+        let (mut s, left) = Spool::open(&path, 8, 3).unwrap();
         assert_eq!(left, vec![b"two".to_vec(), b"three".to_vec(), b"four".to_vec()]);
         assert_eq!(s.len(), 3, "they stay held until settled");
+        assert!(s.settle(3).unwrap().is_empty(), "a predecessor's frames have no owner here");
         drop(s);
         std::fs::remove_file(&path).unwrap();
     }
@@ -213,7 +222,7 @@ mod tests {
     fn a_slot_whose_header_was_never_written_is_empty_and_a_spoiled_file_starts_anew() {
         let path = temp("torn");
         let (mut s, _) = Spool::open(&path, 4, 2).unwrap();
-        s.push(b"ab").unwrap();
+        s.push(b"ab", None).unwrap();
         // A frame written without its slot header (killed between the two writes).
         s.file.write_all_at(b"zz", s.offset(1) + SLOT_HEADER).unwrap();
         drop(s);

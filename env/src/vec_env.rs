@@ -922,7 +922,8 @@ fn post_step(
         // Trained on (`reward`): γΦ(s′) − Φ(s), which keeps the best policy of the discounted
         // return the learner maximizes.
         env.terms[i].heading += reward::heading(r.phi, phi, 1.0);
-        let discount_shaping = reward::heading(r.phi, phi, w.shaping_gamma) - reward::heading(r.phi, phi, 1.0);
+        // γΦ(s′) − Φ(s) less the reported Φ(s′) − Φ(s).
+        let discount_shaping = (w.shaping_gamma - 1.0) * phi;
         r.phi = phi;
         env.terms[i].obstacle += reward::obstacle(r.clearance, w);
         env.terms[i].idle += reward::idle(r.idle_s, env.t, w);

@@ -1028,27 +1028,32 @@ impl RolloutSubscriber {
     /// Whether the publisher `id` ([`RolloutChunk::publisher`]) is registered on the rollout
     /// service now (its process has not ended, or iceoryx2 has not yet noticed that it did).
     pub fn is_live(&self, id: u128) -> bool {
-        let mut live = false;
-        self.service.dynamic_config().list_publishers(|d| {
-            live = d.publisher_id.value() == id;
-            if live { CallbackProgression::Stop } else { CallbackProgression::Continue }
-        });
-        live
+        self.with_publisher(id, |_| ()).is_some()
     }
 
     /// The id of the process that registered publisher `id` ([`RolloutChunk::publisher`]), read
     /// from iceoryx2's record of its node (the sender does not write it); `None` when the
     /// publisher is not registered now.
     pub fn publisher_pid(&self, id: u128) -> Option<u32> {
-        let mut pid = None;
+        self.with_publisher(id, |d| d.node_id.pid::<ipc::Service>().ok().and_then(|p| u32::try_from(p.value()).ok()))
+            .flatten()
+    }
+
+    /// `f` of the registered publisher `id`, if there is one.
+    fn with_publisher<R>(
+        &self,
+        id: u128,
+        f: impl FnOnce(&iceoryx2::service::dynamic_config::publish_subscribe::PublisherDetails) -> R,
+    ) -> Option<R> {
+        let (mut f, mut out) = (Some(f), None);
         self.service.dynamic_config().list_publishers(|d| {
             if d.publisher_id.value() != id {
                 return CallbackProgression::Continue;
             }
-            pid = d.node_id.pid::<ipc::Service>().ok().and_then(|p| u32::try_from(p.value()).ok());
+            out = f.take().map(|f| f(d));
             CallbackProgression::Stop
         });
-        pid
+        out
     }
 
     /// The next chunk, if one is waiting. A chunk whose header disagrees with this end's layout or
