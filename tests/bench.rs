@@ -1,6 +1,7 @@
 //! The bus benchmarks run end to end for a few seconds: `sitecrew bench collect` (iceoryx2 with
-//! real actor processes into the learner's sink ÷ the same loop without IPC) and `sitecrew bench
-//! swap` (weights published → every actor acting on them). They check that the figures exist and
+//! real actor processes into the learner's sink ÷ the same loop without IPC), `sitecrew bench
+//! swap` (weights published → every actor acting on them) and `sitecrew bench bridge` (a joined
+//! host's actors through the Zenoh bridge ÷ the same actors on the sink's bus). They check that the figures exist and
 //! are sane and that nothing was lost — not the targets, which a shared CI machine cannot hold.
 
 use std::process::Command;
@@ -24,9 +25,15 @@ fn num(v: &Value, key: &str) -> f64 {
 
 /// Nothing lost, and the run's shared memory gone.
 fn no_chunk_lost(v: &Value) {
-    let run = v["run"].as_str().unwrap_or_else(|| panic!("no run id in {v}"));
+    no_chunk_lost_on(v, "run", "chunks");
+}
+
+/// Nothing lost of the chunks reported under `chunks`, and the shared memory of the run named
+/// under `run` gone.
+fn no_chunk_lost_on(v: &Value, run: &str, chunks: &str) {
+    let run = v[run].as_str().unwrap_or_else(|| panic!("no run id in {v}"));
     assert!(common::leftovers(run).is_empty(), "run {run} left files: {:?}", common::leftovers(run));
-    let c = &v["chunks"];
+    let c = &v[chunks];
     for key in ["rejected", "duplicates", "missing"] {
         assert_eq!(c[key], 0, "{key}: {v}");
     }
@@ -61,6 +68,29 @@ fn bench_swap_reports_latency_percentiles() {
     // 1.4 s of publishing every 20 ms after the warm-up: dozens of versions, each acted on.
     assert!(num(&v, "versions") >= 10.0, "{v}");
     no_chunk_lost(&v);
+}
+
+#[test]
+fn bench_bridge_reports_a_ratio_of_two_throughputs() {
+    let _cores = common::beside();
+    let v = bench(&["bridge", "--envs-per-actor", "8", "--steps", "8", "--seconds", "3", "--windows", "2", "--json"]);
+    let ratio = num(&v, "ratio");
+    assert!(ratio.is_finite() && ratio > 0.0, "{v}");
+    for key in ["frames_per_s_bridge", "frames_per_s_local"] {
+        assert!(num(&v, key).is_finite() && num(&v, key) > 100.0, "{key}: {v}");
+    }
+    assert!((ratio - num(&v, "frames_per_s_bridge") / num(&v, "frames_per_s_local")).abs() < 1e-9, "{v}");
+    // The chunk's bytes over its env frames (8 steps × 8 envs).
+    assert!((num(&v, "bytes_per_frame") - num(&v, "chunk_bytes") / 64.0).abs() < 1e-9, "{v}");
+    assert_eq!(v["windows_frames_per_s_bridge"].as_array().map(Vec::len), Some(2), "{v}");
+    no_chunk_lost_on(&v, "local_run", "chunks_local");
+    no_chunk_lost_on(&v, "run", "chunks_bridge");
+    // The joined host ended as on Ctrl-C and left nothing on its bus.
+    let joined = &v["joined_host"];
+    assert_eq!(joined["why"], "interrupted", "{v}");
+    assert_eq!(joined["leftover_files"], 0, "{v}");
+    let bus = joined["bus"].as_str().unwrap_or_else(|| panic!("no bus in {v}"));
+    assert!(common::leftovers(bus).is_empty(), "{v}");
 }
 
 /// The pids of the processes whose parent is `pid`.

@@ -100,6 +100,10 @@ fn common(config: &mut Config) -> Result<()> {
     set(config, "scouting/multicast/enabled", "false")?;
     set(config, "scouting/gossip/enabled", "false")?;
     set(config, "transport/link/tx/lease", &LEASE_MS.to_string())?;
+    // A rollout chunk is ~2 MB, 32 batches of 64 KB: with Zenoh's 2-batch data queue a put
+    // hands over to the sending thread 16 times a chunk; 16 batches (its maximum) cut that to 2
+    // (`bench bridge` ratio 0.36 → 0.39, before the loop woke for credits).
+    set(config, "transport/link/tx/queue/size/data", "16")?;
     set(
         config,
         "transport/link/tx/queue/congestion_control/block/wait_before_close",

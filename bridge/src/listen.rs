@@ -237,7 +237,10 @@ pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
     let mut frame = Vec::new();
     while !stop.load(Ordering::Relaxed) {
         let mut resend = false;
-        match rx.recv_timeout(Duration::from_millis(2)) {
+        // While the learner holds chunks it forwarded, it looks for their release (and credits
+        // the hosts) every half millisecond; otherwise every 2 ms.
+        let poll = if credits.pending.is_empty() { Duration::from_millis(2) } else { Duration::from_micros(500) };
+        match rx.recv_timeout(poll) {
             Ok(Up::Rollout(host, bytes)) => {
                 if pass_chunk(&mut rollouts, &bytes.to_bytes(), &mut counts, stop)? {
                     credits.forwarded(host);

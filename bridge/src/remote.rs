@@ -13,8 +13,8 @@ use sitecrew_ipc_schema::weights::validate_weights;
 use sitecrew_ipc_schema::wire;
 use sitecrew_ipc_schema::{
     Channel, Command, Control, ControlPublisher, EpisodeSubscriber, IpcContext, IpcError, ModelDims, Request,
-    RequestClient, RequestKind, RolloutSubscriber, SCHEMA_VERSION, StatusSubscriber, WeightsHeader, WeightsPublisher,
-    check_schema,
+    RequestClient, RequestKind, RolloutSubscriber, SCHEMA_VERSION, StatusSubscriber, WaitSet, Wake, WeightsHeader,
+    WeightsPublisher, check_schema,
 };
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
@@ -99,7 +99,7 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
     let episodes_out = put(link::episode_key(run, host), "episode")?;
     let status_out = put(link::status_key(run, host), "status")?;
 
-    let (tx, rx) = bounded::<Down>(16);
+    let (tx, down_rx) = bounded::<Down>(16);
     let credit_key = link::credit_key(run, host);
     let _down = session
         .declare_subscriber(link::down_keys(run))
@@ -119,6 +119,25 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         })
         .wait()
         .map_err(|e| BridgeError::zenoh("subscribe to the learner's side", e))?;
+    // What comes down the link must wake the loop below as a new chunk does (a credit lets an
+    // actor go on): a thread of its own passes it on and notifies this host's chunk event, on
+    // which the loop waits.
+    let (relay_tx, rx) = bounded::<Down>(16);
+    let relay_run = args.local_run.clone();
+    let relay = std::thread::Builder::new()
+        .name("link-down".into())
+        .spawn(move || -> Result<()> {
+            let ctx = IpcContext::new(&relay_run)?;
+            let wake = Wake::new(&ctx, Channel::RolloutsReady)?;
+            for down in down_rx {
+                if relay_tx.send(down).is_err() {
+                    break;
+                }
+                wake.notify()?;
+            }
+            Ok(())
+        })
+        .map_err(|e| BridgeError::zenoh("start the link's relay thread", e))?;
     let gone = Arc::new(AtomicBool::new(false));
     let seen = Arc::new(AtomicBool::new(false));
     let (g, s) = (gone.clone(), seen.clone());
@@ -161,6 +180,8 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         .map_err(|e| BridgeError::zenoh("greet the learner's side", e))?;
     tracing::info!(host, endpoint = %args.endpoint, "joined run {run}");
 
+    let wait_set = WaitSet::new()?;
+    let waiter = wait_set.attach(&[rollouts.wake()])?;
     let mut counts = BridgeCounts::default();
     let mut frame = Vec::new();
     let mut stat_buf = Vec::new();
@@ -262,14 +283,21 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
                     }
                 },
                 Err(TryRecvError::Empty) => break,
-                Err(TryRecvError::Disconnected) => return Err(BridgeError::zenoh("receive", "the session ended")),
+                Err(TryRecvError::Disconnected) => {
+                    let why = match relay.join() {
+                        Ok(Err(e)) => e.to_string(),
+                        _ => "the session ended".into(),
+                    };
+                    return Err(BridgeError::zenoh("receive from the link", why));
+                }
             }
             busy = true;
         }
         weights.update_connections()?;
         if !busy {
             if room {
-                rollouts.wait_timeout(Duration::from_millis(5))?;
+                // Until an actor's chunk or something from the link (the relay wakes this) comes.
+                waiter.wait_until(Duration::from_millis(5), || Ok(!rx.is_empty() || rollouts.has_chunks()?))?;
             } else {
                 std::thread::sleep(Duration::from_micros(500));
             }
@@ -279,6 +307,8 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         tracing::warn!("stopped before the learner's side was ever seen");
     }
     session.close().wait().map_err(|e| BridgeError::zenoh("close the session", e))?;
+    drop(_down);
+    let _ = relay.join();
     // The spool is for a bridge started anew to reach the learner again; otherwise nobody
     // needs what it holds.
     if end != End::LearnerGone {

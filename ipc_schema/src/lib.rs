@@ -56,7 +56,7 @@ pub use run::{
 };
 pub use stats::{EpisodePublisher, EpisodeStat, EpisodeSubscriber, MAX_ROBOTS, MAX_TERMS};
 pub use status::{Heartbeat, StatusPublisher, StatusSubscriber, unix_ns};
-pub use wake::{WaitSet, Waiter, WakeListener};
+pub use wake::{WaitSet, Waiter, Wake, WakeListener};
 pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscriber};
 
 /// The iceoryx2 this crate is built on, for services it does not wrap.

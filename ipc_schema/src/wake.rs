@@ -27,15 +27,18 @@ fn open_event(ctx: &IpcContext, channel: Channel) -> Result<EventFactory<ipc::Se
         .map_err(|e| IpcError::ipc(format!("open event service {name}"), e))
 }
 
-/// The sending side of a wake-up event.
+/// The sending side of a wake-up event: every port that sends on a channel has one, and a
+/// process that must wake its own waiting thread from another (the bridge, when something
+/// arrives from the link) makes one of its own there.
 #[derive(Debug)]
-pub(crate) struct Wake {
+pub struct Wake {
     notifier: Notifier<ipc::Service>,
     _service: EventFactory<ipc::Service>,
 }
 
 impl Wake {
-    pub(crate) fn new(ctx: &IpcContext, channel: Channel) -> Result<Self> {
+    /// A notifier on `channel`'s event (one of the `…Ready` channels).
+    pub fn new(ctx: &IpcContext, channel: Channel) -> Result<Self> {
         let service = open_event(ctx, channel)?;
         let notifier = service
             .notifier_builder()
@@ -45,7 +48,7 @@ impl Wake {
     }
 
     /// Wakes every listener; returns how many were notified.
-    pub(crate) fn notify(&self) -> Result<usize> {
+    pub fn notify(&self) -> Result<usize> {
         self.notifier.notify().map_err(|e| IpcError::ipc("notify listeners", e))
     }
 }

@@ -13,6 +13,9 @@
 //!   (one thread per actor, plain local buffers of the same layout), in interleaved windows.
 //! - `bench swap`: hot-swap latency, from the sink publishing a weights version to every actor
 //!   acting on it.
+//! - `bench bridge`: rollout collection through the Zenoh bridge (a joined host's actors on a bus
+//!   of their own, `sitecrew join` over loopback into a sink behind `sitecrew bridge listen`) ÷
+//!   the same actors on the sink's own bus, in alternating windows.
 
 use std::time::{Duration, Instant};
 
@@ -42,6 +45,8 @@ pub enum BenchWhat {
     Collect(CollectBenchArgs),
     /// Hot-swap latency: weights published → every actor acting on them.
     Swap(SwapBenchArgs),
+    /// Collection through the Zenoh bridge (a joined host over loopback) ÷ the same on one bus.
+    Bridge(CollectBenchArgs),
 }
 
 /// Arguments of `sitecrew bench learner`.
@@ -128,7 +133,7 @@ pub struct EnvBenchArgs {
     json: bool,
 }
 
-/// Arguments of `sitecrew bench collect`.
+/// Arguments of `sitecrew bench collect` and `sitecrew bench bridge` (windows taken in turns).
 #[derive(Args)]
 pub struct CollectBenchArgs {
     #[command(flatten)]
@@ -144,7 +149,7 @@ pub struct CollectBenchArgs {
     json: bool,
 }
 
-/// What `bench collect` and `bench swap` run: the actors' sizes and seed.
+/// What `bench collect`, `swap` and `bridge` run: the actors' sizes and seed.
 #[derive(Args)]
 pub struct BusArgs {
     /// Embedded scenario name or path to a scenario TOML file.
@@ -162,13 +167,16 @@ pub struct BusArgs {
     /// Seed (as `sitecrew train --seed`).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Each actor's flow-control window (as the `chunks_in_flight` of `sitecrew train`).
+    #[arg(long, default_value_t = 1)]
+    chunks_in_flight: u64,
 }
 
 impl BusArgs {
     /// The scenario and the model and chunk dims of its actors; refuses sizes of zero.
     fn dims(&self) -> Result<(Scenario, ModelDims, RolloutDims)> {
-        if self.envs_per_actor == 0 || self.steps == 0 || self.actors == 0 {
-            bail!("--envs-per-actor, --steps and --actors must be at least 1");
+        if self.envs_per_actor == 0 || self.steps == 0 || self.actors == 0 || self.chunks_in_flight == 0 {
+            bail!("--envs-per-actor, --steps, --actors and --chunks-in-flight must be at least 1");
         }
         let scenario = Scenario::load(&self.scenario)?;
         let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, self.envs_per_actor, self.steps, 64)?;
@@ -200,6 +208,7 @@ pub fn run(what: BenchWhat) -> Result<()> {
         BenchWhat::Train(args) => bench_train(args),
         BenchWhat::Collect(args) => bench_collect(args),
         BenchWhat::Swap(args) => bench_swap(args),
+        BenchWhat::Bridge(args) => bench_bridge(args),
     }
 }
 
@@ -357,6 +366,8 @@ struct Bus {
     dir: std::path::PathBuf,
     sink: Option<std::process::Child>,
     actors: Vec<std::process::Child>,
+    /// Other processes of the bench on this bus (a bridge, a joined host): name, process, log.
+    others: Vec<(String, std::process::Child, std::path::PathBuf)>,
     /// The bench's own ports; dropped before the run's files are removed.
     ipc: Option<(ControlPublisher, IpcContext)>,
 }
@@ -379,6 +390,7 @@ impl Bus {
         rdims: RolloutDims,
         actors: usize,
         seed: u64,
+        chunks_in_flight: u64,
         publish_every_ms: Option<f64>,
         swap_logs: bool,
     ) -> Result<Self> {
@@ -393,12 +405,13 @@ impl Bus {
         std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let ctx = IpcContext::new(&run_id)?;
         let control = ControlPublisher::new(&ctx)?;
-        let shape = RunShape { run_id: &run_id, model, rdims, seed, chunks_in_flight: 1 };
+        let shape = RunShape { run_id: &run_id, model, rdims, seed, chunks_in_flight };
         let mut bus = Self {
             run_id: run_id.clone(),
             dir: dir.clone(),
             sink: None,
             actors: Vec::new(),
+            others: Vec::new(),
             ipc: Some((control, ctx)),
         };
         let mut sink_args = spawn::learner_args(&shape, &dir);
@@ -417,6 +430,70 @@ impl Bus {
         Ok(bus)
     }
 
+    /// Lets a joined host feed this bus's sink, as `train --listen` and `sitecrew join` do on two
+    /// machines: the learner's side of the bridge (`sitecrew bridge listen` on a free loopback
+    /// port, with a fresh run key) and `sitecrew join` with `actors` actors on a bus of its own.
+    fn join_host(
+        &mut self,
+        scenario: &str,
+        model: ModelDims,
+        rdims: RolloutDims,
+        seed: u64,
+        chunks_in_flight: u64,
+        actors: usize,
+    ) -> Result<()> {
+        use sitecrew_bridge::handshake::RunInfo;
+        let key_file = self.dir.join("run.key");
+        sitecrew_bridge::key::RunKey::generate()?.write(&key_file)?;
+        let (m, r) = RunInfo::shapes(model, rdims);
+        let info = RunInfo {
+            run_id: self.run_id.clone(),
+            host: 0,
+            actor_id_base: 0,
+            scenario_origin: scenario.to_string(),
+            scenario_toml: crate::join::scenario_toml(scenario)?,
+            steps: rdims.steps,
+            envs: rdims.envs,
+            hidden: model.hidden,
+            seed,
+            chunks_in_flight,
+            model: m,
+            rollout: r,
+        };
+        let info_path = self.dir.join("bridge.json");
+        std::fs::write(&info_path, serde_json::to_string_pretty(&info)?)
+            .with_context(|| format!("cannot write {}", info_path.display()))?;
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let path = |p: &std::path::Path| p.display().to_string();
+        let listen: Vec<String> = ["bridge", "listen", "--run", &self.run_id, "--endpoint", &endpoint]
+            .into_iter()
+            .map(String::from)
+            .chain(["--key-file".into(), path(&key_file), "--info".into(), path(&info_path)])
+            .collect();
+        let log = self.dir.join("bridge.log");
+        self.others.push(("bridge".into(), spawn::start("bridge", &listen, &log)?, log));
+        // The joined host asks to join once: wait until the learner's side listens.
+        let addr = std::net::SocketAddr::from(([127, 0, 0, 1], port));
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(100)).is_err() {
+            self.check_alive()?;
+            if Instant::now() > deadline {
+                bail!("the learner's side of the bridge did not listen on {endpoint} within 20 s");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let join: Vec<String> =
+            ["join", "--connect", &endpoint, "--actors", &actors.to_string(), "--host-name", "bench"]
+                .into_iter()
+                .map(String::from)
+                .chain(["--key-file".into(), path(&key_file), "--run-dir".into(), path(&self.dir.join("host"))])
+                .collect();
+        let log = self.dir.join("join.log");
+        self.others.push(("joined host".into(), spawn::start("joined host", &join, &log)?, log));
+        Ok(())
+    }
+
     /// Fails if a process has exited (naming it and its log).
     fn check_alive(&mut self) -> Result<()> {
         let dir = self.dir.display().to_string();
@@ -426,6 +503,11 @@ impl Bus {
         for (i, c) in self.actors.iter_mut().enumerate() {
             if let Ok(Some(st)) = c.try_wait() {
                 bail!("actor {i} exited ({st}): {}", log_tail(&self.dir.join(format!("actor-{i}.log"))).unwrap_or(dir));
+            }
+        }
+        for (name, c, log) in self.others.iter_mut() {
+            if let Ok(Some(st)) = c.try_wait() {
+                bail!("the {name} exited ({st}): {}", log_tail(log).unwrap_or(dir));
             }
         }
         Ok(())
@@ -464,6 +546,11 @@ impl Bus {
     /// On an error, what still runs is killed when the bus is dropped.
     fn stop(&mut self) -> Result<SinkReport> {
         self.check_alive()?;
+        // A joined host stops its own actors and its bridge, then the learner's side stops.
+        for (name, c, _) in self.others.iter_mut().rev() {
+            spawn::terminate(c, Duration::from_secs(20), name);
+        }
+        self.others.clear();
         self.actors_do(Ctl::Stop)?;
         let control = self.ipc.as_ref().map(|(c, _)| c);
         for (i, c) in self.actors.iter_mut().enumerate() {
@@ -520,7 +607,7 @@ fn wait_exit(
 
 impl Drop for Bus {
     fn drop(&mut self) {
-        for c in self.actors.iter_mut().chain(self.sink.as_mut()) {
+        for c in self.others.iter_mut().map(|o| &mut o.1).chain(self.actors.iter_mut()).chain(self.sink.as_mut()) {
             let _ = c.kill();
             let _ = c.wait();
         }
@@ -749,7 +836,8 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
             })
         })
         .collect::<Result<Vec<_>, ActorError>>()?;
-    let mut bus = Bus::start("bc", &args.bus.scenario, model, rdims, args.bus.actors, args.bus.seed, None, false)?;
+    let b = &args.bus;
+    let mut bus = Bus::start("bc", &b.scenario, model, rdims, b.actors, b.seed, b.chunks_in_flight, None, false)?;
     // Warm-up of both sides; the local one also gives the chunk time, which bounds how long an
     // actor takes to notice a pause (it looks between chunks).
     bus.sleep(Duration::from_secs_f64(1.5).max(window))?;
@@ -787,19 +875,9 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
         // CPU of the span went into the chunks that arrived in it.
         let all = sink.arrivals.iter().filter(|x| (from..=settled).contains(&x.2)).count();
         ipc_cpu.push(all as f64 * per_chunk / (cpu_ns as f64 * 1e-9));
-        let mut rate = 0.0;
-        for a in 0..args.bus.actors as u64 {
-            let t: Vec<u64> =
-                sink.arrivals.iter().filter(|x| x.0 == a && (from..=to).contains(&x.2)).map(|x| x.2).collect();
-            if t.len() < 3 {
-                bail!(
-                    "actor {a} sent {} chunks in IPC window {w} ({:.2} s); give more --seconds",
-                    t.len(),
-                    window.as_secs_f64()
-                );
-            }
-            rate += (t.len() - 1) as f64 * per_chunk / ((t[t.len() - 1] - t[0]) as f64 * 1e-9);
-        }
+        let actors: Vec<u64> = (0..args.bus.actors as u64).collect();
+        let rate =
+            window_rate(&sink.arrivals, &actors, (from, to), per_chunk).with_context(|| format!("IPC window {w}"))?;
         ipc_rates.push(rate);
     }
     let (ipc, local) = (median(&ipc_rates), median(&local_rates));
@@ -851,6 +929,148 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
     Ok(())
 }
 
+/// Robot-steps per second of the actors that sent chunks in `[from, to]` (Unix ns), from the
+/// sink's arrival times: per actor, the chunks after its first over the time from its first
+/// arrival to its last, summed over `actors`. Fails when an actor sent fewer than 3.
+fn window_rate(arrivals: &[(u64, u64, u64)], actors: &[u64], (from, to): (u64, u64), per_chunk: f64) -> Result<f64> {
+    let mut rate = 0.0;
+    for &a in actors {
+        let t: Vec<u64> = arrivals.iter().filter(|x| x.0 == a && (from..=to).contains(&x.2)).map(|x| x.2).collect();
+        if t.len() < 3 {
+            bail!(
+                "actor {a} sent {} chunks in a window of {:.2} s; give more --seconds",
+                t.len(),
+                (to - from) as f64 * 1e-9
+            );
+        }
+        rate += (t.len() - 1) as f64 * per_chunk / ((t[t.len() - 1] - t[0]) as f64 * 1e-9);
+    }
+    Ok(rate)
+}
+
+/// Sleeps `d`, keeping every bus's control connections up to date and watching its processes.
+fn sleep_all(buses: &mut [&mut Bus], d: Duration) -> Result<()> {
+    let end = Instant::now() + d;
+    loop {
+        for b in buses.iter_mut() {
+            b.check_alive()?;
+            b.control()?.update_connections()?;
+        }
+        let left = end.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ok(());
+        }
+        std::thread::sleep(left.min(Duration::from_millis(20)));
+    }
+}
+
+fn bench_bridge(args: CollectBenchArgs) -> Result<()> {
+    if !(args.seconds.is_finite() && args.seconds > 0.0) || args.windows == 0 {
+        bail!("--seconds and --windows must be positive");
+    }
+    let (scenario, model, rdims) = args.bus.dims()?;
+    let robots = scenario.robots.len() as f64;
+    let window = Duration::from_secs_f64(args.seconds / (2 * args.windows) as f64);
+    let b = &args.bus;
+    // Two buses that share nothing but this process: the local one (sink and actors), and the
+    // bridge's (a sink whose actors are a joined host's, on a bus of their own).
+    let mut local = Bus::start("bl", &b.scenario, model, rdims, b.actors, b.seed, b.chunks_in_flight, None, false)?;
+    let mut link = Bus::start("bb", &b.scenario, model, rdims, 0, b.seed, b.chunks_in_flight, None, false)?;
+    link.join_host(&b.scenario, model, rdims, b.seed, b.chunks_in_flight, b.actors)?;
+    // Warm-up of both sides (the joined host's handshake and actors' start included), then both
+    // pause; an actor finishes the chunk in hand first.
+    let settle = Duration::from_millis(300);
+    sleep_all(&mut [&mut local, &mut link], Duration::from_secs(5))?;
+    local.actors_do(Ctl::Pause)?;
+    link.actors_do(Ctl::Pause)?;
+    sleep_all(&mut [&mut local, &mut link], settle)?;
+    let load_before = loadavg();
+    // Per side, the (resume, pause) times of its windows; the sides take turns, and which goes
+    // first alternates.
+    let mut spans: [Vec<(u64, u64)>; 2] = [Vec::new(), Vec::new()];
+    for w in 0..args.windows {
+        for side in if w % 2 == 0 { [0, 1] } else { [1, 0] } {
+            let mut buses = [&mut local, &mut link];
+            let from = unix_ns();
+            buses[side].actors_do(Ctl::Resume)?;
+            sleep_all(&mut buses, window)?;
+            let to = unix_ns();
+            buses[side].actors_do(Ctl::Pause)?;
+            sleep_all(&mut buses, settle)?;
+            spans[side].push((from, to));
+        }
+    }
+    let load_after = loadavg();
+    let run = link.run_id.clone();
+    let sinks = [local.stop()?, link.stop()?];
+    // What `join` said when it ended (its bus, files it left): the last JSON line of its log.
+    let join_log = std::fs::read_to_string(link.dir.join("join.log")).unwrap_or_default();
+    let joined: serde_json::Value = join_log
+        .lines()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .context("the joined host wrote no report when it ended")?;
+    let layout = sitecrew_ipc_schema::RolloutLayout::new(rdims)?;
+    let per_chunk = (rdims.steps * rdims.envs * rdims.robots) as f64;
+    let mut rates: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+    for side in 0..2 {
+        let mut ids: Vec<u64> = sinks[side].arrivals.iter().map(|x| x.0).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        if ids.len() != b.actors {
+            bail!("the {} sink heard from actors {ids:?}, not {} of them", ["local", "bridge"][side], b.actors);
+        }
+        for (w, &span) in spans[side].iter().enumerate() {
+            let rate = window_rate(&sinks[side].arrivals, &ids, span, per_chunk)
+                .with_context(|| format!("{} window {w}", ["local", "bridge"][side]))?;
+            rates[side].push(rate / robots);
+        }
+    }
+    let (local_fps, bridge_fps) = (median(&rates[0]), median(&rates[1]));
+    let paired: Vec<f64> = rates[1].iter().zip(&rates[0]).map(|(b, l)| b / l).collect();
+    let bytes_per_frame = layout.bytes() as f64 / (rdims.steps * rdims.envs) as f64;
+    let out = json!({
+        "bench": "bridge",
+        "run": run,
+        "scenario": scenario.name,
+        "actors": b.actors,
+        "envs_per_actor": b.envs_per_actor,
+        "steps": b.steps,
+        "chunks_in_flight": b.chunks_in_flight,
+        "robots": scenario.robots.len(),
+        "window_s": window.as_secs_f64(),
+        "chunk_bytes": layout.bytes(),
+        "bytes_per_frame": bytes_per_frame,
+        "ratio": bridge_fps / local_fps,
+        "frames_per_s_bridge": bridge_fps,
+        "frames_per_s_local": local_fps,
+        "link_mbit_per_s": bridge_fps * bytes_per_frame * 8e-6,
+        "windows_frames_per_s_bridge": rates[1],
+        "windows_frames_per_s_local": rates[0],
+        "windows_ratio": paired,
+        "median_windows_ratio": median(&paired),
+        "loadavg": [load_before, load_after],
+        "chunks_local": sinks[0].chunks,
+        "chunks_bridge": sinks[1].chunks,
+        "local_run": local.run_id,
+        "joined_host": joined,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!(
+            "bridge: ratio {:.3} — through the Zenoh bridge {bridge_fps:.0} env frames/s ({:.0} Mbit/s), on one bus {local_fps:.0}; {} actors × {} envs, median of {} windows of {:.1} s",
+            bridge_fps / local_fps,
+            bridge_fps * bytes_per_frame * 8e-6,
+            b.actors,
+            b.envs_per_actor,
+            args.windows,
+            window.as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
 fn bench_swap(args: SwapBenchArgs) -> Result<()> {
     if !(args.seconds.is_finite() && args.seconds > 1.0) {
         bail!("--seconds must be more than 1 (the first second is warm-up)");
@@ -867,6 +1087,7 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
         rdims,
         args.bus.actors,
         args.bus.seed,
+        args.bus.chunks_in_flight,
         Some(args.publish_every_ms),
         true,
     )?;

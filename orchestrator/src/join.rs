@@ -379,6 +379,14 @@ pub fn join(args: JoinArgs) -> Result<()> {
 }
 
 /// The run's description for joiners, from what `train` runs with.
+/// The TOML text of a scenario given as `train --scenario` takes it: an embedded name or a file.
+pub fn scenario_toml(origin: &str) -> Result<String> {
+    match sitecrew_env::config::EMBEDDED.iter().find(|(n, _)| *n == origin) {
+        Some((_, text)) => Ok(text.to_string()),
+        None => std::fs::read_to_string(origin).with_context(|| format!("cannot read the scenario {origin}")),
+    }
+}
+
 pub fn run_info(
     run_id: &str,
     cfg: &crate::config::TrainConfig,

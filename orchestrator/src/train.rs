@@ -473,11 +473,7 @@ impl Supervisor {
             RunKey::generate()?.write(&key_file)?;
         }
         RunKey::read(&key_file)?;
-        let scenario_toml = match sitecrew_env::config::EMBEDDED.iter().find(|(n, _)| *n == self.cfg.scenario) {
-            Some((_, text)) => text.to_string(),
-            None => std::fs::read_to_string(&self.cfg.scenario)
-                .with_context(|| format!("cannot read the scenario {}", self.cfg.scenario))?,
-        };
+        let scenario_toml = crate::join::scenario_toml(&self.cfg.scenario)?;
         let info = crate::join::run_info(&self.run_id, &self.cfg, scenario_toml, self.model, self.rdims);
         let info_path = self.run_dir.join("bridge.json");
         write_atomic(&info_path, serde_json::to_string_pretty(&info)?.as_bytes())?;
