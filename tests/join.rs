@@ -2,7 +2,8 @@
 //! (`train --actors 0 --listen`), and a second host — its own iceoryx2 bus, its own bridge and
 //! actors, as on another machine — joins it over Zenoh with the run's key. Its chunks reach the
 //! learner, accounted exactly like a local actor's; a host with a wrong key is refused on both
-//! sides and the run goes on; both buses are gone afterwards.
+//! sides and the run goes on; both buses are gone afterwards; with every actor on the joined
+//! host the paper's schedule is learned within the bar of a run on one bus.
 
 use std::os::unix::fs::PermissionsExt;
 
@@ -50,13 +51,13 @@ fn run_with_a_joined_host(
 
 /// Waits for both to end and checks that at most `lost` chunks are missing and none was doubled
 /// or refused, that the joined host ended with the run and that neither bus left a file;
-/// returns `join`'s summary line.
+/// returns the summary lines of `train` and `join`.
 fn both_end_clean(
     dir: &std::path::Path,
     child: std::process::Child,
     join: std::process::Child,
     lost: u64,
-) -> serde_json::Value {
+) -> (serde_json::Value, serde_json::Value) {
     let s = common::wait_summary(child);
     let out = join.wait_with_output().unwrap();
     let joined: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().last().unwrap())
@@ -68,7 +69,7 @@ fn both_end_clean(
     assert_eq!(c["rejected"], 0, "{c}");
     assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
     assert!(common::leftovers(joined["bus"].as_str().unwrap()).is_empty(), "the spool is gone too");
-    joined
+    (s, joined)
 }
 
 fn free_port() -> u16 {
@@ -192,7 +193,7 @@ fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
         std::thread::sleep(std::time::Duration::from_secs(3));
     }
     let episodes_before_end = common::json_lines(&dir.join("episodes.jsonl")).len();
-    let joined = both_end_clean(&dir, child, join, 0);
+    let (_, joined) = both_end_clean(&dir, child, join, 0);
     assert_eq!(joined["restarts"], 0, "the joined host's bridge never had to start again: {joined}");
     assert!(episodes_before_end > 0);
 }
@@ -244,6 +245,47 @@ fn a_joined_host_scales_and_a_bridge_killed_on_either_side_starts_again_and_lose
     });
     // A chunk the actor had handed the joined host's bridge in the moments before the SIGKILL,
     // and the bridge had not yet written to its spool, dies with it (1 run in 6 lost one).
-    let joined = both_end_clean(&dir, child, join, 1);
+    let (_, joined) = both_end_clean(&dir, child, join, 1);
     assert!(joined["restarts"].as_u64().unwrap() >= 2, "its bridge started again after each kill: {joined}");
+}
+
+/// Learning with every actor on a joined host: the paper's schedule (`paper-simplified`, the
+/// bar of `train_learns`: the team's r_logic return at its maximum in 90% of the last 100
+/// episodes) within the same 5 minutes as on one bus, from chunks that all crossed the link.
+#[test]
+fn every_actor_on_a_joined_host_and_the_paper_schedule_is_learned_within_five_minutes() {
+    let _cores = common::alone();
+    let dir = common::run_dir("join-learns");
+    let host_dir = common::run_dir("join-learns-host");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let start = std::time::Instant::now();
+    let child = common::spawn_train(&[
+        "--scenario",
+        "paper-simplified",
+        "--actors",
+        "0",
+        "--listen",
+        &endpoint,
+        "--minutes",
+        "4.5",
+        "--target-logic",
+        "0.9",
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    let key = dir.join("run.key");
+    while !key.exists() && start.elapsed().as_secs() < 30 {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let join = join_host(&endpoint, &key, &host_dir, &["--actors", "2"]);
+    let (s, joined) = both_end_clean(&dir, child, join, 0);
+    let wall = start.elapsed().as_secs_f64();
+    assert_eq!(s["why"], "target logic reached", "not learned in time: {s}");
+    assert!(wall < 300.0, "took {wall:.0} s");
+    assert!(s["episodes"]["logic_max_rate"].as_f64().unwrap() >= 0.9, "{s}");
+    assert_eq!(joined["host"], 1, "{joined}");
+    let episodes = common::json_lines(&dir.join("episodes.jsonl"));
+    assert!(episodes.iter().all(|e| (1000..1002).contains(&e["actor"].as_u64().unwrap())), "only remote actors");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&host_dir);
 }
