@@ -71,6 +71,19 @@ fn bench_swap_reports_latency_percentiles() {
 }
 
 #[test]
+fn bench_swap_to_a_joined_host_reports_latency_percentiles() {
+    let _cores = common::beside();
+    let v = bench(&["swap", "--remote", "--envs-per-actor", "8", "--steps", "8", "--seconds", "3", "--json"]);
+    assert_eq!(v["remote"], true, "{v}");
+    let (p50, p99) = (num(&v, "p50_ms"), num(&v, "p99_ms"));
+    assert!(p50.is_finite() && p50 >= 0.0 && p99 >= p50 && num(&v, "max_ms") >= p99, "{v}");
+    // 1.9 s of publishing every 20 ms after the warm-up, each version acted on by both remote
+    // actors (their ids are the joined host's).
+    assert!(num(&v, "versions") >= 10.0, "{v}");
+    no_chunk_lost(&v);
+}
+
+#[test]
 fn bench_bridge_reports_a_ratio_of_two_throughputs() {
     let _cores = common::beside();
     let v = bench(&["bridge", "--envs-per-actor", "8", "--steps", "8", "--seconds", "3", "--windows", "2", "--json"]);

@@ -195,6 +195,10 @@ pub struct SwapBenchArgs {
     /// The sink publishes a new weights version every this many milliseconds.
     #[arg(long, default_value_t = 20.0)]
     publish_every_ms: f64,
+    /// The actors on a joined host: the weights reach them through the Zenoh bridge (loopback),
+    /// as `train --listen` and `sitecrew join` carry them; both ends read one clock.
+    #[arg(long)]
+    remote: bool,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -432,16 +436,8 @@ impl Bus {
 
     /// Lets a joined host feed this bus's sink, as `train --listen` and `sitecrew join` do on two
     /// machines: the learner's side of the bridge (`sitecrew bridge listen` on a free loopback
-    /// port, with a fresh run key) and `sitecrew join` with `actors` actors on a bus of its own.
-    fn join_host(
-        &mut self,
-        scenario: &str,
-        model: ModelDims,
-        rdims: RolloutDims,
-        seed: u64,
-        chunks_in_flight: u64,
-        actors: usize,
-    ) -> Result<()> {
+    /// port, with a fresh run key) and `sitecrew join` with `b.actors` actors on a bus of its own.
+    fn join_host(&mut self, b: &BusArgs, model: ModelDims, rdims: RolloutDims, join_args: &[String]) -> Result<()> {
         use sitecrew_bridge::handshake::RunInfo;
         let key_file = self.dir.join("run.key");
         sitecrew_bridge::key::RunKey::generate()?.write(&key_file)?;
@@ -450,13 +446,13 @@ impl Bus {
             run_id: self.run_id.clone(),
             host: 0,
             actor_id_base: 0,
-            scenario_origin: scenario.to_string(),
-            scenario_toml: crate::join::scenario_toml(scenario)?,
+            scenario_origin: b.scenario.clone(),
+            scenario_toml: crate::join::scenario_toml(&b.scenario)?,
             steps: rdims.steps,
             envs: rdims.envs,
             hidden: model.hidden,
-            seed,
-            chunks_in_flight,
+            seed: b.seed,
+            chunks_in_flight: b.chunks_in_flight,
             model: m,
             rollout: r,
         };
@@ -484,10 +480,11 @@ impl Bus {
             std::thread::sleep(Duration::from_millis(20));
         }
         let join: Vec<String> =
-            ["join", "--connect", &endpoint, "--actors", &actors.to_string(), "--host-name", "bench"]
+            ["join", "--connect", &endpoint, "--actors", &b.actors.to_string(), "--host-name", "bench"]
                 .into_iter()
                 .map(String::from)
                 .chain(["--key-file".into(), path(&key_file), "--run-dir".into(), path(&self.dir.join("host"))])
+                .chain(join_args.iter().cloned())
                 .collect();
         let log = self.dir.join("join.log");
         self.others.push(("joined host".into(), spawn::start("joined host", &join, &log)?, log));
@@ -976,7 +973,7 @@ fn bench_bridge(args: CollectBenchArgs) -> Result<()> {
     // bridge's (a sink whose actors are a joined host's, on a bus of their own).
     let mut local = Bus::start("bl", &b.scenario, model, rdims, b.actors, b.seed, b.chunks_in_flight, None, false)?;
     let mut link = Bus::start("bb", &b.scenario, model, rdims, 0, b.seed, b.chunks_in_flight, None, false)?;
-    link.join_host(&b.scenario, model, rdims, b.seed, b.chunks_in_flight, b.actors)?;
+    link.join_host(b, model, rdims, &[])?;
     // Warm-up of both sides (the joined host's handshake and actors' start included), then both
     // pause; an actor finishes the chunk in hand first.
     let settle = Duration::from_millis(300);
@@ -1080,17 +1077,31 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
     }
     let (scenario, model, rdims) = args.bus.dims()?;
     let load_before = loadavg();
+    let b = &args.bus;
+    let local_actors = if args.remote { 0 } else { b.actors };
     let mut bus = Bus::start(
         "bs",
-        &args.bus.scenario,
+        &b.scenario,
         model,
         rdims,
-        args.bus.actors,
-        args.bus.seed,
-        args.bus.chunks_in_flight,
+        local_actors,
+        b.seed,
+        b.chunks_in_flight,
         Some(args.publish_every_ms),
         true,
     )?;
+    // Actor ids and the directory of their swap logs: the bus's own, or a joined host's.
+    let (ids, logs): (Vec<u64>, std::path::PathBuf) = if args.remote {
+        let logs = bus.dir.join("host-swap");
+        std::fs::create_dir_all(&logs).with_context(|| format!("cannot create {}", logs.display()))?;
+        let join_args = ["--swap-logs".to_string(), logs.display().to_string()];
+        bus.join_host(b, model, rdims, &join_args)?;
+        // The first joined host's actors (the listen side numbers hosts from 1).
+        let base = u64::from(sitecrew_ipc_schema::ACTOR_IDS_PER_HOST);
+        ((base..base + b.actors as u64).collect(), logs)
+    } else {
+        ((0..b.actors as u64).collect(), bus.dir.clone())
+    };
     bus.sleep(Duration::from_secs_f64(args.seconds))?;
     let load_after = loadavg();
     let stop_ns = unix_ns();
@@ -1098,8 +1109,8 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
     // Per actor: version → (published by the header, first acted); and its mean time per step.
     let mut first: Vec<std::collections::HashMap<u64, (u64, u64)>> = Vec::new();
     let mut step_ms = Vec::new();
-    for i in 0..args.bus.actors {
-        let path = bus.dir.join(format!("swap-{i}.json"));
+    for i in &ids {
+        let path = logs.join(format!("swap-{i}.json"));
         let text = std::fs::read_to_string(&path).with_context(|| format!("actor {i} wrote no {}", path.display()))?;
         let v: serde_json::Value =
             serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
@@ -1144,6 +1155,7 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
     let out = json!({
         "bench": "swap",
         "run": bus.run_id,
+        "remote": args.remote,
         "scenario": scenario.name,
         "actors": args.bus.actors,
         "envs_per_actor": args.bus.envs_per_actor,

@@ -50,6 +50,10 @@ pub struct JoinArgs {
     /// The name this host gives itself in the run's logs (default: its hostname).
     #[arg(long)]
     pub host_name: Option<String>,
+    /// For `sitecrew bench swap --remote`: each actor logs its first step on every weights
+    /// version to `swap-<actor id>.json` in this directory.
+    #[arg(long, hide = true)]
+    pub swap_logs: Option<PathBuf>,
 }
 
 /// The hidden `sitecrew bridge` process.
@@ -240,6 +244,9 @@ pub fn join(args: JoinArgs) -> Result<()> {
     let actor_cmd = |id: u32, incarnation: u32| -> Result<Child> {
         let mut a = spawn::actor_args(&shape, id, &scenario_arg);
         a.extend(["--incarnation".into(), s(&incarnation)]);
+        if let Some(dir) = &args.swap_logs {
+            a.extend(["--swap-log".into(), dir.join(format!("swap-{id}.json")).display().to_string()]);
+        }
         spawn::start(&format!("actor {id}"), &a, &run_dir.join(format!("actor-{id}.log")))
     };
     let mut actors = Vec::new();
