@@ -199,7 +199,7 @@ fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
 }
 
 #[test]
-fn a_joined_host_scales_and_a_bridge_killed_on_either_side_starts_again_and_loses_at_most_a_chunk() {
+fn a_joined_host_scales_and_a_bridge_killed_on_either_side_starts_again_and_loses_nothing() {
     let _cores = common::beside();
     let (dir, child, join) =
         run_with_a_joined_host("join-bridge-kill", &["--minutes", "1.3"], &["--actors", "1", "--host-name", "site-b"]);
@@ -244,8 +244,8 @@ fn a_joined_host_scales_and_a_bridge_killed_on_either_side_starts_again_and_lose
         t["bridge"]["pid"].as_i64().is_some_and(|p| p as i32 != listen) && sending(chunks(&s) + 5)(t)
     });
     // A chunk the actor had handed the joined host's bridge in the moments before the SIGKILL,
-    // and the bridge had not yet written to its spool, dies with it (1 run in 6 lost one).
-    let (_, joined) = both_end_clean(&dir, child, join, 1);
+    // not yet in its spool, goes again from the actor's copy once the new bridge connects.
+    let (_, joined) = both_end_clean(&dir, child, join, 0);
     assert!(joined["restarts"].as_u64().unwrap() >= 2, "its bridge started again after each kill: {joined}");
 }
 

@@ -33,8 +33,9 @@ use sitecrew_ipc_schema::rollout::RolloutArraysMut;
 use sitecrew_ipc_schema::stats::{END_COLLISION, END_DONE, END_TIMEOUT};
 use sitecrew_ipc_schema::unix_ns;
 use sitecrew_ipc_schema::{
-    Command, ControlSubscriber, EpisodePublisher, EpisodeStat, IpcContext, IpcError, MAX_ROBOTS, MAX_TERMS, ModelDims,
-    RolloutDims, RolloutPublisher, StatusPublisher, Tensor, WeightsSample, WeightsSubscriber, status,
+    ChunkHeader, Command, ControlSubscriber, EpisodePublisher, EpisodeStat, IpcContext, IpcError, MAX_ROBOTS,
+    MAX_TERMS, ModelDims, RolloutDims, RolloutPublisher, StatusPublisher, Tensor, WeightsSample, WeightsSubscriber,
+    status,
 };
 
 use crate::kernel::{self, KernelError, Scratch};
@@ -83,6 +84,11 @@ pub struct ActorArgs {
     /// Write, when stopped, when each weights version first acted to this file (`bench swap`).
     #[arg(long, hide = true)]
     pub swap_log: Option<std::path::PathBuf>,
+    /// Keep a copy of each chunk in flight and send it again when the learner's end of the bus
+    /// connects anew before taking it (`sitecrew join` asks for it: there the end is a bridge,
+    /// and one killed may have held the chunk; the learner drops a copy it already had).
+    #[arg(long, hide = true)]
+    pub keep_in_flight: bool,
 }
 
 /// What went wrong in an actor.
@@ -130,6 +136,43 @@ pub struct ActorReport {
     /// Times the actor gave up waiting for the learner to take its chunks in flight (a learner
     /// that died, or one slower than [`IN_FLIGHT_PATIENCE`]) and filled the next one anyway.
     pub flow_timeouts: u64,
+    /// Chunks sent again (`--keep-in-flight`).
+    pub resent: u64,
+}
+
+/// The chunks in flight an actor keeps with `--keep-in-flight`: the last `cap` sent, each as it
+/// went out, oldest first.
+struct InFlightCopies {
+    cap: usize,
+    chunks: std::collections::VecDeque<(ChunkHeader, Vec<f32>)>,
+}
+
+impl InFlightCopies {
+    /// A buffer to copy the next chunk into (the oldest copy's, once `cap` are kept).
+    fn buffer(&mut self) -> Vec<f32> {
+        if self.chunks.len() >= self.cap {
+            self.chunks.pop_front().map(|c| c.1).unwrap_or_default()
+        } else {
+            Vec::new()
+        }
+    }
+
+    /// Sends again, oldest first, the copies of chunks the publisher wrote off (`written_off`).
+    fn resend(
+        &self,
+        written_off: Option<std::ops::Range<u64>>,
+        mut send: impl FnMut(&ChunkHeader, &[f32]) -> Result<usize, IpcError>,
+        report: &mut ActorReport,
+    ) -> Result<(), IpcError> {
+        let Some(range) = written_off else { return Ok(()) };
+        for (header, payload) in self.chunks.iter().filter(|c| range.contains(&c.0.seq)) {
+            if send(header, payload)? > 0 {
+                report.resent += 1;
+                tracing::info!(seq = header.seq, "sent a chunk again that the learner's end may have lost");
+            }
+        }
+        Ok(())
+    }
 }
 
 /// How long an actor waits for the learner to take its chunks in flight before it fills the next
@@ -140,12 +183,13 @@ impl ActorReport {
     /// One JSON line for the actor's log: what it sent, for the run's accounting.
     pub fn json(&self, args: &ActorArgs) -> String {
         format!(
-            "{{\"actor\":{},\"incarnation\":{},\"chunks_sent\":{},\"undelivered\":{},\"flow_timeouts\":{},\"steps\":{},\"episodes\":{},\"swaps\":{}}}",
+            "{{\"actor\":{},\"incarnation\":{},\"chunks_sent\":{},\"undelivered\":{},\"flow_timeouts\":{},\"resent\":{},\"steps\":{},\"episodes\":{},\"swaps\":{}}}",
             args.actor_id,
             args.incarnation,
             self.chunks,
             self.undelivered,
             self.flow_timeouts,
+            self.resent,
             self.steps,
             self.episodes,
             self.swaps
@@ -294,6 +338,8 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         log: args.swap_log.as_ref().map(|_| Vec::with_capacity(1 << 14)),
     };
     let mut report = ActorReport::default();
+    let mut kept =
+        args.keep_in_flight.then(|| InFlightCopies { cap: args.chunks_in_flight as usize, chunks: Default::default() });
     let mut paused = false;
     let mut acting_s = 0.0;
     loop {
@@ -332,6 +378,10 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         if stop {
             break;
         }
+        if let Some(kept) = &kept {
+            let written_off = rollouts.take_written_off()?;
+            kept.resend(written_off, |h, p| rollouts.resend(h, p), &mut report)?;
+        }
         let chunk_start = Instant::now();
         let mut chunk = rollouts.loan_for_overwrite()?;
         stepper.fill(&mut chunk.arrays_mut(), &mut acting)?;
@@ -354,7 +404,20 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         if stop {
             break;
         }
-        if chunk.send()? == 0 {
+        // Copies of chunks a new end of the bus wrote off go before this one.
+        let mut copy = None;
+        if let Some(kept) = kept.as_mut() {
+            let written_off = chunk.take_written_off()?;
+            kept.resend(written_off, |h, p| chunk.resend(h, p), &mut report)?;
+            copy = Some(kept.buffer());
+        }
+        let (receivers, header) = chunk.send_keeping(copy.as_mut())?;
+        if let (Some(kept), Some(copy)) = (kept.as_mut(), copy)
+            && receivers > 0
+        {
+            kept.chunks.push_back((header, copy));
+        }
+        if receivers == 0 {
             report.undelivered += 1;
             tracing::warn!(actor = args.actor_id, "a chunk reached no learner (it went away during the send)");
         } else {

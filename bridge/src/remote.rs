@@ -208,6 +208,12 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
             break End::RunEnded;
         }
         let mut busy = false;
+        // The window grows with the host's actors (`scale --host`): each may have its chunks in
+        // flight, as on the learner's bus.
+        let window = window.max(rollouts.publishers() as u64 * args.info.chunks_in_flight.max(1));
+        if spool.capacity() < 2 * window as usize {
+            spool.grow(2 * window as usize)?;
+        }
         // Take every chunk off this host's bus at once (the actors wait for the learner to take
         // it, as they wait for a local learner); the spool's room is only a guard.
         let room = (spool.len() as u64) < 2 * window;

@@ -103,6 +103,26 @@ impl Spool {
         self.held.is_empty()
     }
 
+    /// Slots, held and free.
+    pub fn capacity(&self) -> usize {
+        self.held.len() + self.free.len()
+    }
+
+    /// Grows the spool to `slots` slots (a host scaled up): new slots at the end of the file,
+    /// the frames held where they are. The file is longer before its header says so, so a
+    /// process killed in between leaves a file that reads as the old one or as the new one.
+    pub fn grow(&mut self, slots: usize) -> Result<()> {
+        let (old, new) = (self.capacity() as u64, slots as u64);
+        if new <= old {
+            return Ok(());
+        }
+        let io = |e: std::io::Error| BridgeError::Io(format!("grow {}: {e}", self.path.display()));
+        self.file.set_len(FILE_HEADER + new * (SLOT_HEADER + self.slot_len)).map_err(io)?;
+        self.file.write_all_at(&new.to_le_bytes(), 16).map_err(io)?;
+        self.free.extend((old..new).rev());
+        Ok(())
+    }
+
     /// Keeps a copy of `frame` until [`Spool::settle`] frees it and hands back its `owner`.
     pub fn push(&mut self, frame: &[u8], owner: Owner) -> Result<()> {
         let Some(slot) = self.free.pop() else {
@@ -214,6 +234,27 @@ mod tests {
         assert_eq!(left, vec![b"two".to_vec(), b"three".to_vec(), b"four".to_vec()]);
         assert_eq!(s.len(), 3, "they stay held until settled");
         assert!(s.settle(3).unwrap().is_empty(), "a predecessor's frames have no owner here");
+        drop(s);
+        std::fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn a_grown_spool_keeps_what_it_held_and_takes_more() {
+        let path = temp("grow");
+        let (mut s, _) = Spool::open(&path, 8, 2).unwrap();
+        s.push(b"one", None).unwrap();
+        s.push(b"two", None).unwrap();
+        assert!(s.push(b"three", None).is_err(), "two slots");
+        s.grow(4).unwrap();
+        assert_eq!(s.capacity(), 4);
+        s.push(b"three", None).unwrap();
+        s.push(b"four", None).unwrap();
+        s.grow(3).unwrap();
+        assert_eq!(s.capacity(), 4, "it never shrinks");
+        std::mem::forget(s);
+        let (s, left) = Spool::open(&path, 8, 2).unwrap();
+        assert_eq!(left, vec![b"one".to_vec(), b"two".to_vec(), b"three".to_vec(), b"four".to_vec()]);
+        assert_eq!(s.capacity(), 4);
         drop(s);
         std::fs::remove_file(&path).unwrap();
     }

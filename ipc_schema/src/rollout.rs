@@ -611,6 +611,9 @@ pub struct RolloutPublisher {
     taken_acks: u64,
     /// A subscriber connected anew since [`Self::settled_forwards`] last ran.
     reconnected: bool,
+    /// The seqs written off when a subscriber connected anew, not yet asked for
+    /// ([`Self::take_written_off`]).
+    written_off: Option<Range<u64>>,
     _ack_service: AckFactory,
 }
 
@@ -644,7 +647,8 @@ impl RolloutPublisher {
             } else {
                 BackpressureStrategy::DiscardData
             })
-            .max_loaned_samples(1)
+            // A chunk being filled, and one sent again meanwhile (`resend`).
+            .max_loaned_samples(2)
             .create()
             .map_err(|e| IpcError::ipc(format!("create a publisher on {}", ctx.service_name(Channel::Rollouts)), e))?;
         let wake = Wake::new(ctx, Channel::RolloutsReady)?;
@@ -673,6 +677,7 @@ impl RolloutPublisher {
             forwarded_in_flight: 0,
             taken_acks: 0,
             reconnected: false,
+            written_off: None,
             _ack_service: ack_service,
         })
     }
@@ -705,6 +710,10 @@ impl RolloutPublisher {
                 self.settled = self.settled.max(ack.seq.saturating_add(1).min(self.next_seq));
                 self.taken_acks += 1;
             } else if self.acked_by.insert(join(ack.subscriber_lo, ack.subscriber_hi)) {
+                if self.settled < self.next_seq {
+                    let from = self.written_off.take().map_or(self.settled, |r| r.start.min(self.settled));
+                    self.written_off = Some(from..self.next_seq);
+                }
                 self.settled = self.next_seq;
                 self.reconnected = true;
             }
@@ -723,6 +732,35 @@ impl RolloutPublisher {
         self.taken_acks = 0;
         self.reconnected = false;
         Ok(n)
+    }
+
+    /// The seqs of chunks that were in flight when a subscriber connected anew (a restarted
+    /// learner or bridge) and were written off then, since the last call: the last subscriber
+    /// may have died holding them. A sender that kept copies can send them again
+    /// ([`Self::resend`]).
+    pub fn take_written_off(&mut self) -> Result<Option<Range<u64>>> {
+        self.drain_acks()?;
+        Ok(self.written_off.take())
+    }
+
+    /// Sends again a chunk this publisher sent before (`header` as it went out, its payload
+    /// copied then, see [`RolloutChunkMut::send_keeping`]); the sequence does not move. Returns
+    /// how many subscribers got it.
+    pub fn resend(&mut self, header: &ChunkHeader, payload: &[f32]) -> Result<usize> {
+        self.layout.validate(self.template.schema_version, header, payload.len())?;
+        let sample = self
+            .publisher
+            .loan_slice_uninit(self.layout.len())
+            .map_err(|e| IpcError::ipc("loan a rollout chunk", e))?;
+        // SAFETY: as in `loan_for_overwrite`: mapped, zero-filled shared memory only ever
+        // written with f32 values.
+        let mut sample = unsafe { sample.assume_init() };
+        sample.payload_mut().copy_from_slice(payload);
+        *sample.user_header_mut() = *header;
+        let receivers =
+            sample.send().map_err(|e| IpcError::ipc(format!("send rollout chunk {} again", header.seq), e))?;
+        self.wake.notify()?;
+        Ok(receivers)
     }
 
     /// Chunks sent that no subscriber has taken out of its buffer yet.
@@ -890,6 +928,16 @@ impl RolloutChunkMut<'_> {
         self.owner.connected_subscribers()
     }
 
+    /// [`RolloutPublisher::take_written_off`], while holding this chunk.
+    pub fn take_written_off(&mut self) -> Result<Option<Range<u64>>> {
+        self.owner.take_written_off()
+    }
+
+    /// [`RolloutPublisher::resend`], while holding this chunk (it goes before this one).
+    pub fn resend(&mut self, header: &ChunkHeader, payload: &[f32]) -> Result<usize> {
+        self.owner.resend(header, payload)
+    }
+
     /// Waits for `n` connected subscribers, as [`RolloutPublisher::wait_for_subscribers`] does,
     /// holding this chunk meanwhile: a chunk filled while the learner was away is sent to the
     /// next one.
@@ -902,20 +950,32 @@ impl RolloutChunkMut<'_> {
     /// the learner, and returns how many subscribers got it. A chunk that reached nobody (the
     /// learner went away while `send` waited for room) uses no sequence number: the next chunk
     /// takes it, so the learner's sequence shows no gap for what it never received.
-    pub fn send(mut self) -> Result<usize> {
+    pub fn send(self) -> Result<usize> {
+        self.send_keeping(None).map(|(receivers, _)| receivers)
+    }
+
+    /// [`Self::send`], and with `copy` a copy of the payload kept in it (its allocation reused)
+    /// before the chunk goes; returns the header as sent too. With both, the chunk can be sent
+    /// again ([`RolloutPublisher::resend`]).
+    pub fn send_keeping(mut self, copy: Option<&mut Vec<f32>>) -> Result<(usize, ChunkHeader)> {
+        if let Some(copy) = copy {
+            copy.clear();
+            copy.extend_from_slice(self.sample.payload());
+        }
         let layout = self.owner.layout;
         let versions = &self.sample.payload()[layout.range(Field::PolicyVersion)];
         let (lo, hi) = versions.iter().fold((u64::MAX, 0u64), |(lo, hi), &v| (lo.min(v as u64), hi.max(v as u64)));
         let header = self.sample.user_header_mut();
         header.policy_version_min = lo;
         header.policy_version_max = hi;
+        let sent = *header;
         let seq = header.seq;
         let receivers = self.sample.send().map_err(|e| IpcError::ipc(format!("send rollout chunk {seq}"), e))?;
         if receivers > 0 {
             self.owner.next_seq = seq + 1;
         }
         self.owner.wake.notify()?;
-        Ok(receivers)
+        Ok((receivers, sent))
     }
 }
 

@@ -182,6 +182,45 @@ fn chunks_in_flight_count_down_as_the_subscriber_takes_them() {
     assert_clean(&run);
 }
 
+/// A bridge killed after it took a chunk off the bus and before it passed it on: the deferred
+/// `Taken` ack never comes, the next subscriber's connection writes the chunk off, and the copy
+/// the sender kept goes to it again with the same seq and payload.
+#[test]
+fn a_chunk_written_off_by_a_new_subscriber_is_sent_again_from_its_copy() {
+    let run = run_id("resend");
+    let ctx = IpcContext::new(&run).unwrap();
+    let bridge = RolloutSubscriber::new(&ctx, dims(), 4).unwrap();
+    bridge.defer_taken_acks();
+    let mut publisher = RolloutPublisher::new(&ctx, dims(), 1000, 0).unwrap();
+    bridge.connect().unwrap();
+    publisher.wait_for_subscribers(1, Duration::from_secs(5)).unwrap();
+    let mut chunk = publisher.loan().unwrap();
+    for (i, x) in chunk.payload_mut().iter_mut().enumerate() {
+        *x = pattern(0, i);
+    }
+    let mut copy = Vec::new();
+    let (receivers, header) = chunk.send_keeping(Some(&mut copy)).unwrap();
+    assert_eq!((receivers, header.seq), (1, 0));
+    assert_eq!(copy.len(), publisher.layout().len());
+    let taken = bridge.receive().unwrap().expect("the chunk");
+    assert_eq!(taken.header().seq, 0);
+    assert_eq!(publisher.take_written_off().unwrap(), None, "nothing written off while the bridge lives");
+    drop((taken, bridge));
+    let next = RolloutSubscriber::new(&ctx, dims(), 4).unwrap();
+    next.connect().unwrap();
+    publisher.wait_for_subscribers(1, Duration::from_secs(5)).unwrap();
+    assert_eq!(publisher.take_written_off().unwrap(), Some(0..1));
+    assert_eq!(publisher.take_written_off().unwrap(), None, "told once");
+    assert_eq!(publisher.resend(&header, &copy).unwrap(), 1);
+    let again = next.receive().unwrap().expect("the chunk again");
+    assert_eq!((again.header().actor_id, again.header().seq), (1000, 0));
+    assert!(again.payload().iter().enumerate().all(|(i, &x)| x == pattern(0, i)));
+    // The sequence goes on where it was.
+    assert_eq!(publisher.next_seq(), 1);
+    drop((again, next, publisher, ctx));
+    assert_clean(&run);
+}
+
 #[test]
 fn lossy_mode_loses_chunks_and_the_tracker_sees_it() {
     let run = run_id("lossy");

@@ -243,7 +243,8 @@ pub fn join(args: JoinArgs) -> Result<()> {
     let scenario_arg = scenario_path.display().to_string();
     let actor_cmd = |id: u32, incarnation: u32| -> Result<Child> {
         let mut a = spawn::actor_args(&shape, id, &scenario_arg);
-        a.extend(["--incarnation".into(), s(&incarnation)]);
+        // A chunk the bridge held when it was killed goes again to the next one.
+        a.extend(["--incarnation".into(), s(&incarnation), "--keep-in-flight".into()]);
         if let Some(dir) = &args.swap_logs {
             a.extend(["--swap-log".into(), dir.join(format!("swap-{id}.json")).display().to_string()]);
         }
