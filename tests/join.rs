@@ -225,7 +225,11 @@ fn a_joined_host_scales_and_a_bridge_killed_on_either_side_starts_again_and_lose
     assert!(ok && out.contains("now 1"), "{out}{err}");
     let (ok, _, err) = common::sitecrew(&["scale", "--run", run_dir, "--host", "nowhere", "--actors", "1"]);
     assert!(!ok && err.contains("no host nowhere") && err.contains("1 site-b"), "{err}");
-    let s = common::wait_status(&dir, 60.0, "one actor on the joined host again", running(1));
+    common::wait_status(&dir, 60.0, "one actor on the joined host again", running(1));
+    // The one scaled away said it was stopping, and is shown stopped once it went quiet.
+    let s = common::wait_status(&dir, 60.0, "the actor scaled away stopped", |s| {
+        running(1)(s) && s["remote_actors"].as_array().is_some_and(|a| a.iter().any(|a| a["state"] == "stopped"))
+    });
     let run = s["run"].as_str().unwrap().to_string();
     let chunks = |s: &serde_json::Value| {
         s["remote_actors"].as_array().and_then(|a| a.iter().filter_map(|a| a["chunks"].as_u64()).max()).unwrap_or(0)

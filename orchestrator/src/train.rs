@@ -965,12 +965,14 @@ impl Supervisor {
     }
 }
 
-/// A joined host's actor in `status.json`: what its last heartbeat said ("silent" when none came
-/// for 5 s).
+/// A joined host's actor in `status.json`: what its last heartbeat said; when none came for 5 s,
+/// "stopped" if the last said it was stopping (scaled away, or the host ended), else "silent".
 fn remote_json(id: u32, b: &Heartbeat, at: Instant) -> Value {
     let age = at.elapsed();
+    let quiet = age > Duration::from_secs(5);
     let state = match b.state {
-        _ if age > Duration::from_secs(5) => "silent",
+        status::STATE_STOPPING if quiet => "stopped",
+        _ if quiet => "silent",
         status::STATE_RUNNING => "running",
         status::STATE_PAUSED => "paused",
         status::STATE_STOPPING => "stopping",
