@@ -157,6 +157,11 @@ impl InFlightCopies {
         }
     }
 
+    /// Keeps the copy of a chunk just sent.
+    fn keep(&mut self, header: ChunkHeader, payload: Vec<f32>) {
+        self.chunks.push_back((header, payload));
+    }
+
     /// Sends again, oldest first, the copies of chunks the publisher wrote off (`written_off`).
     fn resend(
         &self,
@@ -378,10 +383,6 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         if stop {
             break;
         }
-        if let Some(kept) = &kept {
-            let written_off = rollouts.take_written_off()?;
-            kept.resend(written_off, |h, p| rollouts.resend(h, p), &mut report)?;
-        }
         let chunk_start = Instant::now();
         let mut chunk = rollouts.loan_for_overwrite()?;
         stepper.fill(&mut chunk.arrays_mut(), &mut acting)?;
@@ -404,7 +405,8 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         if stop {
             break;
         }
-        // Copies of chunks a new end of the bus wrote off go before this one.
+        // Copies of chunks a new end of the bus wrote off (whenever it connected) go before
+        // this one.
         let mut copy = None;
         if let Some(kept) = kept.as_mut() {
             let written_off = chunk.take_written_off()?;
@@ -415,7 +417,7 @@ pub fn run(args: &ActorArgs) -> Result<ActorReport, ActorError> {
         if let (Some(kept), Some(copy)) = (kept.as_mut(), copy)
             && receivers > 0
         {
-            kept.chunks.push_back((header, copy));
+            kept.keep(header, copy);
         }
         if receivers == 0 {
             report.undelivered += 1;

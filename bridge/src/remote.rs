@@ -78,11 +78,11 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
     let mut control = ControlPublisher::new(&ctx)?;
     let status = StatusSubscriber::new(&ctx)?;
 
-    let window = args.window.max(1);
+    let join_window = args.window.max(1);
     // What a predecessor sent and the learner had not taken when it ended: sent again first.
     let frame_len = size_of::<sitecrew_ipc_schema::ChunkHeader>() + rollouts.layout().bytes();
     // Room for what a predecessor left and a window of new chunks.
-    let (mut spool, left) = Spool::open(&spool::path(&args.local_run)?, frame_len, 2 * window as usize)?;
+    let (mut spool, left) = Spool::open(&spool::path(&args.local_run)?, frame_len, 2 * join_window as usize)?;
     // The actors' flow control reaches the learner: a chunk counts as taken when the learner has
     // taken it, so it never waits in this bridge's buffer (where a killed bridge would lose it).
     rollouts.defer_taken_acks();
@@ -210,10 +210,8 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         let mut busy = false;
         // The window grows with the host's actors (`scale --host`): each may have its chunks in
         // flight, as on the learner's bus.
-        let window = window.max(rollouts.publishers() as u64 * args.info.chunks_in_flight.max(1));
-        if spool.capacity() < 2 * window as usize {
-            spool.grow(2 * window as usize)?;
-        }
+        let window = join_window.max(rollouts.publishers() as u64 * args.info.chunks_in_flight.max(1));
+        spool.grow(2 * window as usize)?;
         // Take every chunk off this host's bus at once (the actors wait for the learner to take
         // it, as they wait for a local learner); the spool's room is only a guard.
         let room = (spool.len() as u64) < 2 * window;

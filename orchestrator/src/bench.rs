@@ -438,24 +438,10 @@ impl Bus {
     /// machines: the learner's side of the bridge (`sitecrew bridge listen` on a free loopback
     /// port, with a fresh run key) and `sitecrew join` with `b.actors` actors on a bus of its own.
     fn join_host(&mut self, b: &BusArgs, model: ModelDims, rdims: RolloutDims, join_args: &[String]) -> Result<()> {
-        use sitecrew_bridge::handshake::RunInfo;
         let key_file = self.dir.join("run.key");
         sitecrew_bridge::key::RunKey::generate()?.write(&key_file)?;
-        let (m, r) = RunInfo::shapes(model, rdims);
-        let info = RunInfo {
-            run_id: self.run_id.clone(),
-            host: 0,
-            actor_id_base: 0,
-            scenario_origin: b.scenario.clone(),
-            scenario_toml: crate::join::scenario_toml(&b.scenario)?,
-            steps: rdims.steps,
-            envs: rdims.envs,
-            hidden: model.hidden,
-            seed: b.seed,
-            chunks_in_flight: b.chunks_in_flight,
-            model: m,
-            rollout: r,
-        };
+        let shape = RunShape { run_id: &self.run_id, model, rdims, seed: b.seed, chunks_in_flight: b.chunks_in_flight };
+        let info = crate::join::run_info(&shape, &b.scenario)?;
         let info_path = self.dir.join("bridge.json");
         std::fs::write(&info_path, serde_json::to_string_pretty(&info)?)
             .with_context(|| format!("cannot write {}", info_path.display()))?;
@@ -527,16 +513,7 @@ impl Bus {
 
     /// Sleeps `d`, keeping the control connections up to date and watching the processes.
     fn sleep(&mut self, d: Duration) -> Result<()> {
-        let end = Instant::now() + d;
-        loop {
-            self.check_alive()?;
-            self.control()?.update_connections()?;
-            let left = end.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                return Ok(());
-            }
-            std::thread::sleep(left.min(Duration::from_millis(20)));
-        }
+        sleep_all(&mut [self], d)
     }
 
     /// Stops the actors, then the sink (which takes in their last chunks), and reads its report.
@@ -866,13 +843,13 @@ fn bench_collect(args: CollectBenchArgs) -> Result<()> {
     let (mut ipc_rates, mut ipc_cpu) = (Vec::new(), Vec::new());
     let sink_share = ipc_spans.iter().map(|s| s.4).sum::<u64>() as f64
         / ipc_spans.iter().map(|s| s.3 + s.4).sum::<u64>().max(1) as f64;
+    let actors: Vec<u64> = (0..args.bus.actors as u64).collect();
     for (w, &(from, to, settled, actors_ns, sink_ns)) in ipc_spans.iter().enumerate() {
         let cpu_ns = actors_ns + sink_ns;
         // Actors start fresh chunks on resume and finish the one in hand after the pause: the
         // CPU of the span went into the chunks that arrived in it.
         let all = sink.arrivals.iter().filter(|x| (from..=settled).contains(&x.2)).count();
         ipc_cpu.push(all as f64 * per_chunk / (cpu_ns as f64 * 1e-9));
-        let actors: Vec<u64> = (0..args.bus.actors as u64).collect();
         let rate =
             window_rate(&sink.arrivals, &actors, (from, to), per_chunk).with_context(|| format!("IPC window {w}"))?;
         ipc_rates.push(rate);

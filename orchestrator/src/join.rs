@@ -386,35 +386,31 @@ pub fn join(args: JoinArgs) -> Result<()> {
     Ok(())
 }
 
-/// The run's description for joiners, from what `train` runs with.
 /// The TOML text of a scenario given as `train --scenario` takes it: an embedded name or a file.
-pub fn scenario_toml(origin: &str) -> Result<String> {
+fn scenario_toml(origin: &str) -> Result<String> {
     match sitecrew_env::config::EMBEDDED.iter().find(|(n, _)| *n == origin) {
         Some((_, text)) => Ok(text.to_string()),
         None => std::fs::read_to_string(origin).with_context(|| format!("cannot read the scenario {origin}")),
     }
 }
 
-pub fn run_info(
-    run_id: &str,
-    cfg: &crate::config::TrainConfig,
-    scenario_toml: String,
-    model: sitecrew_ipc_schema::ModelDims,
-    rdims: sitecrew_ipc_schema::RolloutDims,
-) -> RunInfo {
+/// The run's description for joiners: the shape its processes run with and its scenario (an
+/// embedded name or a file, sent as its text).
+pub fn run_info(shape: &RunShape, scenario: &str) -> Result<RunInfo> {
+    let (model, rdims) = (shape.model, shape.rdims);
     let (m, r) = RunInfo::shapes(model, rdims);
-    RunInfo {
-        run_id: run_id.to_string(),
+    Ok(RunInfo {
+        run_id: shape.run_id.to_string(),
         host: 0,
         actor_id_base: 0,
-        scenario_origin: cfg.scenario.clone(),
-        scenario_toml,
+        scenario_origin: scenario.to_string(),
+        scenario_toml: scenario_toml(scenario)?,
         steps: rdims.steps,
         envs: rdims.envs,
         hidden: model.hidden,
-        seed: cfg.seed,
-        chunks_in_flight: cfg.chunks_in_flight,
+        seed: shape.seed,
+        chunks_in_flight: shape.chunks_in_flight,
         model: m,
         rollout: r,
-    }
+    })
 }

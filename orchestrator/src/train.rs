@@ -473,8 +473,7 @@ impl Supervisor {
             RunKey::generate()?.write(&key_file)?;
         }
         RunKey::read(&key_file)?;
-        let scenario_toml = crate::join::scenario_toml(&self.cfg.scenario)?;
-        let info = crate::join::run_info(&self.run_id, &self.cfg, scenario_toml, self.model, self.rdims);
+        let info = crate::join::run_info(&self.shape(), &self.cfg.scenario)?;
         let info_path = self.run_dir.join("bridge.json");
         write_atomic(&info_path, serde_json::to_string_pretty(&info)?.as_bytes())?;
         let abs = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf()).display().to_string();
