@@ -360,7 +360,8 @@ pub struct RewardWeights {
     /// e: idle fraction tolerated before r_idle starts (r_idle).
     #[serde(default = "defaults::idle_threshold")]
     pub idle_threshold: f32,
-    /// r^h: weight w of the potential Φ = −w·(path distance to the current goal), per metre.
+    /// r^h: weight w of the potential Φ = −w·(a robot's share of the path its role has left to
+    /// drive), per metre.
     #[serde(default = "defaults::progress")]
     pub progress: f32,
     /// r^o: penalty per step of moving toward a goal that another robot also heads for.

@@ -8,10 +8,11 @@
 //! second until the episode ends and `r_travel` per metre driven. Each step reports every term
 //! per robot in a [`RewardTerms`], in the order of [`TERM_NAMES`].
 //!
-//! r^h is potential-based shaping (Ng, Harada & Russell 1999): Φ = −w·(the path the robot has
-//! left to drive for the work in front of it: to its current goal and through the legs after
-//! it, or, without a task, to the nearest open task of its role), Φ = 0 when no work is left for
-//! it, and every jump included. The term reported (per step, in episode returns, in evaluation)
+//! r^h is potential-based shaping (Ng, Harada & Russell 1999): Φ = −w·(a robot's share of the
+//! path its role has left to drive: through the tasks its robots hold, then through the open
+//! tasks nobody holds in the schedule's order), Φ = 0 when the role's work is done, and every
+//! jump included; the robots of a role share one Φ, so finishing a task or taking the next one
+//! moves it no more than a path bends. The term reported (per step, in episode returns, in evaluation)
 //! is r^h = Φ(s′) − Φ(s): over an episode that gets the work done it sums to −Φ(start), the same
 //! for every policy from the same start, so it guides without changing which schedule earns the
 //! most; an episode that fails keeps the Φ of the work it left undone, and earns that much less.
@@ -110,9 +111,9 @@ pub fn idle(t_idle: f32, t_total: f32, w: &RewardWeights) -> f32 {
     -w.idle_weight * (t_idle / t_total - w.idle_threshold).max(0.0)
 }
 
-/// Φ of r^h: −w·(path left to drive, metres), 0 when there is none (`None`).
-pub fn potential(goal_distance: Option<f32>, w: &RewardWeights) -> f32 {
-    goal_distance.map_or(0.0, |d| -w.progress * d)
+/// Φ of r^h: −w·(path left to drive, metres).
+pub fn potential(work_left: f32, w: &RewardWeights) -> f32 {
+    -w.progress * work_left
 }
 
 /// r^h = γΦ(s′) − Φ(s) (potentials from [`potential`]): with γ = `shaping_gamma` the reward

@@ -177,6 +177,8 @@ struct EnvState {
     leg_gap: Vec<f32>,
     /// Scratch field for `leg_gap`.
     gap_field: DistanceField,
+    /// Φ of r^h per robot after this step (scratch).
+    phi_next: Vec<f32>,
     /// Scratch for the scan's ray directions.
     rays: Vec<Vector>,
 }
@@ -377,6 +379,7 @@ impl VecEnv {
                 fields: vec![site.grid.new_field(); n],
                 leg_gap: vec![0.0; site.topology.len()],
                 gap_field: site.grid.new_field(),
+                phi_next: vec![0.0; n],
                 rays: vec![Vector::ZERO; site.scanner.rays()],
             })
             .collect();
@@ -635,9 +638,12 @@ fn reset_env(
     }
     env.metrics.clear();
     refresh_candidates(site, env);
-    for i in 0..n {
-        env.robots[i].phi = reward::potential(work_left(site, env, i), &sc.rewards);
+    let mut phi = std::mem::take(&mut env.phi_next);
+    potentials(site, env, &mut phi);
+    for (r, &p) in env.robots.iter_mut().zip(&phi) {
+        r.phi = p;
     }
+    env.phi_next = phi;
     if let Some(tr) = trace {
         *tr = Trace {
             poses: vec![env.robots.iter().map(|r| (r.pos.x, r.pos.y, r.heading)).collect()],
@@ -912,11 +918,12 @@ fn post_step(
     // A failed episode is charged the time it had left: its makespan is the whole duration.
     let time_left = if end == EndReason::Collision { (sc.max_duration_s - env.t).max(0.0) } else { 0.0 };
     let k_terms = N_TERMS;
-    for i in 0..n {
-        // Φ drops to 0 only with the work done. An episode that fails keeps the Φ of where it
-        // failed: were Φ 0 in every terminal state, a crash would pay every robot its whole
-        // remaining potential at once, sooner than driving there would.
-        let phi = reward::potential(work_left(site, env, i), w);
+    // Φ drops to 0 only with the work done. An episode that fails keeps the Φ of where it
+    // failed: were Φ 0 in every terminal state, a crash would pay every robot its whole
+    // remaining potential at once, sooner than driving there would.
+    let mut phis = std::mem::take(&mut env.phi_next);
+    potentials(site, env, &mut phis);
+    for (i, &phi) in phis.iter().enumerate() {
         let r = &mut env.robots[i];
         // Reported (terms, episode returns): Φ(s′) − Φ(s), which telescopes over an episode.
         // Trained on (`reward`): γΦ(s′) − Φ(s), which keeps the best policy of the discounted
@@ -934,6 +941,7 @@ fn post_step(
         out.terms[a * k_terms..(a + 1) * k_terms].copy_from_slice(&terms.as_array());
         env.metrics.add(i, &terms);
     }
+    env.phi_next = phis;
     out.terminated[e] = matches!(end, EndReason::Done | EndReason::Collision) as u8;
     out.truncated[e] = (end == EndReason::Timeout) as u8;
     if let Some(tr) = trace {
@@ -984,26 +992,64 @@ fn finish_leg(site: &Site, env: &mut EnvState, scratch: &mut FieldScratch, i: us
     }
 }
 
-/// The path robot `i` has left to drive for the work in front of it, the distance in Φ of r^h:
-/// with a task, to its current goal and on through the legs after it; without one, straight to
-/// the first goal of the nearest open task of its role that nobody holds and on through its legs
-/// (so taking that task changes Φ only by how much the path bends around obstacles); `None` when
-/// no such task is left.
-fn work_left(site: &Site, env: &EnvState, i: usize) -> Option<f32> {
-    let r = &env.robots[i];
-    match r.task {
-        Some(t) => {
+/// The path the robots of `role` have left to drive for their role's work, the distance in Φ of
+/// r^h: for each task a robot holds, to its current goal and on through the legs after it; then
+/// the open tasks of the role that nobody holds, driven one after the other in the schedule's
+/// order — the first straight from the nearest place a robot of the role is free to start from
+/// (where it stands, or the last goal of the task it holds), each next one straight from where
+/// the one before it ended — and on through their legs. Finishing a task leaves it unchanged,
+/// taking the next one in order changes it only by how much the path bends around obstacles
+/// (and lowers it where another robot of the role is then nearer to the task after); it falls
+/// as the role's robots drive toward their work, and it is 0 when the role's work is done.
+fn work_left(site: &Site, env: &EnvState, role: Role) -> f32 {
+    let tasks = &env.schedule.tasks;
+    let mut held = 0.0;
+    for (r, field) in env.robots.iter().zip(&env.fields).filter(|(r, _)| r.role == role) {
+        if let Some(t) = r.task {
             let after = if r.leg == 0 { env.leg_gap[t] } else { 0.0 };
-            Some(site.grid.field_distance(&env.fields[i], r.pos) + after)
+            held += site.grid.field_distance(field, r.pos) + after;
         }
-        None => env
-            .schedule
-            .tasks
-            .iter()
-            .zip(&env.leg_gap)
-            .filter(|(task, _)| task.status == TaskStatus::Open && task.holders == 0 && task.kind.role() == r.role)
-            .map(|(task, gap)| (task.legs[0] - r.pos).length() + gap)
-            .reduce(f32::min),
+    }
+    // The open tasks nobody holds, driven in the schedule's order: the first from the nearest
+    // place a robot of the role is free to start from (where it stands, or the last goal of the
+    // task it holds), each next one from where the one before it ended.
+    let mut from: Option<Vector> = None;
+    let mut open = 0.0;
+    for (task, gap) in tasks.iter().zip(&env.leg_gap) {
+        if task.status != TaskStatus::Open || task.holders > 0 || task.kind.role() != role {
+            continue;
+        }
+        let start = task.legs[0];
+        open += match from {
+            Some(p) => (start - p).length(),
+            None => env
+                .robots
+                .iter()
+                .filter(|r| r.role == role)
+                .map(|r| match r.task {
+                    Some(t) => tasks[t].legs[tasks[t].n_legs as usize - 1],
+                    None => r.pos,
+                })
+                .map(|p| (start - p).length())
+                .fold(f32::INFINITY, f32::min),
+        } + gap;
+        from = Some(task.legs[task.n_legs as usize - 1]);
+    }
+    held + open
+}
+
+/// Φ of r^h for every robot: each robot's share of its role's [`work_left`].
+fn potentials(site: &Site, env: &EnvState, phi: &mut [f32]) {
+    let w = &site.scenario.rewards;
+    for role in Role::ALL {
+        let members = env.robots.iter().filter(|r| r.role == role).count();
+        if members == 0 {
+            continue;
+        }
+        let share = reward::potential(work_left(site, env, role) / members as f32, w);
+        for (p, _) in phi.iter_mut().zip(&env.robots).filter(|(_, r)| r.role == role) {
+            *p = share;
+        }
     }
 }
 

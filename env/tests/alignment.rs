@@ -8,7 +8,7 @@
 //! best), and to less over one that fails.
 
 use sitecrew_env::policy::{self, Policy, oracle::OraclePolicy};
-use sitecrew_env::vec_env::{Buffers, VecEnv};
+use sitecrew_env::vec_env::{Actions, Buffers, VecEnv};
 use sitecrew_env::{ActionMode, EpisodeMetrics, OnCollision, Role, Scenario, TERM_NAMES};
 
 const SEEDS: std::ops::Range<u64> = 0..200;
@@ -217,6 +217,55 @@ fn returns_rank_the_schedules_on_site_large() {
 #[test]
 fn returns_rank_the_schedules_on_vmas_equal() {
     check("vmas-equal");
+}
+
+/// r^h of each robot at the steps where it finished a task and where it took one, under the
+/// oracle on `seeds` of `scenario_name`.
+fn shaping_at_events(scenario_name: &str, seeds: std::ops::Range<u64>) -> (Vec<f32>, Vec<f32>) {
+    let scenario = Scenario::embedded(scenario_name).expect("embedded scenario");
+    let heading = TERM_NAMES.iter().position(|t| *t == "heading").expect("a heading term");
+    let (mut finished, mut taken) = (Vec::new(), Vec::new());
+    for seed in seeds {
+        let mut env = VecEnv::new(scenario.clone(), 1, seed).expect("env");
+        let d = env.dims();
+        let mut buf = Buffers::new(&d);
+        let (mut choice, mut drive) = (vec![0u32; d.agents()], vec![0f32; d.agents() * d.drive]);
+        env.reset(&mut buf.out()).expect("reset");
+        let mut oracle = OraclePolicy::default();
+        oracle.reset(&env, 0);
+        while !env.finished().contains(&0) {
+            let before: Vec<Option<usize>> = (0..d.n_robots).map(|i| env.robot(0, i).task).collect();
+            oracle.act(&env, &buf, &mut choice, &mut drive);
+            env.step(Actions { choice: &choice, drive: &drive }, &mut buf.out()).expect("step");
+            if env.finished().contains(&0) {
+                break;
+            }
+            for (i, held) in before.iter().enumerate() {
+                let r_h = buf.terms[i * TERM_NAMES.len() + heading];
+                match (held, env.robot(0, i).task) {
+                    (Some(t), now) if now != Some(*t) => finished.push(r_h),
+                    (None, Some(_)) => taken.push(r_h),
+                    _ => {}
+                }
+            }
+        }
+    }
+    (finished, taken)
+}
+
+/// A learner that discounts sees a drop of Φ at once and what it pays back only as far as its
+/// horizon reaches: were finishing a task to cost r^h the next task's path (as it would with Φ
+/// counting one task ahead), arriving would be a loss on a site whose legs are longer than the
+/// horizon. Under the oracle on `site-large` (36 tasks, two robots of each role) neither
+/// finishing a task nor taking the next one may cost the shaping more than a path's bend.
+#[test]
+fn finishing_or_taking_a_task_costs_no_shaping_on_site_large() {
+    let (finished, taken) = shaping_at_events("site-large", 0..3);
+    assert!(finished.len() > 90 && taken.len() > 90, "{} finishes, {} takes", finished.len(), taken.len());
+    let worst = finished.iter().copied().fold(f32::INFINITY, f32::min);
+    assert!(worst > -0.05, "a finish cost r^h {worst}");
+    let mean = taken.iter().sum::<f32>() / taken.len() as f32;
+    assert!(mean > -0.1, "taking a task cost r^h {mean} on average");
 }
 
 #[test]

@@ -64,22 +64,22 @@ fn idle_below_at_and_above_threshold() {
 fn heading_is_a_potential_difference() {
     let w = weights();
     // Φ = −w·d: 0.9 m → −1.8, 0.848 m → −1.696; 0 without a goal.
-    eq(reward::potential(Some(0.9), &w), -1.8);
-    eq(reward::potential(None, &w), 0.0);
+    eq(reward::potential(0.9, &w), -1.8);
+    eq(reward::potential(0.0, &w), 0.0);
     // Reported (γ = 1), 0.9 m → 0.848 m: 2 · 0.052 = 0.104; moving away: −0.104; standing: 0.
-    let (far, near) = (reward::potential(Some(0.9), &w), reward::potential(Some(0.848), &w));
+    let (far, near) = (reward::potential(0.9, &w), reward::potential(0.848, &w));
     eq(reward::heading(far, near, 1.0), 0.104);
     eq(reward::heading(near, far, 1.0), -0.104);
     eq(reward::heading(near, near, 1.0), 0.0);
     // Taking a goal 3 m away costs its potential at once; finishing it gives it back.
     let w1 = RewardWeights { progress: 1.0, ..RewardWeights::default() };
-    eq(reward::heading(0.0, reward::potential(Some(3.0), &w1), 1.0), -3.0);
-    eq(reward::heading(reward::potential(Some(0.1), &w1), 0.0, 1.0), 0.1);
+    eq(reward::heading(0.0, reward::potential(3.0, &w1), 1.0), -3.0);
+    eq(reward::heading(reward::potential(0.1, &w1), 0.0, 1.0), 0.1);
     // Trained on with `shaping_gamma = 0.99` (the default is 1): γΦ(s′) − Φ(s); over any path
     // to the goal its γ-discounted sum is −Φ(start).
     assert_eq!(RewardWeights::default().shaping_gamma, 1.0);
     eq(reward::heading(far, far, 0.99), -0.01 * far);
-    let phis = [far, near, reward::potential(Some(0.4), &w), reward::potential(Some(0.1), &w), 0.0];
+    let phis = [far, near, reward::potential(0.4, &w), reward::potential(0.1, &w), 0.0];
     let discounted: f32 =
         phis.windows(2).enumerate().map(|(t, p)| 0.99f32.powi(t as i32) * reward::heading(p[0], p[1], 0.99)).sum();
     eq(discounted, -far);
