@@ -117,6 +117,9 @@ pub struct PpoConfig {
     /// Samples whose policy version is more than this many updates old are dropped.
     pub max_lag: u64,
     /// Upper bound of the drive's `log_std`, enforced after every Adam step (`None`: unbounded).
+    /// 0 by default (σ ≤ 1, the half-width of the drive's [−1, 1] range): with σ far beyond it a
+    /// policy acts through how often its commands saturate, and the expected executed command
+    /// that the deterministic policy drives drifts away from the policy that was trained.
     pub max_log_std: Option<f32>,
 }
 
@@ -145,7 +148,7 @@ impl Default for PpoConfig {
             value_norm_beta: 0.99999,
             norm_adv: true,
             max_lag: 4,
-            max_log_std: None,
+            max_log_std: Some(0.0),
         }
     }
 }
