@@ -61,7 +61,14 @@ fn oracle_and_greedy_meet_the_bar_on_the_default_site() {
         assert_eq!(v["policy"], policy);
         assert_eq!(v["scenario"], "default");
         assert_eq!(v["episodes"], 100);
-        for key in ["success_rate", "collision_rate", "mean_makespan_s", "mean_distance_m", "logic_violations"] {
+        for key in [
+            "success_rate",
+            "collision_rate",
+            "mean_makespan_s",
+            "mean_distance_m",
+            "logic_violations",
+            "protective_stops",
+        ] {
             assert!(v[key].is_number(), "{policy}: key `{key}` missing in {v}");
         }
     }

@@ -196,7 +196,21 @@ impl OccupancyGrid {
             octile,
             |c| *c == goal,
         )?;
-        // String pulling: from each kept point, jump to the farthest cell still in sight.
+        Some(self.pull_string(from, to, &cells, &|c, _| blocked_extra(c), path))
+    }
+
+    /// String pulling of an A* cell chain from `from` to `to`: from each kept point, jump to the
+    /// farthest point still in sight, a cell of each shortcut checked with `blocked(cell, s)` at
+    /// the distance `s` along the path the shortcut reaches it. Writes the waypoints into `path`
+    /// and returns the length.
+    fn pull_string(
+        &self,
+        from: Vector,
+        to: Vector,
+        cells: &[Cell],
+        blocked: &dyn Fn(Cell, f32) -> bool,
+        path: &mut Vec<Vector>,
+    ) -> f32 {
         let mut pts: Vec<Vector> = Vec::with_capacity(cells.len() + 2);
         pts.push(from);
         pts.extend(cells.iter().skip(1).take(cells.len().saturating_sub(2)).map(|&c| self.center(c)));
@@ -205,14 +219,85 @@ impl OccupancyGrid {
         let mut length = 0.0;
         while i + 1 < pts.len() {
             let mut j = pts.len() - 1;
-            while j > i + 1 && !self.line_of_sight(pts[i], pts[j], blocked_extra) {
+            let (a, so_far) = (pts[i], length);
+            let on_time = |c: Cell| blocked(c, so_far + (self.center(c) - a).length());
+            while j > i + 1 && !self.line_of_sight(a, pts[j], &on_time) {
                 j -= 1;
             }
             length += (pts[j] - pts[i]).length();
             path.push(pts[j]);
             i = j;
         }
-        Some(length)
+        length
+    }
+
+    /// Like [`OccupancyGrid::shortest_path_avoiding`] for obstacles that move: `blocked(cell, s)`
+    /// says whether `cell` is in the way when the path reaches it after `s` metres (a robot
+    /// driving it at a known speed is there at a known time). The search does not wait, so it
+    /// finds a path only where driving straight on gets through.
+    pub fn shortest_path_timed(
+        &self,
+        from: Vector,
+        to: Vector,
+        blocked: &dyn Fn(Cell, f32) -> bool,
+        path: &mut Vec<Vector>,
+    ) -> Option<f32> {
+        path.clear();
+        let start = self.nearest_free(from, &|c| blocked(c, 0.0))?;
+        let goal = self.nearest_free(to, &|_| false)?;
+        let index = |c: Cell| (c.1 * self.nx + c.0) as usize;
+        let straight = (self.res * 1000.0).round() as u32;
+        let diagonal = (self.res * 1000.0 * std::f32::consts::SQRT_2).round() as u32;
+        let octile = |c: Cell| {
+            let dx = (c.0 - goal.0).unsigned_abs();
+            let dy = (c.1 - goal.1).unsigned_abs();
+            let (lo, hi) = (dx.min(dy), dx.max(dy));
+            lo * diagonal + (hi - lo) * straight
+        };
+        let cells = (self.nx * self.ny) as usize;
+        let mut cost = vec![u32::MAX; cells];
+        let mut parent = vec![u32::MAX; cells];
+        let mut heap = BinaryHeap::new();
+        cost[index(start)] = 0;
+        heap.push(Reverse((octile(start), 0u32, index(start) as u32)));
+        let mut reached = false;
+        while let Some(Reverse((_, g, k))) = heap.pop() {
+            if g > cost[k as usize] {
+                continue;
+            }
+            let (x, y) = ((k as i32) % self.nx, (k as i32) / self.nx);
+            if (x, y) == goal {
+                reached = true;
+                break;
+            }
+            for (dx, dy) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+                let c = (x + dx, y + dy);
+                if !self.cell_free(c) {
+                    continue;
+                }
+                if dx != 0 && dy != 0 && !(self.cell_free((x + dx, y)) && self.cell_free((x, y + dy))) {
+                    continue;
+                }
+                let next = g + if dx != 0 && dy != 0 { diagonal } else { straight };
+                if next >= cost[index(c)] || blocked(c, next as f32 / 1000.0) {
+                    continue;
+                }
+                cost[index(c)] = next;
+                parent[index(c)] = k;
+                heap.push(Reverse((next + octile(c), next, index(c) as u32)));
+            }
+        }
+        if !reached {
+            return None;
+        }
+        let mut chain = vec![goal];
+        let mut k = index(goal);
+        while parent[k] != u32::MAX {
+            k = parent[k] as usize;
+            chain.push(((k as i32) % self.nx, (k as i32) / self.nx));
+        }
+        chain.reverse();
+        Some(self.pull_string(from, to, &chain, blocked, path))
     }
 
     /// A distance field sized for this grid.

@@ -1,7 +1,9 @@
-//! The non-learning baselines on the default scenario.
+//! The non-learning baselines and their planning: the default scenario, paths timed against
+//! moving obstacles, and the oracle where a forklift sweeps a corridor wall to wall.
 
-use sitecrew_env::Scenario;
-use sitecrew_env::policy::{self, Policy, oracle::OraclePolicy};
+use sitecrew_env::config::MovingObstacleConfig;
+use sitecrew_env::policy::{self, Policy, nav::mover_gap, oracle::OraclePolicy};
+use sitecrew_env::{Scenario, Vector};
 
 #[test]
 fn oracle_succeeds_without_collisions_on_seeds_0_to_20() {
@@ -42,4 +44,65 @@ fn every_baseline_runs_an_episode_to_its_end() {
         }
     }
     assert!(policy::baseline("nope", 0).is_none());
+}
+
+#[test]
+fn a_movers_gap_follows_its_outline() {
+    let forklift: MovingObstacleConfig =
+        toml::from_str("size = [1.0, 0.6]\nspeed = 0.4\nwaypoints = [[0.0, 0.0], [0.0, 1.0]]").expect("parses");
+    let up = std::f32::consts::FRAC_PI_2;
+    let c = Vector::new(7.0, 1.0);
+    // Heading up, the box is 0.6 wide in x and 1.0 long in y.
+    assert!((mover_gap(&forklift, c, up, Vector::new(7.5, 1.0)) - 0.2).abs() < 1e-5);
+    assert!((mover_gap(&forklift, c, up, Vector::new(7.0, 2.0)) - 0.5).abs() < 1e-5);
+    assert_eq!(mover_gap(&forklift, c, up, Vector::new(7.1, 1.3)), 0.0);
+    let corner = mover_gap(&forklift, c, up, Vector::new(7.3 + 0.3, 1.5 + 0.4));
+    assert!((corner - 0.5).abs() < 1e-5, "corner gap {corner}");
+    let worker: MovingObstacleConfig =
+        toml::from_str("radius = 0.25\nspeed = 0.3\nwaypoints = [[0.0, 0.0], [1.0, 0.0]]").expect("parses");
+    assert!((mover_gap(&worker, c, 0.0, Vector::new(8.0, 1.0)) - 0.75).abs() < 1e-5);
+}
+
+/// In `docs/sites/corridor.toml` a forklift sweeps a 2.6 m corridor from wall to wall and every
+/// delivery crosses its lane. An oracle that only looks a few seconds ahead steps into the lane,
+/// meets the forklift there and backs off again, forever (it solved none of 50 seeds); one that
+/// crosses only when it gets across before the forklift comes back finishes most of them.
+#[test]
+fn oracle_crosses_a_forklifts_lane_in_the_corridor() {
+    let text = include_str!("../../docs/sites/corridor.toml");
+    let scenario = Scenario::from_toml(text, "docs/sites/corridor.toml").expect("corridor loads");
+    let make = |_: u64| -> Box<dyn Policy + Send> { Box::new(OraclePolicy::default()) };
+    let results = policy::run_episodes(&scenario, 0..16, &make).expect("runs");
+    let solved = results.iter().filter(|m| m.success()).count();
+    let moving: u32 = results.iter().map(|m| m.collisions[3]).sum();
+    let tasks: u32 = results.iter().map(|m| m.tasks_done).sum();
+    let total: u32 = results.iter().map(|m| m.tasks_total).sum();
+    // Measured: 10 of these 16 seeds solved, 69% of the tasks done, 2 contacts with the forklift;
+    // the oracle without timing solved none and did a task or two an episode.
+    assert!(solved >= 6, "solved {solved} of 16 seeds ({tasks} of {total} tasks)");
+    assert!(tasks * 5 >= total * 3, "{tasks} of {total} tasks done");
+    assert!(moving <= 10, "{moving} contacts with the forklift in 16 episodes");
+}
+
+/// A timed path goes around a place only while something is there when the path gets to it.
+#[test]
+fn a_timed_path_avoids_only_what_is_in_the_way_when_it_gets_there() {
+    let scenario = Scenario::embedded("vmas-equal").expect("loads");
+    let site = sitecrew_env::Site::new(scenario).expect("site");
+    let grid = &site.grid;
+    let (from, to) = (Vector::new(0.6, 1.0), Vector::new(3.6, 1.0));
+    let mut plain = Vec::new();
+    let straight = grid.shortest_path(from, to, &mut plain).expect("a path");
+    assert!((straight - 3.0).abs() < 0.05, "straight path {straight} m");
+    let spot = Vector::new(2.1, 1.0);
+    let near = |c| (grid.center(c) - spot).length() < 0.4;
+    // In the way 1.2–1.8 m along: about when the straight path passes the spot (1.5 m along).
+    let mut path = Vec::new();
+    let len =
+        grid.shortest_path_timed(from, to, &|c, s| near(c) && (1.2..1.8).contains(&s), &mut path).expect("a path");
+    assert!(len > straight + 0.1, "timed path {len} m, straight {straight} m");
+    assert!(path.iter().all(|p| (*p - spot).length() > 0.3), "{path:?}");
+    // In the way only long after the path has passed it: the straight path.
+    let len = grid.shortest_path_timed(from, to, &|c, s| near(c) && s > 10.0, &mut path).expect("a path");
+    assert!((len - straight).abs() < 1e-4, "timed path {len} m, straight {straight} m");
 }

@@ -207,6 +207,7 @@ pub fn summarize(policy: &str, scenario: &Scenario, eps: &[EpisodeMetrics]) -> V
         "tasks_done_fraction": mean(eps.iter().map(|m| m.tasks_done as f64 / m.tasks_total.max(1) as f64)),
         "collisions": collisions,
         "logic_violations": eps.iter().map(|m| m.logic_violations() as u64).sum::<u64>(),
+        "protective_stops": eps.iter().map(|m| m.protective_stops as u64).sum::<u64>(),
         "mean_return": mean(eps.iter().map(|m| m.team_return() as f64)),
         "mean_return_ci": mean_ci(&of(&|m| m.team_return() as f64)),
         "mean_return_terms": terms,

@@ -12,6 +12,14 @@ const ROBOT_MARGIN: f32 = 0.12;
 const REPLAN_EVERY: u32 = 5;
 /// Moving obstacles are avoided where they are and at this many points 0.5 m apart ahead.
 const MOVER_LOOKAHEAD_STEPS: usize = 3;
+/// Clearance a planned path keeps from a moving obstacle's outline, beyond the robot radius,
+/// metres.
+const MOVER_PLAN_MARGIN: f32 = 0.06;
+/// A path timed against moving obstacles also holds when the robot gets to each point this much
+/// later than at full speed, seconds.
+const MOVER_LATE_S: f32 = 0.75;
+/// Spacing along a timed path at which the movers' poses are predicted, metres.
+const TIMED_BIN_M: f32 = 0.05;
 
 /// Radius of a moving obstacle's bounding circle.
 pub fn mover_bound(m: &crate::config::MovingObstacleConfig) -> f32 {
@@ -21,12 +29,29 @@ pub fn mover_bound(m: &crate::config::MovingObstacleConfig) -> f32 {
     }
 }
 
+/// Distance from `p` to the outline of moving obstacle `mo` at centre `c` and heading `h` (0
+/// inside it): a box's long side lies along its heading.
+pub fn mover_gap(mo: &crate::config::MovingObstacleConfig, c: Vector, h: f32, p: Vector) -> f32 {
+    let d = p - c;
+    match (mo.size, mo.radius) {
+        (Some([l, w]), _) => {
+            let (s, co) = h.sin_cos();
+            let x = co * d.x + s * d.y;
+            let y = co * d.y - s * d.x;
+            Vector::new((x.abs() - 0.5 * l).max(0.0), (y.abs() - 0.5 * w).max(0.0)).length()
+        }
+        (_, r) => (d.length() - r.unwrap_or(0.0)).max(0.0),
+    }
+}
+
 /// Per-robot paths of one environment.
 #[derive(Debug, Default, Clone)]
 pub struct Navigator {
     paths: Vec<Vec<Vector>>,
     targets: Vec<Option<Vector>>,
     age: Vec<u32>,
+    /// Scratch of a timed plan: each mover's predicted poses.
+    mover_poses: Vec<(Vector, f32)>,
 }
 
 impl Navigator {
@@ -38,6 +63,11 @@ impl Navigator {
         self.targets.resize(n_robots, None);
         self.age.clear();
         self.age.resize(n_robots, 0);
+    }
+
+    /// Robot `i`'s current path: the waypoints still ahead of it (empty without a plan).
+    pub fn path(&self, i: usize) -> &[Vector] {
+        self.paths.get(i).map_or(&[], Vec::as_slice)
     }
 
     /// Drive command `[v, ω]` in [-1, 1] that takes robot `i` of env `e` toward `target`.
@@ -83,12 +113,43 @@ impl Navigator {
             let grid = &site.grid;
             // Discs to keep out of: other robots, and moving obstacles where they are now and
             // along the next metres of their loop.
-            let mut others: Vec<(Vector, f32)> = (0..n)
+            let robots: Vec<(Vector, f32)> = (0..n)
                 .filter(|&j| j != i && avoid_robots)
                 .map(|j| (env.robot(e, j).pos, keep))
                 // A robot at the target is waited for, not planned around.
                 .filter(|(p, _)| (*p - target).length() > keep)
                 .collect();
+            let robots_at = |p: Vector| robots.iter().any(|(o, keep)| (*o - p).length() < *keep);
+            // First a path on which every moving obstacle is out of the way when the robot gets
+            // there at full speed (or a little later); then one around where they are now and
+            // over the next metres of their loops; then one around the static site only.
+            let mover_keep = sc.robot.radius + MOVER_PLAN_MARGIN;
+            // The movers' poses every TIMED_BIN_M metres of the robot's path, up to as far as
+            // twice around the site (no further prediction is worth its cost).
+            let bins = ((2.0 * (sc.site.width + sc.site.height) / TIMED_BIN_M) as usize).max(1);
+            let late = (MOVER_LATE_S * sc.robot.max_speed / TIMED_BIN_M).round() as usize;
+            let poses = &mut self.mover_poses;
+            poses.clear();
+            for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
+                poses.extend(
+                    (0..bins + late)
+                        .map(|k| env.mover_ahead(e, m, mo.speed * (k as f32 * TIMED_BIN_M / sc.robot.max_speed))),
+                );
+            }
+            let poses = &self.mover_poses;
+            let in_time = |c: Cell, s: f32| {
+                let p = grid.center(c);
+                let k = (s / TIMED_BIN_M).round() as usize;
+                robots_at(p)
+                    || (k < bins
+                        && sc.site.moving_obstacles.iter().enumerate().any(|(m, mo)| {
+                            [k, k + late].into_iter().any(|k| {
+                                let (q, h) = poses[m * (bins + late) + k];
+                                mover_gap(mo, q, h, p) < mover_keep
+                            })
+                        }))
+            };
+            let mut others = robots.clone();
             if avoid_robots {
                 for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
                     let bound = mover_bound(mo) + sc.robot.radius + ROBOT_MARGIN;
@@ -102,9 +163,10 @@ impl Navigator {
                 others.iter().any(|(o, keep)| (*o - p).length() < *keep)
             };
             let path = &mut self.paths[i];
-            if grid.shortest_path_avoiding(r.pos, target, &blocked, path).is_none()
-                && grid.shortest_path(r.pos, target, path).is_none()
-            {
+            let timed = avoid_robots
+                && !sc.site.moving_obstacles.is_empty()
+                && grid.shortest_path_timed(r.pos, target, &in_time, path).is_some();
+            if !timed && grid.shortest_path_avoiding(r.pos, target, &blocked, path).is_none() {
                 path.clear();
                 path.push(target);
             }

@@ -7,15 +7,15 @@
 //!   blocked task of its role and waits there, so it starts the moment the task becomes ready.
 //! - **Paths**: A* on the occupancy grid, planned around the other robots and replanned often.
 //! - **Yield**: a robot stops when another robot with priority (serving, or a lower index while
-//!   both move) is close ahead, and waits for a robot serving at its own goal; it waits for a
-//!   moving obstacle to pass when driving on would meet it within the next seconds and standing
-//!   still would not.
+//!   both move) is close ahead, and waits for a robot serving at its own goal. It crosses a
+//!   moving obstacle's lane only when its path gets it across before the obstacle comes by, and
+//!   otherwise waits at the lane's edge; it backs off when the obstacle comes toward it.
 
 use pathfinding::kuhn_munkres::kuhn_munkres_min;
 use pathfinding::matrix::Matrix;
 
 use super::Policy;
-use super::nav::Navigator;
+use super::nav::{Navigator, mover_gap};
 use crate::Vector;
 use crate::config::Role;
 use crate::schedule::TaskStatus;
@@ -28,6 +28,11 @@ const SPOT_MARGIN: f32 = 0.08;
 /// How far ahead a robot checks whether driving on meets a moving obstacle: this many half
 /// seconds.
 const MOVER_HORIZON_STEPS: usize = 6;
+/// How far ahead a robot about to cross a moving obstacle's lane checks that it gets across:
+/// this many half seconds.
+const CROSSING_HORIZON_STEPS: usize = 24;
+/// Clearance a robot keeps from a moving obstacle's outline, beyond its radius, metres.
+const MOVER_MARGIN: f32 = 0.03;
 
 /// Hungarian assignment over task waves, look-ahead positioning, A* paths and yielding.
 #[derive(Default)]
@@ -161,7 +166,7 @@ impl Policy for OraclePolicy {
                 if cmd[0] > 0.0 && must_yield(env, e, i, target) {
                     cmd[0] = 0.0;
                 }
-                if let Some(v) = clear_of_movers(env, e, i, cmd[0]) {
+                if let Some(v) = clear_of_movers(env, e, i, cmd[0], self.nav[e].path(i)) {
                     cmd[0] = v;
                 }
                 for (dst, c) in drive[a * d.drive..(a + 1) * d.drive].iter_mut().zip(cmd) {
@@ -172,10 +177,16 @@ impl Policy for OraclePolicy {
     }
 }
 
-/// A speed command for robot `i` that keeps it out of every moving obstacle's way over the next
-/// seconds, when the commanded `v` (normalized, along its heading) would not: stand still and
-/// let it pass, or, when it is coming this way, back off. `None` keeps `v`.
-fn clear_of_movers(env: &VecEnv, e: usize, i: usize, v: f32) -> Option<f32> {
+/// A speed command for robot `i` that keeps it out of every moving obstacle's way, when the
+/// commanded `v` (normalized, along its heading) would not: `None` keeps `v`.
+///
+/// A moving obstacle's *lane* is the band its outline sweeps along its loop. Driving on is safe
+/// when, along the robot's path at the commanded speed, it keeps clear of every mover for the
+/// next seconds and, where the path enters a lane, until it is out of that lane again: a robot
+/// crosses a lane only when it can get across before the mover comes by, and otherwise waits at
+/// its edge. When standing still is not safe either (the mover is coming this way), it backs off
+/// or drives on, whichever keeps clear.
+fn clear_of_movers(env: &VecEnv, e: usize, i: usize, v: f32, path: &[Vector]) -> Option<f32> {
     let site = env.site();
     let sc = &site.scenario;
     if sc.site.moving_obstacles.is_empty() || sc.action.mode != crate::config::ActionMode::Drive {
@@ -185,21 +196,82 @@ fn clear_of_movers(env: &VecEnv, e: usize, i: usize, v: f32) -> Option<f32> {
     if matches!(me.phase, Phase::Serving(_)) {
         return None;
     }
+    let keep = sc.robot.radius + MOVER_MARGIN;
+    let clash = |m: usize, t: f32, p: Vector| {
+        let (c, h) = env.mover_ahead(e, m, sc.site.moving_obstacles[m].speed * t);
+        mover_gap(&sc.site.moving_obstacles[m], c, h, p) < keep
+    };
+    let in_lane = |m: usize, p: Vector| {
+        let band = sc.site.moving_obstacles[m].bounding_radius() + keep;
+        lane_distance(&site.loops[m].0, p) < band
+    };
     let ahead = Vector::new(me.heading.cos(), me.heading.sin());
-    let meets = |v: f32| {
-        sc.site.moving_obstacles.iter().enumerate().any(|(m, mo)| {
-            let keep = super::nav::mover_bound(mo) + sc.robot.radius + 0.15;
+    // Straight along the heading for the short horizon (standing still, backing off).
+    let meets_straight = |v: f32| {
+        (0..sc.site.moving_obstacles.len()).any(|m| {
             (0..=MOVER_HORIZON_STEPS).any(|k| {
                 let t = 0.5 * k as f32;
-                let me_then = me.pos + ahead * (v * sc.robot.max_speed * t);
-                (env.mover_ahead(e, m, mo.speed * t).0 - me_then).length() < keep
+                clash(m, t, me.pos + ahead * (v * sc.robot.max_speed * t))
             })
         })
     };
-    if !meets(v) {
+    // Along the path, through every lane it enters within the short horizon.
+    let meets_on_path = |v: f32| {
+        let speed = v * sc.robot.max_speed;
+        (0..sc.site.moving_obstacles.len()).any(|m| {
+            let mut entered = false;
+            for k in 0..=CROSSING_HORIZON_STEPS {
+                let t = 0.5 * k as f32;
+                let p = along(me.pos, path, speed * t);
+                let lane = in_lane(m, p);
+                if lane {
+                    entered = true;
+                } else if entered || k > MOVER_HORIZON_STEPS {
+                    // Across the lane, or not in it within the short horizon.
+                    break;
+                }
+                if (lane || k <= MOVER_HORIZON_STEPS) && clash(m, t, p) {
+                    return true;
+                }
+            }
+            false
+        })
+    };
+    if v > 0.0 {
+        if !meets_on_path(v) {
+            return None;
+        }
+    } else if !meets_straight(v) {
         return None;
     }
-    [0.0, -1.0, 1.0].into_iter().find(|&alt| alt != v && !meets(alt))
+    [0.0, -1.0, 1.0].into_iter().find(|&alt| alt != v && !meets_straight(alt))
+}
+
+/// The point `s` metres along `path` from `from` (the path's last point when it is shorter).
+fn along(from: Vector, path: &[Vector], mut s: f32) -> Vector {
+    let mut at = from;
+    for &p in path {
+        let d = (p - at).length();
+        if d >= s && d > 0.0 {
+            return at + (p - at) * (s / d);
+        }
+        s -= d;
+        at = p;
+    }
+    at
+}
+
+/// Distance from `p` to the closed polyline `pts` (a mover's loop).
+fn lane_distance(pts: &[Vector], p: Vector) -> f32 {
+    (0..pts.len())
+        .map(|k| {
+            let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
+            let ab = b - a;
+            let f =
+                if ab.length_squared() > 0.0 { ((p - a).dot(ab) / ab.length_squared()).clamp(0.0, 1.0) } else { 0.0 };
+            (a + ab * f - p).length()
+        })
+        .fold(f32::INFINITY, f32::min)
 }
 
 /// Whether robot `i` should hold still this step to let another robot pass or finish.
