@@ -166,37 +166,38 @@ impl OccupancyGrid {
         path.clear();
         let start = self.nearest_free(from, blocked_extra)?;
         let goal = self.nearest_free(to, blocked_extra)?;
-        let straight = (self.res * 1000.0).round() as u32;
-        let diagonal = (self.res * 1000.0 * std::f32::consts::SQRT_2).round() as u32;
-        let octile = |c: &Cell| {
-            let dx = (c.0 - goal.0).unsigned_abs();
-            let dy = (c.1 - goal.1).unsigned_abs();
-            let (lo, hi) = (dx.min(dy), dx.max(dy));
-            lo * diagonal + (hi - lo) * straight
-        };
         let (cells, _) = astar(
             &start,
-            |&(x, y)| {
-                let mut next: [(Cell, u32); 8] = [((0, 0), 0); 8];
-                let mut n = 0;
-                for (dx, dy) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
-                    let c = (x + dx, y + dy);
-                    if !self.cell_free(c) || blocked_extra(c) {
-                        continue;
-                    }
-                    // No corner cutting: a diagonal step needs both side cells free.
-                    if dx != 0 && dy != 0 && !(self.cell_free((x + dx, y)) && self.cell_free((x, y + dy))) {
-                        continue;
-                    }
-                    next[n] = (c, if dx != 0 && dy != 0 { diagonal } else { straight });
-                    n += 1;
-                }
-                next.into_iter().take(n)
-            },
-            octile,
+            |&c| self.steps(c).filter(|&(c, _)| !blocked_extra(c)),
+            |&c| self.octile(c, goal),
             |c| *c == goal,
         )?;
         Some(self.pull_string(from, to, &cells, &|c, _| blocked_extra(c), path))
+    }
+
+    /// The 8-connected steps out of `c` into free cells with their costs in millimetres; a
+    /// diagonal step needs both side cells free (no corner cutting).
+    fn steps(&self, (x, y): Cell) -> impl Iterator<Item = (Cell, u32)> + '_ {
+        let straight = (self.res * 1000.0).round() as u32;
+        let diagonal = (self.res * 1000.0 * std::f32::consts::SQRT_2).round() as u32;
+        [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)].into_iter().filter_map(
+            move |(dx, dy)| {
+                let c = (x + dx, y + dy);
+                let diag = dx != 0 && dy != 0;
+                let free = self.cell_free(c) && (!diag || (self.cell_free((x + dx, y)) && self.cell_free((x, y + dy))));
+                free.then_some((c, if diag { diagonal } else { straight }))
+            },
+        )
+    }
+
+    /// The octile distance from `c` to `goal` in millimetres: A*'s heuristic on this grid.
+    fn octile(&self, c: Cell, goal: Cell) -> u32 {
+        let straight = (self.res * 1000.0).round() as u32;
+        let diagonal = (self.res * 1000.0 * std::f32::consts::SQRT_2).round() as u32;
+        let dx = (c.0 - goal.0).unsigned_abs();
+        let dy = (c.1 - goal.1).unsigned_abs();
+        let (lo, hi) = (dx.min(dy), dx.max(dy));
+        lo * diagonal + (hi - lo) * straight
     }
 
     /// String pulling of an A* cell chain from `from` to `to`: from each kept point, jump to the
@@ -246,14 +247,7 @@ impl OccupancyGrid {
         let start = self.nearest_free(from, &|c| blocked(c, 0.0))?;
         let goal = self.nearest_free(to, &|_| false)?;
         let index = |c: Cell| (c.1 * self.nx + c.0) as usize;
-        let straight = (self.res * 1000.0).round() as u32;
-        let diagonal = (self.res * 1000.0 * std::f32::consts::SQRT_2).round() as u32;
-        let octile = |c: Cell| {
-            let dx = (c.0 - goal.0).unsigned_abs();
-            let dy = (c.1 - goal.1).unsigned_abs();
-            let (lo, hi) = (dx.min(dy), dx.max(dy));
-            lo * diagonal + (hi - lo) * straight
-        };
+        let octile = |c: Cell| self.octile(c, goal);
         let cells = (self.nx * self.ny) as usize;
         let mut cost = vec![u32::MAX; cells];
         let mut parent = vec![u32::MAX; cells];
@@ -265,20 +259,13 @@ impl OccupancyGrid {
             if g > cost[k as usize] {
                 continue;
             }
-            let (x, y) = ((k as i32) % self.nx, (k as i32) / self.nx);
-            if (x, y) == goal {
+            let here = ((k as i32) % self.nx, (k as i32) / self.nx);
+            if here == goal {
                 reached = true;
                 break;
             }
-            for (dx, dy) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
-                let c = (x + dx, y + dy);
-                if !self.cell_free(c) {
-                    continue;
-                }
-                if dx != 0 && dy != 0 && !(self.cell_free((x + dx, y)) && self.cell_free((x, y + dy))) {
-                    continue;
-                }
-                let next = g + if dx != 0 && dy != 0 { diagonal } else { straight };
+            for (c, step) in self.steps(here) {
+                let next = g + step;
                 if next >= cost[index(c)] || blocked(c, next as f32 / 1000.0) {
                     continue;
                 }

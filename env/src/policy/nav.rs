@@ -128,9 +128,10 @@ impl Navigator {
             // twice around the site (no further prediction is worth its cost).
             let bins = ((2.0 * (sc.site.width + sc.site.height) / TIMED_BIN_M) as usize).max(1);
             let late = (MOVER_LATE_S * sc.robot.max_speed / TIMED_BIN_M).round() as usize;
+            let timed = avoid_robots && !sc.site.moving_obstacles.is_empty();
             let poses = &mut self.mover_poses;
             poses.clear();
-            for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
+            for (m, mo) in sc.site.moving_obstacles.iter().enumerate().filter(|_| timed) {
                 poses.extend(
                     (0..bins + late)
                         .map(|k| env.mover_ahead(e, m, mo.speed * (k as f32 * TIMED_BIN_M / sc.robot.max_speed))),
@@ -163,9 +164,7 @@ impl Navigator {
                 others.iter().any(|(o, keep)| (*o - p).length() < *keep)
             };
             let path = &mut self.paths[i];
-            let timed = avoid_robots
-                && !sc.site.moving_obstacles.is_empty()
-                && grid.shortest_path_timed(r.pos, target, &in_time, path).is_some();
+            let timed = timed && grid.shortest_path_timed(r.pos, target, &in_time, path).is_some();
             if !timed && grid.shortest_path_avoiding(r.pos, target, &blocked, path).is_none() {
                 path.clear();
                 path.push(target);
