@@ -191,6 +191,30 @@ fn bench_train_reports_frames_per_second() {
     assert!(common::leftovers(v["run"].as_str().unwrap()).is_empty(), "{v}");
 }
 
+#[test]
+fn the_gpu_learner_says_what_it_needs() {
+    // This test binary's sitecrew is the default build, without the `wgpu` feature.
+    let dir = temp_dir("device");
+    let run_dir = dir.join("run");
+    for args in [
+        vec!["train", "--device", "wgpu", "--updates", "1", "--run-dir", run_dir.to_str().unwrap()],
+        vec!["bench", "learner", "--device", "wgpu", "--batch", "64", "--runs", "1"],
+    ] {
+        let out = sitecrew(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("--features wgpu"), "sitecrew {args:?}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    let config = dir.join("train.toml");
+    std::fs::write(&config, "[learner]\ndevice = \"cuda\"\n").unwrap();
+    let out = sitecrew(&["train", "--config", config.to_str().unwrap(), "--print-config"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("device") && err.contains("cuda"), "{err}");
+    let printed = ok(&["train", "--print-config", "--device", "wgpu"]);
+    assert!(printed.contains("[learner]") && printed.contains("device = \"wgpu\""), "{printed}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// A checkpoint the learner API writes for `scenario`'s networks (fresh weights, no update).
 fn fresh_checkpoint(scenario: &str, path: &std::path::Path) {
     let s = sitecrew_env::Scenario::load(scenario).unwrap();

@@ -6,6 +6,7 @@
 
 use sitecrew_ipc_schema::ModelDims;
 use sitecrew_learner::bench::bench_update;
+use sitecrew_learner::device::DeviceChoice;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let runs = match std::env::args().nth(1) {
@@ -13,7 +14,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         None => 7,
     };
     let dims = ModelDims { obs: 48, state: 96, hidden: 64, choices: 8, drive: 2 };
-    let r = bench_update(dims, 8192, 10, 4, runs)?;
+    let r = bench_update(dims, 8192, 10, 4, runs, DeviceChoice::Cpu, None)?;
     println!("{}", serde_json::to_string(&r)?);
     Ok(())
 }

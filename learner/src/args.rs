@@ -2,6 +2,7 @@
 //! `sitecrew bench`): the run's id and directory, the network and rollout-chunk dims, the update's
 //! size and budget, and where to resume from.
 
+use crate::device::DeviceChoice;
 use std::path::PathBuf;
 
 use clap::Args;
@@ -92,6 +93,9 @@ pub struct LearnerArgs {
     /// `--anneal-until-unix-ms`.
     #[arg(long)]
     pub anneal_until_samples: Option<u64>,
+    /// The learner's device: `cpu` (burn flex) or `wgpu` (a Vulkan GPU; needs the `wgpu` build).
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
+    pub device: DeviceChoice,
 }
 
 impl LearnerArgs {

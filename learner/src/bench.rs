@@ -1,7 +1,8 @@
 //! The PPO update benchmark (`sitecrew bench learner`, `examples/bench_update.rs`): times
 //! [`Ppo::update`] on synthetic batches of the training shapes.
 //!
-//! It **receives** the network dims and the batch shape (rows, epochs, minibatches, runs) and
+//! It **receives** the network dims, the batch shape (rows, epochs, minibatches, runs) and the
+//! device (with its loss head, or another one to compare) and
 //! **produces** a [`BenchResult`]: median, fastest and slowest wall time of an update, its CPU time,
 //! and the time of each phase of the update.
 
@@ -13,7 +14,8 @@ use serde::{Deserialize, Serialize};
 use sitecrew_ipc_schema::ModelDims;
 
 use crate::LearnerError;
-use crate::ppo::{Batch, Ppo, PpoConfig};
+use crate::device::{self, DeviceChoice};
+use crate::ppo::{Batch, LossHead, Ppo, PpoConfig};
 
 /// What [`bench_update`] measured.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,6 +51,12 @@ pub struct BenchResult {
     pub minibatches: usize,
     /// The network dims.
     pub dims: [u32; 5],
+    /// The device (`cpu`, `wgpu`).
+    pub device: String,
+    /// The adapter behind it (for wgpu: name, type and driver).
+    pub adapter: String,
+    /// The loss head (`host` or `tensor`).
+    pub loss_head: String,
 }
 
 /// CPU seconds used by the whole process so far (0 where the clock is unavailable).
@@ -109,15 +117,23 @@ pub fn synthetic_batch(dims: &ModelDims, steps: usize, envs: usize, seed: u64) -
 
 /// Times [`Ppo::update`] on a synthetic batch of `batch` rows: one warm-up update, then `runs` timed
 /// ones (every sample stamped with the learner's current version, so none is dropped).
+/// The update runs on `device` with its own loss head unless `head` names one. On a GPU the time
+/// of an update includes its end: the statistics read back once per update wait for the device.
+#[allow(clippy::too_many_arguments)]
 pub fn bench_update(
     dims: ModelDims,
     batch: usize,
     epochs: usize,
     minibatches: usize,
     runs: usize,
+    device: DeviceChoice,
+    head: Option<LossHead>,
 ) -> Result<BenchResult, LearnerError> {
     let config = PpoConfig { epochs, minibatches, ..PpoConfig::default() };
-    let mut ppo = Ppo::new(dims, config, 0)?;
+    let mut ppo = Ppo::new_on(dims, config, 0, device)?;
+    if let Some(h) = head {
+        ppo.set_loss_head(h);
+    }
     let envs = 64.min(batch.max(1));
     let mut b = synthetic_batch(&dims, batch / envs, envs, 1);
     let mut times = Vec::with_capacity(runs);
@@ -159,5 +175,11 @@ pub fn bench_update(
         epochs,
         minibatches,
         dims: [dims.obs, dims.state, dims.hidden, dims.choices, dims.drive],
+        device: device.to_string(),
+        adapter: device::describe(device),
+        loss_head: match ppo.loss_head() {
+            LossHead::Host => "host".into(),
+            LossHead::Tensor => "tensor".into(),
+        },
     })
 }

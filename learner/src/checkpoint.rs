@@ -35,17 +35,18 @@ use std::path::{Path, PathBuf};
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::ModuleOptimizer;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 use sitecrew_ipc_schema::{ModelDims, TENSOR_NAMES};
 
 use crate::LearnerError;
+use crate::device::DeviceChoice;
 use crate::gather::Accounting;
 pub use crate::gather::SeqEntry;
 use crate::model::Policy;
-use crate::ppo::{ADAM_BETA_1, ADAM_BETA_2, Ppo, PpoConfig, RNG_SCHEME, ValueNorm};
+use crate::ppo::{ADAM_BETA_1, ADAM_BETA_2, LossHead, Ppo, PpoConfig, RNG_SCHEME, ValueNorm};
 
 /// The `format` metadata value.
 pub const FORMAT: &str = "sitecrew-checkpoint";
@@ -793,6 +794,12 @@ impl Ppo {
     /// checkpoint is validated by [`read`]; this checks the lengths again and
     /// that burn took every Adam moment back).
     pub fn from_checkpoint(ckpt: &Checkpoint) -> Result<Self, LearnerError> {
+        Self::from_checkpoint_on(ckpt, DeviceChoice::Cpu)
+    }
+
+    /// [`Ppo::from_checkpoint`] on `device`: a checkpoint holds host arrays only, so one saved on
+    /// any device continues on any other.
+    pub fn from_checkpoint_on(ckpt: &Checkpoint, device: DeviceChoice) -> Result<Self, LearnerError> {
         let meta = &ckpt.meta;
         meta.config.validate()?;
         let dims = meta.dims;
@@ -813,7 +820,8 @@ impl Ppo {
                 got: ckpt.adam.steps.len(),
             });
         }
-        let device = Device::flex().autodiff();
+        let loss_head = LossHead::for_device(device);
+        let device = crate::device::open(device)?;
         let policy = Policy::new(&dims, 0, &device).load_flat(&ckpt.weights)?;
         let optim = Self::adam_from_state(&meta.config, &policy, &ckpt.adam)?;
         let ppo = Self {
@@ -826,6 +834,7 @@ impl Ppo {
             version: meta.policy_version,
             seed: meta.rng_seed,
             lr_scale: 1.0,
+            loss_head,
         };
         if !ppo.adam_state()?.bitwise_eq(&ckpt.adam) {
             return Err(LearnerError::State("burn's Adam did not take the checkpoint's moments back exactly".into()));

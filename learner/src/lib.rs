@@ -1,6 +1,7 @@
 //! # sitecrew-learner
 //!
-//! The learning core of sitecrew's MAPPO learner, on burn 0.22 (flex CPU backend, autodiff).
+//! The learning core of sitecrew's MAPPO learner, on burn 0.22 with autodiff: the flex CPU backend
+//! by default, burn's wgpu backend on a Vulkan GPU with the cargo feature `wgpu`.
 //!
 //! It **receives** a [`ppo::Batch`]: `samples_per_update` (the paper's T^th) time-major rollout
 //! samples from the actors — per robot-step the observation, the centralized state before and after
@@ -14,8 +15,12 @@
 //!
 //! * [`model`]: the shared actor (task logits + drive mean + `log_std`), the centralized critic,
 //!   their MAPPO initialisation and the flat weight layout.
+//! * [`device`]: the learner's device (`cpu` or `wgpu`) and what is missing when it cannot be
+//!   opened.
 //! * [`ppo`]: the algorithm — GAE, value normalization, the clipped PPO update with a global-norm
 //!   gradient clip, bounded policy lag.
+//! * [`ppo_device`]: the same update with every minibatch step on the device (the loss head in
+//!   burn ops), for a GPU.
 //! * [`checkpoint`]: the learner's state ↔ a checkpoint (exact resume: weights, Adam moments, value
 //!   normalization, version, seed), the file (safetensors), its validation, and finding the latest
 //!   checkpoint of a run directory.
@@ -33,10 +38,12 @@ pub mod args;
 pub mod batcher;
 pub mod bench;
 pub mod checkpoint;
+pub mod device;
 pub mod gather;
 pub mod metrics;
 pub mod model;
 pub mod ppo;
+pub mod ppo_device;
 pub mod process;
 pub mod sink;
 
@@ -102,6 +109,9 @@ pub enum LearnerError {
         /// What is wrong, naming the metadata key or tensor.
         what: String,
     },
+    /// The device asked for cannot be used (what is missing and how to get it).
+    #[error("device: {0}")]
+    Device(String),
     /// An error reported by burn (reading tensor data, records).
     #[error("burn: {0}")]
     Backend(String),

@@ -19,10 +19,11 @@
 //!      statistics are updated once per update with the batch's returns, before the epochs;
 //!    * **advantage normalization** once over the whole (fresh) batch, as MAPPO does (not per
 //!      minibatch as CleanRL does; at 2048-row minibatches the two hardly differ);
-//!    * `epochs` × `minibatches` shuffled minibatch steps: clipped surrogate, clipped value loss (Huber
-//!      or squared, the larger of clipped and unclipped), entropy bonus on the task choice; one Adam
-//!      over both networks;
-//!      one global-norm gradient clip.
+//!    * `epochs` × `minibatches` shuffled minibatch steps ([`minibatch_plan`]): clipped surrogate,
+//!      clipped value loss (Huber or squared, the larger of clipped and unclipped), entropy bonus on
+//!      the task choice; one Adam over both networks; one global-norm gradient clip. On the CPU
+//!      the loss head runs on the host ([`LossHead::Host`], below); on a GPU every step runs on
+//!      the device ([`LossHead::Tensor`], [`crate::ppo_device`]).
 //!
 //! Exact resume (weights, Adam moments and step counts per tensor, value-norm statistics, version,
 //! seed) is [`crate::checkpoint`]'s, the update benchmark [`crate::bench`]'s: this file holds the
@@ -66,10 +67,11 @@ use serde::{Deserialize, Serialize};
 use sitecrew_ipc_schema::{ModelDims, drive};
 
 use crate::LearnerError;
+use crate::device::DeviceChoice;
 use crate::model::{Actor, Critic, Policy, to_vec};
 
 /// ln(2π).
-const LN_2PI: f64 = 1.837_877_066_409_345_5;
+pub(crate) const LN_2PI: f64 = 1.837_877_066_409_345_5;
 
 // ------------------------------------------------------------------------------------------------
 // 1. Configuration
@@ -735,12 +737,12 @@ pub fn critic_surrogate(
 // Global-norm gradient clipping
 // ------------------------------------------------------------------------------------------------
 
-/// Sums of squares of the gradients of the actor's and the critic's parameters.
-struct GradSquares<'a> {
-    grads: &'a GradientsParams,
-    path: Vec<String>,
-    actor: Vec<Tensor<1>>,
-    critic: Vec<Tensor<1>>,
+/// Sums of squares of the gradients of the actor's and the critic's parameters, `[1]` each.
+pub(crate) struct GradSquares<'a> {
+    pub(crate) grads: &'a GradientsParams,
+    pub(crate) path: Vec<String>,
+    pub(crate) actor: Vec<Tensor<1>>,
+    pub(crate) critic: Vec<Tensor<1>>,
 }
 
 impl ModuleVisitor for GradSquares<'_> {
@@ -912,6 +914,8 @@ pub struct Ppo {
     pub(crate) seed: u64,
     /// Factor on `config.lr` for the next updates (1 unless annealed).
     pub(crate) lr_scale: f64,
+    /// Where the loss head runs: the host on the CPU, the device on a GPU.
+    pub(crate) loss_head: LossHead,
 }
 
 /// Adam's β₁ (burn's default, set explicitly so a checkpoint can record it).
@@ -925,15 +929,33 @@ pub const ADAM_BETA_2: f32 = 0.999;
 pub const RNG_SCHEME: &str = "pcg64mcg(seed ^ version * 0x9e3779b97f4a7c15) per update";
 
 impl Ppo {
-    /// A fresh learner on `Device::flex().autodiff()`; `seed` fixes the initial weights and every
-    /// minibatch shuffle.
+    /// A fresh learner on the CPU (`Device::flex().autodiff()`); `seed` fixes the initial weights
+    /// and every minibatch shuffle.
     pub fn new(dims: ModelDims, config: PpoConfig, seed: u64) -> Result<Self, LearnerError> {
+        Self::new_on(dims, config, seed, DeviceChoice::Cpu)
+    }
+
+    /// A fresh learner on `device` (an error naming what is missing if it cannot be opened); the
+    /// same seed gives the same initial weights on every device.
+    pub fn new_on(dims: ModelDims, config: PpoConfig, seed: u64, device: DeviceChoice) -> Result<Self, LearnerError> {
         config.validate()?;
-        let device = Device::flex().autodiff();
+        let loss_head = LossHead::for_device(device);
+        let device = crate::device::open(device)?;
         let policy = Policy::new(&dims, seed, &device);
         let optim = Self::adam(&config);
         let value_norm = ValueNorm::new(config.value_norm_beta);
-        Ok(Self { config, dims, device, policy, optim, value_norm, version: 0, seed, lr_scale: 1.0 })
+        Ok(Self { config, dims, device, policy, optim, value_norm, version: 0, seed, lr_scale: 1.0, loss_head })
+    }
+
+    /// Chooses the loss head of the next updates (by default [`LossHead::for_device`]); both give
+    /// the same update up to float rounding.
+    pub fn set_loss_head(&mut self, head: LossHead) {
+        self.loss_head = head;
+    }
+
+    /// The loss head the updates run on.
+    pub fn loss_head(&self) -> LossHead {
+        self.loss_head
     }
 
     pub(crate) fn adam(config: &PpoConfig) -> ModuleOptimizer {
@@ -1022,8 +1044,6 @@ impl Ppo {
         let cfg = self.config.clone();
         let lr = self.lr();
         let n = batch.len();
-        let (o, s, c, d) =
-            (self.dims.obs as usize, self.dims.state as usize, self.dims.choices as usize, self.dims.drive as usize);
         let mut stats = UpdateStats { lr, ..UpdateStats::default() };
 
         // Policy lag: keep samples at most `max_lag` versions old.
@@ -1089,17 +1109,130 @@ impl Ppo {
 
         stats.time_prepare_ms = ms_since(t_start);
 
-        // Epochs × minibatches.
+        // Epochs × minibatches, on the host head or all on the device (see [`LossHead`]).
         let mut rng = Pcg64Mcg::seed_from_u64(self.seed ^ self.version.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let mut order = fresh;
-        let mut sums = [0.0f64; 6];
-        let (mut gsum, mut gasum, mut gcsum, mut clipped) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+        let plan = minibatch_plan(fresh, &mut rng, cfg.epochs, cfg.minibatches);
+        let inputs = EpochInputs { batch, adv: &adv, target: &target, old_v: &old_v, lr };
+        let sums = match self.loss_head {
+            LossHead::Host => self.epochs_host(&inputs, &plan, &mut stats)?,
+            LossHead::Tensor => self.epochs_tensor(&inputs, &plan, &mut stats)?,
+        };
+        stats.steps = sums.steps;
+
+        let k = sums.steps.max(1) as f64;
+        let [policy_loss, value_loss, entropy, approx_kl, clip_fraction, entropy_choice] = sums.parts;
+        stats.policy_loss = (policy_loss / k) as f32;
+        stats.value_loss = (value_loss / k) as f32;
+        stats.entropy = (entropy / k) as f32;
+        stats.approx_kl = (approx_kl / k) as f32;
+        stats.clip_fraction = (clip_fraction / k) as f32;
+        stats.entropy_choice = (entropy_choice / k) as f32;
+        stats.log_std = to_vec(self.policy.actor.log_std.val())?;
+        stats.grad_norm = (sums.grad_norms[0] / k) as f32;
+        stats.grad_norm_actor = (sums.grad_norms[1] / k) as f32;
+        stats.grad_norm_critic = (sums.grad_norms[2] / k) as f32;
+        stats.grad_clipped_fraction = (sums.clipped / k) as f32;
+        self.version += 1;
+        stats.version = self.version;
+        stats.time_total_ms = ms_since(t_start);
+        Ok(stats)
+    }
+}
+
+/// How a minibatch step computes the loss and its gradient.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LossHead {
+    /// The networks in burn, the loss head on the host in f64 with its gradient written out by
+    /// hand ([`policy_head`], [`value_head`]) and injected back; actor and critic on two threads.
+    /// The fastest on the CPU (flex), where a tensor op costs a kernel call and an allocation.
+    Host,
+    /// Everything in burn tensor ops on the learner's device ([`crate::ppo_device`]): the batch
+    /// goes up once per update, the loss and its gradient are burn's autodiff, the statistics come
+    /// back once per update. The path for a GPU, where every host round trip is a synchronization.
+    Tensor,
+}
+
+/// What the epochs of an update read besides the policy: the batch and the per-row arrays that
+/// [`Ppo::update`] prepared (advantages, value targets and clip references in the critic's
+/// space), and the learning rate.
+pub(crate) struct EpochInputs<'a> {
+    pub(crate) batch: &'a Batch,
+    pub(crate) adv: &'a [f32],
+    pub(crate) target: &'a [f32],
+    pub(crate) old_v: &'a [f32],
+    pub(crate) lr: f64,
+}
+
+impl LossHead {
+    /// The faster head of a device: the host's on the CPU, the tensor one elsewhere.
+    pub fn for_device(device: DeviceChoice) -> Self {
+        match device {
+            DeviceChoice::Cpu => Self::Host,
+            DeviceChoice::Wgpu => Self::Tensor,
+        }
+    }
+}
+
+/// Sums over the minibatch steps of an update, in the order of [`UpdateStats`]' fields.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct EpochSums {
+    /// policy loss, value loss, entropy, approx KL, clip fraction, choice entropy.
+    pub(crate) parts: [f64; 6],
+    /// Gradient norms before clipping: global, actor, critic.
+    pub(crate) grad_norms: [f64; 3],
+    /// Steps whose global norm was clipped.
+    pub(crate) clipped: f64,
+    /// Minibatch steps.
+    pub(crate) steps: usize,
+}
+
+/// The rows of every minibatch step, in order: per epoch a shuffle of `order`, cut into
+/// `minibatches` runs whose sizes differ by at most 1, each sorted (the loss is a mean over the
+/// minibatch, so its row order is free, and sorted rows make the gathers run through memory in
+/// order). The sort happens in place, so the next epoch shuffles the sorted runs; both loss heads
+/// walk this one plan, which fixes the update by `(seed, version)` alone.
+pub(crate) fn minibatch_plan(
+    mut order: Vec<usize>,
+    rng: &mut Pcg64Mcg,
+    epochs: usize,
+    minibatches: usize,
+) -> Vec<Vec<usize>> {
+    let mut plan = Vec::with_capacity(epochs * minibatches);
+    for _epoch in 0..epochs {
+        shuffle(&mut order, rng);
+        let m_total = order.len();
+        for k in 0..minibatches {
+            let idx = &mut order[k * m_total / minibatches..(k + 1) * m_total / minibatches];
+            if idx.is_empty() {
+                continue;
+            }
+            idx.sort_unstable();
+            plan.push(idx.to_vec());
+        }
+    }
+    plan
+}
+
+impl Ppo {
+    /// The epochs on the host head ([`LossHead::Host`]).
+    fn epochs_host(
+        &mut self,
+        inputs: &EpochInputs<'_>,
+        plan: &[Vec<usize>],
+        stats: &mut UpdateStats,
+    ) -> Result<EpochSums, LearnerError> {
+        let cfg = self.config.clone();
+        let (batch, adv, lr) = (inputs.batch, inputs.adv, inputs.lr);
+        let (o, s, c, d) =
+            (self.dims.obs as usize, self.dims.state as usize, self.dims.choices as usize, self.dims.drive as usize);
+        let mut sums = EpochSums::default();
         // The critic's half of every minibatch step (gather, forward, value head, backward) runs on
         // a second thread beside the actor's half on this one: the two networks share no parameter
         // and burn's autodiff keeps disjoint graphs apart, so each half is exactly what one graph
         // over both would compute. The clip and Adam wait for both.
-        let (state, device) = (&batch.state, &self.device);
-        let (target, old_v) = (&target, &old_v);
+        let device = self.device.clone();
+        let (state, device) = (&batch.state, &device);
+        let (target, old_v) = (inputs.target, inputs.old_v);
         std::thread::scope(|scope| -> Result<(), LearnerError> {
             let (job_tx, job_rx) = mpsc::channel::<(Critic, Vec<usize>)>();
             let (res_tx, res_rx) = mpsc::channel::<Result<(GradientsParams, f64), LearnerError>>();
@@ -1118,104 +1251,82 @@ impl Ppo {
                 }
             });
             let worker_gone = || LearnerError::Backend("the critic's worker thread stopped".into());
-            for _epoch in 0..cfg.epochs {
-                shuffle(&mut order, &mut rng);
-                let m_total = order.len();
-                for k in 0..cfg.minibatches {
-                    // Minibatch k: rows [k·M/mb, (k+1)·M/mb) of the shuffled order (sizes differ by ≤ 1).
-                    let idx = &mut order[k * m_total / cfg.minibatches..(k + 1) * m_total / cfg.minibatches];
-                    if idx.is_empty() {
-                        continue;
-                    }
-                    // The loss is a mean over the minibatch, so its row order is free: sorted rows make
-                    // the gathers below run through memory in order.
-                    idx.sort_unstable();
-                    let idx = &*idx;
-                    let t0 = Instant::now();
-                    job_tx.send((self.policy.critic.clone(), idx.to_vec())).map_err(|_| worker_gone())?;
+            for idx in plan {
+                let idx = idx.as_slice();
+                let t0 = Instant::now();
+                job_tx.send((self.policy.critic.clone(), idx.to_vec())).map_err(|_| worker_gone())?;
 
-                    // Actor: forward, policy head on the host.
-                    let obs = gather_tensor_ones(&batch.obs, o, idx, &self.device);
-                    let (mask, task) = (gather(&batch.mask, c, idx), gather(&batch.task, 1, idx));
-                    let (drive, old_logp) = (gather(&batch.drive, d, idx), gather(&batch.logp, 1, idx));
-                    let (steered, adv_mb) = (gather(&batch.steered, 1, idx), gather(&adv, 1, idx));
-                    let tgt = HeadTargets {
-                        mask: &mask,
-                        task: &task,
-                        drive: &drive,
-                        steered: &steered,
-                        old_logp: &old_logp,
-                        adv: &adv_mb,
-                        ret: &[],
-                        old_v: &[],
-                    };
-                    let (surrogate, mut parts) = actor_surrogate(&self.policy.actor, obs, &tgt, &cfg)?;
-                    let t1 = Instant::now();
+                // Actor: forward, policy head on the host.
+                let obs = gather_tensor_ones(&batch.obs, o, idx, device);
+                let (mask, task) = (gather(&batch.mask, c, idx), gather(&batch.task, 1, idx));
+                let (drive, old_logp) = (gather(&batch.drive, d, idx), gather(&batch.logp, 1, idx));
+                let (steered, adv_mb) = (gather(&batch.steered, 1, idx), gather(adv, 1, idx));
+                let tgt = HeadTargets {
+                    mask: &mask,
+                    task: &task,
+                    drive: &drive,
+                    steered: &steered,
+                    old_logp: &old_logp,
+                    adv: &adv_mb,
+                    ret: &[],
+                    old_v: &[],
+                };
+                let (surrogate, mut parts) = actor_surrogate(&self.policy.actor, obs, &tgt, &cfg)?;
+                let t1 = Instant::now();
 
-                    // Actor backward; the critic's gradients join them.
-                    let mut grads = GradientsParams::from_grads(surrogate.backward(), &self.policy.actor);
-                    let (critic_grads, value_loss) = res_rx.recv().map_err(|_| worker_gone())??;
-                    self.policy.critic.visit(&mut GradMove { from: critic_grads, to: &mut grads });
-                    parts.value_loss = value_loss;
-                    parts.total = total_loss(&cfg, &parts);
-                    let t2 = Instant::now();
+                // Actor backward; the critic's gradients join them.
+                let mut grads = GradientsParams::from_grads(surrogate.backward(), &self.policy.actor);
+                let (critic_grads, value_loss) = res_rx.recv().map_err(|_| worker_gone())??;
+                self.policy.critic.visit(&mut GradMove { from: critic_grads, to: &mut grads });
+                parts.value_loss = value_loss;
+                parts.total = total_loss(&cfg, &parts);
+                let t2 = Instant::now();
 
-                    // Global-norm clip, Adam.
-                    let norms = match cfg.max_grad_norm {
-                        Some(max) => clip_grad_global_norm(&self.policy, &mut grads, max)?,
-                        None => grad_norms(&self.policy, &grads)?,
-                    };
-                    if cfg.max_grad_norm.is_some_and(|max| norms.0 > max) {
-                        clipped += 1;
-                    }
-                    self.policy = self.optim.step(lr, self.policy.clone(), grads);
-                    if let Some(max) = cfg.max_log_std {
-                        self.policy.actor.log_std = self.policy.actor.log_std.clone().map(|t| {
-                            let grad = t.is_require_grad();
-                            let bounded = t.clamp_max(max).detach();
-                            if grad { bounded.require_grad() } else { bounded }
-                        });
-                    }
-
-                    stats.time_forward_ms += (t1 - t0).as_secs_f64() * 1e3;
-                    stats.time_backward_ms += (t2 - t1).as_secs_f64() * 1e3;
-                    stats.time_step_ms += ms_since(t2);
-                    let part_values = [
-                        parts.policy_loss,
-                        parts.value_loss,
-                        parts.entropy,
-                        parts.approx_kl,
-                        parts.clip_fraction,
-                        parts.entropy_choice,
-                    ];
-                    for (acc, x) in sums.iter_mut().zip(part_values) {
-                        *acc += x;
-                    }
-                    gsum += norms.0 as f64;
-                    gasum += norms.1 as f64;
-                    gcsum += norms.2 as f64;
-                    stats.steps += 1;
+                // Global-norm clip, Adam.
+                let norms = match cfg.max_grad_norm {
+                    Some(max) => clip_grad_global_norm(&self.policy, &mut grads, max)?,
+                    None => grad_norms(&self.policy, &grads)?,
+                };
+                if cfg.max_grad_norm.is_some_and(|max| norms.0 > max) {
+                    sums.clipped += 1.0;
                 }
+                self.policy = self.optim.step(lr, self.policy.clone(), grads);
+                self.bound_log_std();
+
+                stats.time_forward_ms += (t1 - t0).as_secs_f64() * 1e3;
+                stats.time_backward_ms += (t2 - t1).as_secs_f64() * 1e3;
+                stats.time_step_ms += ms_since(t2);
+                let part_values = [
+                    parts.policy_loss,
+                    parts.value_loss,
+                    parts.entropy,
+                    parts.approx_kl,
+                    parts.clip_fraction,
+                    parts.entropy_choice,
+                ];
+                for (acc, x) in sums.parts.iter_mut().zip(part_values) {
+                    *acc += x;
+                }
+                for (acc, x) in sums.grad_norms.iter_mut().zip([norms.0, norms.1, norms.2]) {
+                    *acc += x as f64;
+                }
+                sums.steps += 1;
             }
             Ok(())
         })?;
+        Ok(sums)
+    }
 
-        let k = stats.steps.max(1) as f64;
-        stats.policy_loss = (sums[0] / k) as f32;
-        stats.value_loss = (sums[1] / k) as f32;
-        stats.entropy = (sums[2] / k) as f32;
-        stats.approx_kl = (sums[3] / k) as f32;
-        stats.clip_fraction = (sums[4] / k) as f32;
-        stats.entropy_choice = (sums[5] / k) as f32;
-        stats.log_std = to_vec(self.policy.actor.log_std.val())?;
-        stats.grad_norm = (gsum / k) as f32;
-        stats.grad_norm_actor = (gasum / k) as f32;
-        stats.grad_norm_critic = (gcsum / k) as f32;
-        stats.grad_clipped_fraction = (clipped as f64 / k) as f32;
-        self.version += 1;
-        stats.version = self.version;
-        stats.time_total_ms = ms_since(t_start);
-        Ok(stats)
+    /// Clamps the drive's `log_std` to `max_log_std` after an optimizer step (gradient tracking
+    /// kept as it was).
+    pub(crate) fn bound_log_std(&mut self) {
+        if let Some(max) = self.config.max_log_std {
+            self.policy.actor.log_std = self.policy.actor.log_std.clone().map(|t| {
+                let grad = t.is_require_grad();
+                let bounded = t.clamp_max(max).detach();
+                if grad { bounded.require_grad() } else { bounded }
+            });
+        }
     }
 }
 

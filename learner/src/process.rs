@@ -492,7 +492,7 @@ fn start(
     file_config: Option<PpoConfig>,
 ) -> Result<(Ppo, Counters), LearnerError> {
     let Some(path) = &args.resume else {
-        return Ok((Ppo::new(model, file_config.unwrap_or_default(), args.seed)?, Counters::default()));
+        return Ok((Ppo::new_on(model, file_config.unwrap_or_default(), args.seed, args.device)?, Counters::default()));
     };
     let ckpt = checkpoint::read(path)?;
     checkpoint::check_dims(path, &ckpt.meta, &model)?;
@@ -516,7 +516,7 @@ fn start(
             "--seed ignored: the checkpoint's continues"
         );
     }
-    let ppo = Ppo::from_checkpoint(&ckpt)?;
+    let ppo = Ppo::from_checkpoint_on(&ckpt, args.device)?;
     tracing::info!(checkpoint = %path.display(), version = ppo.version(), "resuming");
     Ok((ppo, ckpt.meta.counters))
 }

@@ -47,6 +47,7 @@ fn args(run: &str, dir: &Path, resume: Option<PathBuf>) -> LearnerArgs {
         anneal_until_unix_ms: None,
         anneal_until_update: None,
         anneal_until_samples: None,
+        device: sitecrew_learner::device::DeviceChoice::Cpu,
     }
 }
 

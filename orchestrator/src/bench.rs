@@ -29,6 +29,8 @@ use sitecrew_env::{Actions, Buffers, Scenario, VecEnv};
 use sitecrew_ipc_schema::control::{ALL_ACTORS, LEARNER};
 use sitecrew_ipc_schema::unix_ns;
 use sitecrew_ipc_schema::{Command as Ctl, ControlPublisher, EpisodeStat, IpcContext, ModelDims, RolloutDims};
+use sitecrew_learner::device::DeviceChoice;
+use sitecrew_learner::ppo::LossHead;
 
 use crate::spawn::{self, RunShape, actor_seed};
 
@@ -85,6 +87,12 @@ pub struct LearnerBenchArgs {
     /// The network shapes then come from the scenario; `--batch` is the samples per update.
     #[arg(long)]
     updates: Option<usize>,
+    /// The learner's device: `cpu` or `wgpu` (a build with `--features wgpu`).
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
+    device: DeviceChoice,
+    /// The loss head, `host` or `tensor` [default: the device's, host on the CPU].
+    #[arg(long, value_parser = ["host", "tensor"])]
+    loss_head: Option<String>,
     /// Scenario of the long-run mode (embedded name or TOML file).
     #[arg(long, default_value = "default")]
     scenario: String,
@@ -105,6 +113,9 @@ pub struct TrainBenchArgs {
     /// Actor processes.
     #[arg(long, default_value_t = 2)]
     actors: usize,
+    /// The learner's device: `cpu` or `wgpu` (a build with `--features wgpu`).
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
+    device: DeviceChoice,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -311,15 +322,31 @@ fn bench_learner(args: LearnerBenchArgs) -> Result<()> {
     if let Some(updates) = args.updates {
         return bench_learner_stream(&args, updates);
     }
-    let r = sitecrew_learner::bench::bench_update(dims, args.batch, args.epochs, args.minibatches, args.runs)?;
+    let head = args.loss_head.as_deref().map(|h| if h == "host" { LossHead::Host } else { LossHead::Tensor });
+    let r = sitecrew_learner::bench::bench_update(
+        dims,
+        args.batch,
+        args.epochs,
+        args.minibatches,
+        args.runs,
+        args.device,
+        head,
+    )?;
     if args.json {
         let mut v = serde_json::to_value(&r)?;
         v["bench"] = json!("learner");
         println!("{}", serde_json::to_string(&v)?);
     } else {
         println!(
-            "learner: {:.0} sample-passes/s, {:.1} ms per update (median of {}), batch {} × {} epochs × {} minibatches",
-            r.sample_passes_per_s, r.update_ms_p50, args.runs, args.batch, args.epochs, args.minibatches
+            "learner: {:.0} sample-passes/s, {:.1} ms per update (median of {}), batch {} × {} epochs × {} minibatches, {} ({} head)",
+            r.sample_passes_per_s,
+            r.update_ms_p50,
+            args.runs,
+            args.batch,
+            args.epochs,
+            args.minibatches,
+            r.adapter,
+            r.loss_head
         );
     }
     Ok(())
@@ -330,7 +357,9 @@ fn bench_train(args: TrainBenchArgs) -> Result<()> {
         bail!("--seconds must be positive");
     }
     let dir = std::env::temp_dir().join(format!("sitecrew-bench-train-{}", std::process::id()));
-    let train = crate::train::TrainArgs::parse_defaults(&args.scenario, args.actors, args.seconds / 60.0, dir.clone());
+    let mut train =
+        crate::train::TrainArgs::parse_defaults(&args.scenario, args.actors, args.seconds / 60.0, dir.clone());
+    train.device = Some(args.device);
     let summary = crate::train::train(train)?;
     let scenario = Scenario::load(&args.scenario)?;
     let robots = scenario.robots.len() as f64;
@@ -341,6 +370,7 @@ fn bench_train(args: TrainBenchArgs) -> Result<()> {
         "bench": "train",
         "scenario": scenario.name,
         "actors": args.actors,
+        "device": args.device.to_string(),
         "seconds": elapsed,
         "samples": samples,
         "robot_steps_per_s": samples / elapsed,
@@ -659,7 +689,7 @@ fn bench_learner_stream(args: &LearnerBenchArgs, updates: usize) -> Result<()> {
     let (envs, steps) = (32, 32);
     let (model, rdims) = sitecrew_actor::process::dims_for(&scenario, envs, steps, args.hidden)?;
     let config = PpoConfig { epochs: args.epochs, minibatches: args.minibatches, ..PpoConfig::default() };
-    let mut ppo = Ppo::new(model, config, 0)?;
+    let mut ppo = Ppo::new_on(model, config, 0, args.device)?;
     let mut stepper = Stepper::new(scenario.clone(), envs, steps, args.hidden, actor_seed(0, 0), 0, 0)?;
     let layout = sitecrew_ipc_schema::RolloutLayout::new(rdims)?;
     let mut buf = vec![0.0f32; layout.len()];

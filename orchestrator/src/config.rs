@@ -8,6 +8,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
+use sitecrew_learner::device::DeviceChoice;
 use sitecrew_learner::ppo::PpoConfig;
 
 /// Most actor processes a run takes (the shared-memory services are sized for it, with room for
@@ -44,8 +45,18 @@ pub struct TrainConfig {
     pub budget: Budget,
     /// Restarts of crashed processes.
     pub supervision: Supervision,
+    /// The learner process.
+    pub learner: LearnerSection,
     /// PPO hyperparameters (the learner's `PpoConfig`).
     pub ppo: PpoConfig,
+}
+
+/// `[learner]`: where the learner runs.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerSection {
+    /// `cpu` (burn flex, the default) or `wgpu` (a Vulkan GPU; a build with `--features wgpu`).
+    pub device: DeviceChoice,
 }
 
 /// When to stop; the first budget reached ends the run. With none given, 15 minutes.
@@ -102,6 +113,7 @@ impl Default for TrainConfig {
             listen: None,
             budget: Budget::default(),
             supervision: Supervision::default(),
+            learner: LearnerSection::default(),
             ppo: PpoConfig::default(),
         }
     }

@@ -177,6 +177,12 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", report.json(&args));
             Ok(())
         }
-        Command::Learner(args) => Ok(sitecrew_learner::process::run(&args)?),
+        Command::Learner(args) => match sitecrew_learner::process::run(&args) {
+            Err(e @ sitecrew_learner::LearnerError::Device(_)) => {
+                eprintln!("error: {e}");
+                std::process::exit(sitecrew_learner::device::EXIT_DEVICE);
+            }
+            other => Ok(other?),
+        },
     }
 }

@@ -39,6 +39,7 @@ use sitecrew_learner::metrics::{MetricsLine, UpdateLine};
 use crate::config::{MAX_ACTORS, TrainConfig};
 use crate::spawn::{self, RunShape};
 use sitecrew_learner::checkpoint::write_atomic;
+use sitecrew_learner::device::DeviceChoice;
 
 /// Arguments of `sitecrew train`. Every flag overrides the same key of `--config`.
 #[derive(Args, Debug, Clone, Default)]
@@ -102,6 +103,9 @@ pub struct TrainArgs {
     /// prints the `sitecrew join` command. With it, `--actors 0` is allowed.
     #[arg(long)]
     pub listen: Option<String>,
+    /// The learner's device, `cpu` or `wgpu` (config `learner.device`) [default: cpu].
+    #[arg(long, value_enum)]
+    pub device: Option<DeviceChoice>,
     /// Test only: actor 0 writes a NaN reward into every K-th chunk.
     #[arg(long, hide = true)]
     pub inject_nan_every: Option<u64>,
@@ -147,7 +151,7 @@ impl TrainArgs {
             steps_per_chunk => steps_per_chunk, samples_per_update => samples_per_update, hidden => hidden,
             checkpoint_every => checkpoint_every, seed => seed, listen => listen, updates => budget.updates,
             samples => budget.samples, minutes => budget.minutes, target_success => budget.target_success,
-            target_logic => budget.target_logic);
+            target_logic => budget.target_logic, device => learner.device);
         if let Some(path) = &self.ppo_config {
             let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
             cfg.ppo = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
@@ -174,6 +178,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
 /// Trains until a budget is reached and returns the summary.
 pub fn train(args: TrainArgs) -> Result<Value> {
     let cfg = args.effective()?;
+    if cfg.learner.device == DeviceChoice::Wgpu && !sitecrew_learner::device::WGPU_BUILT {
+        sitecrew_learner::device::open(DeviceChoice::Wgpu)?;
+    }
     let scenario = Scenario::load(&cfg.scenario)?;
     // A discounted r^h is exact only with the learner's own γ.
     let shaping = scenario.rewards.shaping_gamma;
@@ -516,6 +523,8 @@ impl Supervisor {
             s(&self.cfg.samples_per_update),
             "--checkpoint-every".into(),
             s(&self.cfg.checkpoint_every),
+            "--device".into(),
+            s(&self.cfg.learner.device),
         ]);
         a.extend(self.learner_labels.iter().cloned());
         if let Some(p) = resume {
@@ -610,6 +619,16 @@ impl Supervisor {
             any_dead = true;
             if slot.retiring {
                 continue;
+            }
+            if matches!(slot.role, Role::Learner) && exit.code() == Some(sitecrew_learner::device::EXIT_DEVICE) {
+                let log = self.run_dir.join("learner.log");
+                let why = std::fs::read_to_string(&log).ok().and_then(|t| {
+                    t.lines()
+                        .rev()
+                        .find(|l| l.starts_with("error: "))
+                        .map(|l| l.trim_start_matches("error: ").to_string())
+                });
+                bail!("the learner cannot use its device: {}", why.unwrap_or_else(|| format!("see {}", log.display())));
             }
             // Anything else is a failure: the orchestrator is the only one who says stop. Failures
             // in a row (before it ever ran) back off; one after it ran restarts at once.
