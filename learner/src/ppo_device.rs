@@ -22,12 +22,12 @@ use burn::tensor::{Int, Tensor, TensorData};
 use sitecrew_ipc_schema::drive::LIMIT;
 
 use crate::LearnerError;
-use crate::model::{MASKED_LOGIT, to_vec};
+use crate::model::{mask_to_additive, to_vec};
 use crate::ppo::{EpochInputs, EpochSums, GradSquares, LN_2PI, Ppo, PpoConfig, UpdateStats};
 
 /// One minibatch's inputs on the device, `m` rows.
 pub struct MinibatchTensors {
-    /// Additive action masks `[m, choices]`: 0 allowed, [`MASKED_LOGIT`] forbidden.
+    /// Additive action masks `[m, choices]`: 0 allowed, [`crate::model::MASKED_LOGIT`] forbidden.
     pub mask_add: Tensor<2>,
     /// The taken task choice, one-hot `[m, choices]`.
     pub onehot: Tensor<2>,
@@ -176,7 +176,7 @@ impl BatchTensors {
             (ppo.dims.obs as usize, ppo.dims.state as usize, ppo.dims.choices as usize, ppo.dims.drive as usize);
         let dev = &ppo.device;
         let up = |v: Vec<f32>, w: usize| Tensor::<2>::from_data(TensorData::new(v, [n, w]), dev);
-        let mask_add = b.mask.iter().map(|&m| if m != 0 { 0.0 } else { MASKED_LOGIT }).collect();
+        let mask_add = mask_to_additive(&b.mask);
         let mut onehot = vec![0.0f32; n * c];
         for (j, &k) in b.task.iter().enumerate() {
             onehot[j * c + k as usize] = 1.0;
