@@ -95,6 +95,9 @@ fn print_config_is_a_valid_config_and_bad_files_name_the_key() {
         ("[ppo]\nlr = -1.0", "ppo.lr"),
         ("[budget]\nminutes = 0", "budget.minutes"),
         ("actors = \"two\"", "actors"),
+        ("[imitate]\nepisodes = 8\ndemonstrator = \"random\"", "imitate.demonstrator"),
+        ("[imitate]\nepisodes = 8\nsteps = 0", "imitate.steps"),
+        ("[imitate]\nepisodez = 8", "episodez"),
     ];
     for (text, needle) in cases {
         std::fs::write(&file, text).unwrap();

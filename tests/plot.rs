@@ -78,7 +78,7 @@ fn a_short_run_is_plotted_rendered_and_evaluated() {
         for key in ["actor", "incarnation", "episode", "policy_version", "makespan_s", "distance_m", "idle_fraction"] {
             assert!(e[key].is_number(), "`{key}` missing: {e}");
         }
-        assert!(e["success"].is_boolean() && e["logic_violations"].is_u64(), "{e}");
+        assert!(e["success"].is_boolean() && e["logic_violations"].is_u64() && e["protective_stops"].is_u64(), "{e}");
         assert!(["done", "collision", "timeout"].contains(&e["end_reason"].as_str().unwrap()), "{e}");
         assert_eq!(e["success"] == true, e["end_reason"] == "done", "{e}");
         let kinds: Vec<String> = sitecrew_env::metrics::COLLISION_KINDS.iter().map(|k| k.to_string()).collect();

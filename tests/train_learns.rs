@@ -9,7 +9,30 @@
 
 use crate::common;
 
+use serde_json::Value;
 use std::time::Instant;
+
+/// `sitecrew eval` of `checkpoint` beside the baseline `policy` on 100 unseen seeds of the
+/// default site: the learned row and the baseline's.
+fn eval_beside(checkpoint: &std::path::Path, policy: &str) -> (Value, Value) {
+    let (ok, out, err) = common::sitecrew(&[
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--policy",
+        policy,
+        "--episodes",
+        "100",
+        "--seed",
+        "900000",
+        "--json",
+    ]);
+    assert!(ok, "eval failed: {err}");
+    let rows: Vec<Value> =
+        out.lines().filter(|l| l.starts_with('{')).map(|l| serde_json::from_str(l).unwrap()).collect();
+    let row = |p: &str| rows.iter().find(|r| r["policy"] == p).cloned().unwrap_or_else(|| panic!("no {p} row: {out}"));
+    (row("learned"), row(policy))
+}
 
 #[test]
 fn default_site_is_learned_within_two_minutes_on_unseen_seeds() {
@@ -22,24 +45,7 @@ fn default_site_is_learned_within_two_minutes_on_unseen_seeds() {
     let s = common::train(&["--actors", "2", "--minutes", "1.5", "--run-dir", dir.to_str().unwrap()]);
     let trained = start.elapsed().as_secs_f64();
     assert!(trained < 120.0, "took {trained:.0} s: {s}");
-    let ckpt = dir.join("latest.safetensors");
-    let (ok, out, err) = common::sitecrew(&[
-        "eval",
-        "--checkpoint",
-        ckpt.to_str().unwrap(),
-        "--policy",
-        "greedy",
-        "--episodes",
-        "100",
-        "--seed",
-        "900000",
-        "--json",
-    ]);
-    assert!(ok, "eval failed: {err}");
-    let rows: Vec<serde_json::Value> =
-        out.lines().filter(|l| l.starts_with('{')).map(|l| serde_json::from_str(l).unwrap()).collect();
-    let row = |p: &str| rows.iter().find(|r| r["policy"] == p).unwrap_or_else(|| panic!("no {p} row: {out}"));
-    let (learned, greedy) = (row("learned"), row("greedy"));
+    let (learned, greedy) = eval_beside(&dir.join("latest.safetensors"), "greedy");
     let success = learned["success_rate"].as_f64().unwrap();
     assert!(success >= 0.8, "unseen-seed success {success} after {trained:.0} s: {learned}");
     let (mk, mk_greedy) =
@@ -78,4 +84,45 @@ fn paper_simplified_schedule_is_learned_within_five_minutes() {
     assert!(first["episodes"]["logic_max_rate"].as_f64().unwrap() < 0.5, "{first}");
     assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
     std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn a_warm_start_clones_the_oracle_into_the_first_checkpoint() {
+    let _cores = common::alone();
+    let dir = common::run_dir("warm-start");
+    // Shorter fits than the default 8,000 steps, to keep the test short (2 × 3 fits of ~7 s).
+    let config = common::run_dir("warm-start-config").with_extension("toml");
+    std::fs::write(&config, "[imitate]\nepisodes = 32\nsteps = 3000\n").unwrap();
+    let s =
+        common::train(&["--config", config.to_str().unwrap(), "--updates", "2", "--run-dir", dir.to_str().unwrap()]);
+    assert_eq!(s["why"], "update budget reached", "{s}");
+    let ws: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("imitation.json")).unwrap()).unwrap();
+    let rounds = ws["rounds"].as_array().unwrap();
+    assert_eq!(rounds[0]["recorded"]["kept"], 32, "the oracle finishes every default episode: {ws}");
+    assert_eq!(rounds[1]["recorded"]["driver"], "clone", "{ws}");
+    let end_of = |round: &Value| round["fit"].as_array().unwrap().last().unwrap().clone();
+    // The critic fits the oracle's returns; the clone's own episodes (collisions among them)
+    // are harder to predict.
+    let fitted = end_of(&rounds[0]);
+    assert!(fitted["explained_variance"].as_f64().unwrap() >= 0.9, "{fitted}");
+    let last = end_of(rounds.last().unwrap());
+    assert!(last["task_accuracy"].as_f64().unwrap() >= 0.95, "{last}");
+    assert!(last["explained_variance"].as_f64().unwrap() >= 0.3, "{last}");
+    let run: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run["warm_start"]["episodes"], 32, "{run}");
+    // The learner started from the clone: its first update is the clone's next version.
+    let first = common::json_lines(&dir.join("metrics.jsonl")).into_iter().find(|m| m.get("update").is_some()).unwrap();
+    assert_eq!(first["update"], 1, "{first}");
+    // The clone alone, run deterministically on seeds it was never shown, finishes episodes that
+    // a fresh network (the random policy's 0%) does not.
+    let (learned, _) = eval_beside(&dir.join("checkpoint-000000.safetensors"), "random");
+    let success = learned["success_rate"].as_f64().unwrap();
+    assert!(success >= 0.2, "the clone's unseen-seed success is {success}: {learned}");
+    assert!(common::leftovers(s["run"].as_str().unwrap()).is_empty());
+    // A warm start needs a fresh run directory.
+    let (ok, _, err) =
+        common::sitecrew(&["train", "--imitate-episodes", "4", "--updates", "1", "--run-dir", dir.to_str().unwrap()]);
+    assert!(!ok && err.contains("fresh run directory"), "{err}");
+    std::fs::remove_dir_all(dir).ok();
+    std::fs::remove_file(config).ok();
 }

@@ -63,8 +63,9 @@ pub struct EpisodeStat {
     pub no_task: u32,
     /// Contacts by kind: robot, wall, obstacle, moving (the env's `COLLISION_KINDS`).
     pub collisions: [u32; 4],
-    /// Reserved, 0.
-    pub reserved: u32,
+    /// Robot-steps whose drive the safety layer's protective stop replaced by a stop (the env's
+    /// `EpisodeMetrics::protective_stops`).
+    pub protective_stops: u32,
     /// Policy version that was acting when the episode ended.
     pub policy_version: u64,
     /// Per-actor episode counter.
@@ -102,7 +103,7 @@ impl Default for EpisodeStat {
             wrong_order: 0,
             no_task: 0,
             collisions: [0; 4],
-            reserved: 0,
+            protective_stops: 0,
             policy_version: 0,
             episode: 0,
             makespan_s: 0.0,

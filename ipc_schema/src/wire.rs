@@ -157,7 +157,7 @@ mod tests {
                 wrong_order,
                 no_task,
                 collisions,
-                reserved,
+                protective_stops,
                 policy_version,
                 episode,
                 makespan_s,

@@ -21,6 +21,8 @@
 //!   gradient clip, bounded policy lag.
 //! * [`ppo_device`]: the same update with every minibatch step on the device (the loss head in
 //!   burn ops), for a GPU.
+//! * [`imitate`]: behaviour cloning of a demonstrator (the oracle) into the actor and its returns
+//!   into the critic, the warm start before PPO.
 //! * [`checkpoint`]: the learner's state ↔ a checkpoint (exact resume: weights, Adam moments, value
 //!   normalization, version, seed), the file (safetensors), its validation, and finding the latest
 //!   checkpoint of a run directory.
@@ -40,6 +42,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod device;
 pub mod gather;
+pub mod imitate;
 pub mod metrics;
 pub mod model;
 pub mod ppo;

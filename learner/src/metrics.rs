@@ -273,6 +273,9 @@ pub struct EpisodeLine {
     pub tasks_total: u32,
     /// Contacts by kind (robot, wall, obstacle, moving).
     pub collisions: BTreeMap<String, u32>,
+    /// Robot-steps whose drive the safety layer's protective stop replaced by a stop.
+    #[serde(default)]
+    pub protective_stops: u32,
     /// −b and −c choices.
     pub logic_violations: u32,
     /// −b choices (a task before its predecessors).

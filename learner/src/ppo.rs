@@ -123,6 +123,11 @@ pub struct PpoConfig {
     /// policy acts through how often its commands saturate, and the expected executed command
     /// that the deterministic policy drives drifts away from the policy that was trained.
     pub max_log_std: Option<f32>,
+    /// Updates at the start (policy versions below it) in which only the critic learns: the
+    /// actor's gradients are dropped before the clip and Adam. For an actor that starts from a
+    /// clone ([`crate::imitate`]), whose critic knows the returns of the demonstrations but not
+    /// those of the clone's own stochastic behaviour. 0: none.
+    pub critic_warmup_updates: u64,
 }
 
 impl Default for PpoConfig {
@@ -151,6 +156,7 @@ impl Default for PpoConfig {
             norm_adv: true,
             max_lag: 4,
             max_log_std: Some(0.0),
+            critic_warmup_updates: 0,
         }
     }
 }
@@ -431,7 +437,7 @@ pub fn masked_categorical(logits: &[f32], mask: &[u8]) -> (Vec<f64>, f64) {
 
 /// [`masked_categorical`] into caller buffers: log-probabilities and probabilities; returns the
 /// entropy.
-fn masked_categorical_into(logits: &[f32], mask: &[u8], logp: &mut [f64], p: &mut [f64]) -> f64 {
+pub(crate) fn masked_categorical_into(logits: &[f32], mask: &[u8], logp: &mut [f64], p: &mut [f64]) -> f64 {
     let mut max = f64::NEG_INFINITY;
     for (&z, &m) in logits.iter().zip(mask) {
         if m != 0 {
@@ -776,10 +782,21 @@ impl ModuleVisitor for GradScale<'_> {
     }
 }
 
+/// Drops the gradients of a module's parameters.
+pub(crate) struct GradDrop<'a> {
+    pub(crate) grads: &'a mut GradientsParams,
+}
+
+impl ModuleVisitor for GradDrop<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.grads.remove::<D>(param.id);
+    }
+}
+
 /// Moves the gradients of a module's parameters from one [`GradientsParams`] into another.
-struct GradMove<'a> {
-    from: GradientsParams,
-    to: &'a mut GradientsParams,
+pub(crate) struct GradMove<'a> {
+    pub(crate) from: GradientsParams,
+    pub(crate) to: &'a mut GradientsParams,
 }
 
 impl ModuleVisitor for GradMove<'_> {
@@ -1278,6 +1295,9 @@ impl Ppo {
                 let mut grads = GradientsParams::from_grads(surrogate.backward(), &self.policy.actor);
                 let (critic_grads, value_loss) = res_rx.recv().map_err(|_| worker_gone())??;
                 self.policy.critic.visit(&mut GradMove { from: critic_grads, to: &mut grads });
+                if self.critic_only() {
+                    self.policy.actor.visit(&mut GradDrop { grads: &mut grads });
+                }
                 parts.value_loss = value_loss;
                 parts.total = total_loss(&cfg, &parts);
                 let t2 = Instant::now();
@@ -1315,6 +1335,11 @@ impl Ppo {
             Ok(())
         })?;
         Ok(sums)
+    }
+
+    /// Whether this update trains the critic alone (`critic_warmup_updates`).
+    pub(crate) fn critic_only(&self) -> bool {
+        self.version < self.config.critic_warmup_updates
     }
 
     /// Clamps the drive's `log_std` to `max_log_std` after an optimizer step (gradient tracking
@@ -1385,7 +1410,7 @@ fn set_mxcsr(csr: u32) {
 }
 
 /// Rows `idx` of a row-major `[_, w]` array, in order.
-fn gather<T: Copy>(src: &[T], w: usize, idx: &[usize]) -> Vec<T> {
+pub(crate) fn gather<T: Copy>(src: &[T], w: usize, idx: &[usize]) -> Vec<T> {
     let mut out = Vec::with_capacity(idx.len() * w);
     for &i in idx {
         out.extend_from_slice(&src[i * w..(i + 1) * w]);
@@ -1395,7 +1420,7 @@ fn gather<T: Copy>(src: &[T], w: usize, idx: &[usize]) -> Vec<T> {
 
 /// Rows `idx` of a row-major `[_, w]` array, each followed by a 1, as a `[idx.len(), w + 1]`
 /// tensor (the input of [`crate::model::linear_ones`]).
-fn gather_tensor_ones(src: &[f32], w: usize, idx: &[usize], device: &Device) -> Tensor<2> {
+pub(crate) fn gather_tensor_ones(src: &[f32], w: usize, idx: &[usize], device: &Device) -> Tensor<2> {
     let mut out = Vec::with_capacity(idx.len() * (w + 1));
     for &i in idx {
         out.extend_from_slice(&src[i * w..(i + 1) * w]);
@@ -1408,7 +1433,7 @@ fn ms_since(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-fn shuffle(xs: &mut [usize], rng: &mut Pcg64Mcg) {
+pub(crate) fn shuffle(xs: &mut [usize], rng: &mut Pcg64Mcg) {
     for i in (1..xs.len()).rev() {
         let j = rng.random_range(0..=i);
         xs.swap(i, j);
@@ -1445,6 +1470,24 @@ mod tests {
 
     fn close(a: f32, b: f32, tol: f32) -> bool {
         (a - b).abs() <= tol
+    }
+
+    #[test]
+    fn a_critic_warmup_leaves_the_actor_as_it_was() {
+        let dims = ModelDims { obs: 10, state: 14, hidden: 16, choices: 4, drive: 2 };
+        for head in [LossHead::Host, LossHead::Tensor] {
+            let cfg = PpoConfig { epochs: 2, minibatches: 2, critic_warmup_updates: 1, ..PpoConfig::default() };
+            let mut ppo = Ppo::new(dims, cfg, 11).unwrap();
+            ppo.set_loss_head(head);
+            let split = dims.actor_len();
+            let w0 = ppo.weights();
+            ppo.update(&synthetic_batch(&dims, 8, 16, 1)).unwrap();
+            let w1 = ppo.weights();
+            assert_eq!(w0[..split], w1[..split], "{head:?}: the actor moved during the warm-up");
+            assert_ne!(w0[split..], w1[split..], "{head:?}: the critic did not learn");
+            ppo.update(&synthetic_batch(&dims, 8, 16, 2)).unwrap();
+            assert_ne!(w1[..split], ppo.weights()[..split], "{head:?}: the actor did not learn after it");
+        }
     }
 
     #[test]

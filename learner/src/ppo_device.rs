@@ -23,7 +23,7 @@ use sitecrew_ipc_schema::drive::LIMIT;
 
 use crate::LearnerError;
 use crate::model::{mask_to_additive, to_vec};
-use crate::ppo::{EpochInputs, EpochSums, GradSquares, LN_2PI, Ppo, PpoConfig, UpdateStats};
+use crate::ppo::{EpochInputs, EpochSums, GradDrop, GradSquares, LN_2PI, Ppo, PpoConfig, UpdateStats};
 
 /// One minibatch's inputs on the device, `m` rows.
 pub struct MinibatchTensors {
@@ -269,6 +269,9 @@ impl Ppo {
             let t1 = Instant::now();
 
             let mut grads = GradientsParams::from_grads(loss.total.backward(), &self.policy);
+            if self.critic_only() {
+                self.policy.actor.visit(&mut GradDrop { grads: &mut grads });
+            }
             let t2 = Instant::now();
 
             let mut sq = GradSquares { grads: &grads, path: Vec::new(), actor: Vec::new(), critic: Vec::new() };

@@ -466,6 +466,7 @@ impl EpisodeLog {
             tasks_done: s.tasks_done,
             tasks_total: s.tasks_total,
             collisions: COLLISION_KINDS.iter().zip(s.collisions).map(|(k, n)| (k.to_string(), n)).collect(),
+            protective_stops: s.protective_stops,
             logic_violations: s.logic_violations(),
             wrong_order: s.wrong_order,
             no_task: s.no_task,

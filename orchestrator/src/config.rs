@@ -9,6 +9,7 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use sitecrew_learner::device::DeviceChoice;
+use sitecrew_learner::imitate::ImitationConfig;
 use sitecrew_learner::ppo::PpoConfig;
 
 /// Most actor processes a run takes (the shared-memory services are sized for it, with room for
@@ -49,6 +50,57 @@ pub struct TrainConfig {
     pub learner: LearnerSection,
     /// PPO hyperparameters (the learner's `PpoConfig`).
     pub ppo: PpoConfig,
+    /// The warm start: behaviour cloning of a baseline before PPO (off with `episodes = 0`).
+    pub imitate: Imitate,
+}
+
+/// `[imitate]`: clone a demonstrator's episodes into the networks before PPO starts (see
+/// `sitecrew_learner::imitate`). The demonstrations are recorded on seeds no evaluation uses
+/// (from `seed · 1000 + 10⁹`), and only the episodes the demonstrator finished are kept.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Imitate {
+    /// Demonstrated episodes (0: no warm start).
+    pub episodes: usize,
+    /// The demonstrator: a baseline's name (`oracle`, `greedy`).
+    pub demonstrator: String,
+    /// DAgger rounds after the first fit: the clone drives `episodes` new episodes, the
+    /// demonstrator labels every step, and the clone is fitted again on everything so far.
+    pub dagger_rounds: usize,
+    /// Most demonstration rows kept (robot-steps; about 1.5 kB each on `site-large`): past it,
+    /// a round's new rows replace the oldest.
+    pub max_rows: usize,
+    /// Minibatch steps of each fit.
+    pub steps: usize,
+    /// Rows per minibatch step.
+    pub minibatch: usize,
+    /// Adam's learning rate while cloning.
+    pub lr: f64,
+    /// Lower bound of the drive's `log_std` while cloning.
+    pub min_log_std: f32,
+}
+
+impl Default for Imitate {
+    fn default() -> Self {
+        let fit = ImitationConfig::default();
+        Self {
+            episodes: 0,
+            demonstrator: "oracle".into(),
+            dagger_rounds: 2,
+            max_rows: 500_000,
+            steps: fit.steps,
+            minibatch: fit.minibatch,
+            lr: fit.lr,
+            min_log_std: fit.min_log_std,
+        }
+    }
+}
+
+impl Imitate {
+    /// The learner's fitting parameters.
+    pub fn fit(&self) -> ImitationConfig {
+        ImitationConfig { steps: self.steps, minibatch: self.minibatch, lr: self.lr, min_log_std: self.min_log_std }
+    }
 }
 
 /// `[learner]`: where the learner runs.
@@ -115,6 +167,7 @@ impl Default for TrainConfig {
             supervision: Supervision::default(),
             learner: LearnerSection::default(),
             ppo: PpoConfig::default(),
+            imitate: Imitate::default(),
         }
     }
 }
@@ -185,6 +238,23 @@ impl TrainConfig {
         }
         if !(s.stable_after_s.is_finite() && s.stable_after_s >= 0.0) {
             bail!("config `supervision.stable_after_s`: must be a number ≥ 0, got {}", s.stable_after_s);
+        }
+        if self.imitate.episodes > 0 {
+            if !sitecrew_env::policy::BASELINES.contains(&self.imitate.demonstrator.as_str())
+                || self.imitate.demonstrator == "random"
+            {
+                bail!(
+                    "config `imitate.demonstrator`: `{}` is not a baseline to learn from (oracle or greedy)",
+                    self.imitate.demonstrator
+                );
+            }
+            if self.imitate.max_rows == 0 {
+                bail!("config `imitate.max_rows`: must be at least 1");
+            }
+            self.imitate
+                .fit()
+                .validate()
+                .map_err(|e| anyhow::anyhow!("config `imitate.{}", e.to_string().trim_start_matches("config `")))?;
         }
         self.ppo
             .validate()

@@ -13,6 +13,7 @@ mod bench;
 mod ci;
 mod config;
 mod eval;
+mod imitate;
 mod join;
 mod learned;
 mod ops;

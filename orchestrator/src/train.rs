@@ -106,6 +106,10 @@ pub struct TrainArgs {
     /// The learner's device, `cpu` or `wgpu` (config `learner.device`) [default: cpu].
     #[arg(long, value_enum)]
     pub device: Option<DeviceChoice>,
+    /// Warm start: clone this many of the oracle's episodes into the networks before PPO
+    /// (config `imitate.episodes`; 0: none) [default: 0].
+    #[arg(long)]
+    pub imitate_episodes: Option<usize>,
     /// Test only: actor 0 writes a NaN reward into every K-th chunk.
     #[arg(long, hide = true)]
     pub inject_nan_every: Option<u64>,
@@ -151,7 +155,8 @@ impl TrainArgs {
             steps_per_chunk => steps_per_chunk, samples_per_update => samples_per_update, hidden => hidden,
             checkpoint_every => checkpoint_every, seed => seed, listen => listen, updates => budget.updates,
             samples => budget.samples, minutes => budget.minutes, target_success => budget.target_success,
-            target_logic => budget.target_logic, device => learner.device);
+            target_logic => budget.target_logic, device => learner.device,
+            imitate_episodes => imitate.episodes);
         if let Some(path) = &self.ppo_config {
             let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
             cfg.ppo = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
@@ -199,7 +204,9 @@ pub fn train(args: TrainArgs) -> Result<Value> {
         std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
         std::process::id()
     );
-    let resume_from = match &args.resume {
+    // The session's time budget counts from here: a warm start spends it too.
+    let started = (Instant::now(), status::unix_ns() / 1_000_000);
+    let mut resume_from = match &args.resume {
         Some(dir) => Some(
             checkpoint::latest_in(dir)?
                 .with_context(|| format!("cannot resume {}: it holds no checkpoint", dir.display()))?,
@@ -210,6 +217,41 @@ pub fn train(args: TrainArgs) -> Result<Value> {
         args.resume.clone().or_else(|| args.run_dir.clone()).unwrap_or_else(|| PathBuf::from("runs").join(&run_id));
     std::fs::create_dir_all(&run_dir)
         .with_context(|| format!("cannot create the run directory {}", run_dir.display()))?;
+    // A resumed run was warm-started (or not) when it began.
+    let warm = if resume_from.is_none() && cfg.imitate.episodes > 0 {
+        if checkpoint::latest_in(&run_dir)?.is_some() {
+            bail!(
+                "{} holds checkpoints of another run: a warm start needs a fresh run directory (or use --resume)",
+                run_dir.display()
+            );
+        }
+        eprintln!(
+            "sitecrew train: warm start, cloning {} episodes of the {} on `{}`",
+            cfg.imitate.episodes, cfg.imitate.demonstrator, scenario.name
+        );
+        let ws = crate::imitate::warm_start(&cfg, &scenario, model, &run_dir)?;
+        for (k, r) in ws.rounds.iter().enumerate() {
+            let last = r.fit.last().cloned().unwrap_or_default();
+            eprintln!(
+                "sitecrew train: warm start round {k}: {} of {} episodes driven by the {} finished, {} robot-steps \
+                 in all ({:.1} s to record, {:.1} s to fit): task choices {:.1}% as shown, drive nll {:.3}, \
+                 critic explained variance {:.2}",
+                r.recorded.finished,
+                r.recorded.episodes,
+                r.recorded.driver,
+                r.rows,
+                r.recorded.seconds,
+                r.fit_seconds,
+                100.0 * last.task_accuracy,
+                last.drive_nll,
+                last.explained_variance
+            );
+        }
+        resume_from = Some(ws.checkpoint.clone());
+        Some(ws)
+    } else {
+        None
+    };
     // Leftovers of runs whose processes were all SIGKILLed.
     match sitecrew_ipc_schema::run::cleanup_stale_runs() {
         Ok(runs) if !runs.is_empty() => eprintln!("sitecrew train: removed the shared memory of dead runs {runs:?}"),
@@ -227,7 +269,11 @@ pub fn train(args: TrainArgs) -> Result<Value> {
             "scenario_arg": cfg.scenario,
             "model": { "obs": model.obs, "state": model.state, "hidden": model.hidden,
                        "choices": model.choices, "drive": model.drive },
-            "resumed_from": resume_from.as_ref().map(|p| p.display().to_string()),
+            "resumed_from": if warm.is_some() { None } else { resume_from.as_ref().map(|p| p.display().to_string()) },
+            "warm_start": warm.as_ref().map(|w| json!({
+                "demonstrator": cfg.imitate.demonstrator, "episodes": cfg.imitate.episodes,
+                "dagger_rounds": cfg.imitate.dagger_rounds,
+                "rows": w.rounds.last().map(|r| r.rows), "clone_success": w.clone_success })),
         }))?
         .as_bytes(),
     )?;
@@ -246,7 +292,8 @@ pub fn train(args: TrainArgs) -> Result<Value> {
         scenario.name,
         resume_from.as_ref().map(|p| format!(", resumed from {}", p.display())).unwrap_or_default()
     );
-    let result = Supervisor::new(&cfg, &args, &scenario, &run_id, &run_dir, (model, rdims), resume_from)
+    let start = Start { resume_from, at: started.0, unix_ms: started.1 };
+    let result = Supervisor::new(&cfg, &args, &scenario, &run_id, &run_dir, (model, rdims), start)
         .and_then(|mut s| s.run(&stop));
     let report = cleanup(&run_id);
     match (&result, report) {
@@ -409,6 +456,14 @@ struct Supervisor {
     started_unix_ms: u64,
 }
 
+/// Where a session starts: the checkpoint the learner starts from (a resume or a warm start)
+/// and when the session's time budget began.
+struct Start {
+    resume_from: Option<PathBuf>,
+    at: Instant,
+    unix_ms: u64,
+}
+
 impl Supervisor {
     fn new(
         cfg: &TrainConfig,
@@ -417,7 +472,7 @@ impl Supervisor {
         run_id: &str,
         run_dir: &Path,
         (model, rdims): (ModelDims, RolloutDims),
-        resume_from: Option<PathBuf>,
+        Start { resume_from, at: start, unix_ms: started_unix_ms }: Start,
     ) -> Result<Self> {
         let ctx = IpcContext::new(run_id)?;
         let control = ControlPublisher::new(&ctx)?;
@@ -452,8 +507,8 @@ impl Supervisor {
             max_version: 0,
             recoveries: Vec::new(),
             restarts: 0,
-            start: Instant::now(),
-            started_unix_ms: status::unix_ns() / 1_000_000,
+            start,
+            started_unix_ms,
         };
         if let Some(path) = &resume_from {
             let meta = checkpoint::read_meta(path)?;
