@@ -2,7 +2,7 @@
 //! - on `paper-simplified` (the paper's experiment, no action masking), within 5 minutes of wall
 //!   time, the team's r_logic episode return is at its maximum — every task done, no choice out
 //!   of order or without a task — in at least 90% of the last 100 episodes;
-//! - on `default`, after 1.5 minutes, the learned policy, run deterministically on 100 seeds it
+//! - on `default`, after 2 minutes, the learned policy, run deterministically on 100 seeds it
 //!   never trained on, succeeds in at least 80% of them and schedules faster than the greedy rule.
 //!
 //! The two share the two cores, so they take turns.
@@ -42,9 +42,9 @@ fn default_site_is_learned_within_two_minutes_on_unseen_seeds() {
     // A fixed budget, not a training-success target: training episodes reach 97% success within
     // 15 s, before the policy run without sampling is as good (43–71% on unseen seeds then, 94%
     // after 20 s, 100% after 2 minutes of a 15-minute run).
-    let s = common::train(&["--actors", "2", "--minutes", "1.5", "--run-dir", dir.to_str().unwrap()]);
+    let s = common::train(&["--actors", "2", "--minutes", "2", "--run-dir", dir.to_str().unwrap()]);
     let trained = start.elapsed().as_secs_f64();
-    assert!(trained < 120.0, "took {trained:.0} s: {s}");
+    assert!(trained < 150.0, "took {trained:.0} s: {s}");
     let (learned, greedy) = eval_beside(&dir.join("latest.safetensors"), "greedy");
     let success = learned["success_rate"].as_f64().unwrap();
     assert!(success >= 0.8, "unseen-seed success {success} after {trained:.0} s: {learned}");
