@@ -30,8 +30,8 @@ use sitecrew_ipc_schema::{ModelDims, drive};
 use crate::LearnerError;
 use crate::model::to_vec;
 use crate::ppo::{
-    GradMove, Ppo, PpoConfig, clip_grad_global_norm, critic_surrogate, explained_variance, gather, gather_tensor_ones,
-    masked_categorical_into, shuffle,
+    GradMove, Ppo, PpoConfig, check_lengths, clip_grad_global_norm, critic_surrogate, explained_variance, gather,
+    gather_tensor_ones, masked_categorical_into, shuffle,
 };
 
 /// A demonstrator's robot-steps, `n` rows, every array row-major.
@@ -101,11 +101,7 @@ impl Demonstrations {
             ("steered", self.steered.len(), n),
             ("ret", self.ret.len(), n),
         ];
-        for (field, got, expected) in lens {
-            if got != expected {
-                return Err(LearnerError::Shape { field, expected, got });
-            }
-        }
+        check_lengths(&lens)?;
         for row in 0..n {
             let k = self.task[row] as usize;
             if k >= c || self.mask[row * c + k] == 0 {
@@ -336,7 +332,7 @@ impl Ppo {
             }
             self.policy = self.optim.step(config.lr, self.policy.clone(), grads);
             self.bound_log_std();
-            self.floor_log_std(config.min_log_std);
+            self.clamp_log_std(config.min_log_std, f32::INFINITY);
 
             report.task_nll += task_nll as f32;
             report.drive_nll += drive_nll as f32;
@@ -371,15 +367,6 @@ impl Ppo {
         }
         self.optim = Self::adam(&self.config);
         Ok(reports)
-    }
-
-    /// Clamps the drive's `log_std` from below (gradient tracking kept as it was).
-    fn floor_log_std(&mut self, min: f32) {
-        self.policy.actor.log_std = self.policy.actor.log_std.clone().map(|t| {
-            let grad = t.is_require_grad();
-            let bounded = t.clamp_min(min).detach();
-            if grad { bounded.require_grad() } else { bounded }
-        });
     }
 }
 

@@ -280,11 +280,7 @@ impl Batch {
             ("truncated", self.truncated.len(), n),
             ("version", self.version.len(), n),
         ];
-        for (field, got, expected) in lens {
-            if got != expected {
-                return Err(LearnerError::Shape { field, expected, got });
-            }
-        }
+        check_lengths(&lens)?;
         for row in 0..n {
             let k = self.task[row] as usize;
             if k >= c {
@@ -298,6 +294,14 @@ impl Batch {
             }
         }
         Ok(())
+    }
+}
+
+/// The first `(field, got, expected)` whose length is off, as [`LearnerError::Shape`].
+pub(crate) fn check_lengths(lens: &[(&'static str, usize, usize)]) -> Result<(), LearnerError> {
+    match lens.iter().find(|(_, got, expected)| got != expected) {
+        Some(&(field, got, expected)) => Err(LearnerError::Shape { field, expected, got }),
+        None => Ok(()),
     }
 }
 
@@ -1346,12 +1350,17 @@ impl Ppo {
     /// kept as it was).
     pub(crate) fn bound_log_std(&mut self) {
         if let Some(max) = self.config.max_log_std {
-            self.policy.actor.log_std = self.policy.actor.log_std.clone().map(|t| {
-                let grad = t.is_require_grad();
-                let bounded = t.clamp_max(max).detach();
-                if grad { bounded.require_grad() } else { bounded }
-            });
+            self.clamp_log_std(f32::NEG_INFINITY, max);
         }
+    }
+
+    /// Clamps the drive's `log_std` to `[min, max]` (gradient tracking kept as it was).
+    pub(crate) fn clamp_log_std(&mut self, min: f32, max: f32) {
+        self.policy.actor.log_std = self.policy.actor.log_std.clone().map(|t| {
+            let grad = t.is_require_grad();
+            let bounded = t.clamp(min, max).detach();
+            if grad { bounded.require_grad() } else { bounded }
+        });
     }
 }
 
