@@ -128,6 +128,12 @@ pub struct PpoConfig {
     /// clone ([`crate::imitate`]), whose critic knows the returns of the demonstrations but not
     /// those of the clone's own stochastic behaviour. 0: none.
     pub critic_warmup_updates: u64,
+    /// Early stop on the approximate KL (Stable-Baselines3's `target_kl`): a minibatch step whose
+    /// approx KL(old ‖ current), measured on its minibatch before it steps, exceeds 1.5 ×
+    /// `target_kl` is not taken, and neither is any later one of the update. It bounds how far
+    /// one update moves a sharp policy (a clone of the oracle, [`crate::imitate`]) whose σ makes
+    /// the default step size a large one. `None` (the default, as in MAPPO): every step runs.
+    pub target_kl: Option<f32>,
 }
 
 impl Default for PpoConfig {
@@ -157,6 +163,7 @@ impl Default for PpoConfig {
             max_lag: 4,
             max_log_std: Some(0.0),
             critic_warmup_updates: 0,
+            target_kl: None,
         }
     }
 }
@@ -206,6 +213,9 @@ impl PpoConfig {
         }
         if !(0.0..1.0).contains(&self.value_norm_beta) {
             return bad("value_norm_beta", "must be in [0, 1)");
+        }
+        if self.target_kl.is_some_and(|t| !(t.is_finite() && t > 0.0)) {
+            return bad("target_kl", "must be > 0");
         }
         Ok(())
     }
@@ -888,6 +898,9 @@ pub struct UpdateStats {
     pub grad_clipped_fraction: f32,
     /// Minibatch steps taken.
     pub steps: usize,
+    /// Whether `target_kl` stopped the update before its last planned step.
+    #[serde(default)]
+    pub kl_stopped: bool,
     /// Samples trained on.
     pub samples_used: usize,
     /// Samples dropped for lag > `max_lag`.
@@ -1293,6 +1306,10 @@ impl Ppo {
                     old_v: &[],
                 };
                 let (surrogate, mut parts) = actor_surrogate(&self.policy.actor, obs, &tgt, &cfg)?;
+                if self.kl_stops(parts.approx_kl) {
+                    stats.kl_stopped = true;
+                    break;
+                }
                 let t1 = Instant::now();
 
                 // Actor backward; the critic's gradients join them.
@@ -1339,6 +1356,12 @@ impl Ppo {
             Ok(())
         })?;
         Ok(sums)
+    }
+
+    /// Whether a minibatch step whose approx KL before it is `approx_kl` must not be taken, nor
+    /// any after it (`target_kl`; never while the critic learns alone).
+    pub(crate) fn kl_stops(&self, approx_kl: f64) -> bool {
+        !self.critic_only() && self.config.target_kl.is_some_and(|t| approx_kl > 1.5 * t as f64)
     }
 
     /// Whether this update trains the critic alone (`critic_warmup_updates`).
@@ -1497,6 +1520,42 @@ mod tests {
             ppo.update(&synthetic_batch(&dims, 8, 16, 2)).unwrap();
             assert_ne!(w1[..split], ppo.weights()[..split], "{head:?}: the actor did not learn after it");
         }
+    }
+
+    #[test]
+    fn target_kl_stops_an_update_once_the_policy_has_moved_far_enough() {
+        let dims = ModelDims { obs: 4, state: 5, hidden: 8, choices: 3, drive: 2 };
+        // An on-policy batch: the first step's KL is 0; with a large learning rate the steps after
+        // it see the policy moved.
+        let mut b = synthetic_batch(&dims, 4, 16, 9);
+        let fresh = Ppo::new(dims, PpoConfig::default(), 3).unwrap();
+        let out = fresh.policy().forward(&b.obs, &b.state, &b.mask).unwrap();
+        b.logp = (0..b.len()).map(|i| cpu_log_prob(&out, &b, i, 3, 2)).collect();
+        let run = |target_kl: Option<f32>, critic_warmup_updates: u64, head: LossHead| {
+            let cfg = PpoConfig {
+                lr: 1e-2,
+                target_kl,
+                critic_warmup_updates,
+                epochs: 4,
+                minibatches: 2,
+                anneal_lr: false,
+                ..PpoConfig::default()
+            };
+            let mut ppo = Ppo::new(dims, cfg, 3).unwrap();
+            ppo.set_loss_head(head);
+            ppo.update(&b).unwrap()
+        };
+        for head in [LossHead::Host, LossHead::Tensor] {
+            let st = run(None, 0, head);
+            assert_eq!((st.steps, st.kl_stopped), (8, false), "{head:?}");
+            let st = run(Some(1e-5), 0, head);
+            assert!(st.kl_stopped && (1..8).contains(&st.steps), "{head:?}: {} steps", st.steps);
+            assert!(st.approx_kl < 1.5e-5, "{head:?}: the steps taken were the ones below the bound: {st:?}");
+            // The actor does not move while the critic learns alone: nothing to stop.
+            let st = run(Some(1e-5), 1, head);
+            assert_eq!((st.steps, st.kl_stopped), (8, false), "{head:?}");
+        }
+        assert!(PpoConfig { target_kl: Some(0.0), ..PpoConfig::default() }.validate().is_err());
     }
 
     #[test]

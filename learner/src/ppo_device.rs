@@ -256,7 +256,7 @@ impl Ppo {
         // Per step: policy loss, value loss, entropy, approx KL, clip fraction, choice entropy,
         // global / actor / critic gradient norm, clipped; summed on the device.
         let mut acc = Tensor::<1>::zeros([10], &self.device);
-        let mut start = 0;
+        let (mut start, mut steps) = (0, 0);
         for idx in plan {
             let t0 = Instant::now();
             let rows = all_idx.clone().narrow(0, start, idx.len());
@@ -266,6 +266,14 @@ impl Ppo {
             let log_std = self.policy.actor.log_std.val();
             let value = self.policy.critic.forward(state);
             let loss = tensor_loss(&cfg, logits, mean, log_std.clone(), value, &mb);
+            // `target_kl` reads the step's KL back: one synchronization per step, only with it set.
+            if cfg.target_kl.is_some() {
+                let kl = to_vec(loss.approx_kl.clone())?.first().copied().unwrap_or(0.0);
+                if self.kl_stops(kl as f64) {
+                    stats.kl_stopped = true;
+                    break;
+                }
+            }
             let t1 = Instant::now();
 
             let mut grads = GradientsParams::from_grads(loss.total.backward(), &self.policy);
@@ -313,6 +321,7 @@ impl Ppo {
             stats.time_forward_ms += (t1 - t0).as_secs_f64() * 1e3;
             stats.time_backward_ms += (t2 - t1).as_secs_f64() * 1e3;
             stats.time_step_ms += t2.elapsed().as_secs_f64() * 1e3;
+            steps += 1;
         }
         let t = Instant::now();
         let acc = to_vec(acc)?;
@@ -322,7 +331,7 @@ impl Ppo {
             parts: [v(0), v(1), v(2), v(3), v(4), v(5)],
             grad_norms: [v(6), v(7), v(8)],
             clipped: v(9),
-            steps: plan.len(),
+            steps,
         })
     }
 }
