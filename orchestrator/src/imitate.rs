@@ -19,7 +19,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use sitecrew_actor::process::critic_inputs;
-use sitecrew_env::policy::{Policy, baseline};
+use sitecrew_env::policy::{Policy, baseline, per_seed};
 use sitecrew_env::{Actions, Buffers, EndReason, Scenario, Site, VecEnv};
 use sitecrew_ipc_schema::ModelDims;
 use sitecrew_learner::checkpoint::{self, Counters};
@@ -78,23 +78,8 @@ pub fn record(
     }
     let site = Arc::new(Site::new(scenario.clone())?);
     let seeds: Vec<u64> = (first_seed..first_seed + episodes as u64).collect();
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).clamp(1, seeds.len().max(1));
-    let per = seeds.len().div_ceil(threads).max(1);
-    let parts: Vec<Result<Vec<Played>>> = std::thread::scope(|s| {
-        let handles: Vec<_> = seeds
-            .chunks(per)
-            .map(|part| {
-                let (site, clone) = (site.clone(), clone.clone());
-                s.spawn(move || {
-                    part.iter().map(|&seed| episode(site.clone(), demonstrator, clone.clone(), seed, gamma)).collect()
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a recording thread panicked"))))
-            .collect()
-    });
+    let played = per_seed(&seeds, |seed| episode(site.clone(), demonstrator, clone.clone(), seed, gamma))
+        .map_err(|_| anyhow::anyhow!("a recording thread panicked"))?;
     let mut demos = Demonstrations::default();
     let driver = if clone.is_some() { "clone" } else { "demonstrator" };
     let mut rec = Recorded {
@@ -104,14 +89,13 @@ pub fn record(
         first_seed,
         ..Recorded::default()
     };
-    for part in parts {
-        for ep in part? {
-            rec.finished += ep.finished as usize;
-            if ep.finished || clone.is_some() {
-                rec.kept += 1;
-                rec.mean_team_return += ep.team_return;
-                demos.extend(ep.rows);
-            }
+    for ep in played {
+        let ep = ep?;
+        rec.finished += ep.finished as usize;
+        if ep.finished || clone.is_some() {
+            rec.kept += 1;
+            rec.mean_team_return += ep.team_return;
+            demos.extend(ep.rows);
         }
     }
     rec.mean_team_return /= rec.kept.max(1) as f64;

@@ -48,19 +48,27 @@ pub fn run_episodes(
 ) -> Result<Vec<EpisodeMetrics>, EnvError> {
     let site = std::sync::Arc::new(crate::Site::new(scenario.clone())?);
     let seeds: Vec<u64> = seeds.collect();
+    let results = per_seed(&seeds, |seed| run_one(site.clone(), seed, make(seed)));
+    Ok(results.expect("an evaluation thread panicked"))
+}
+
+/// `f` of every seed, in seed order, the seeds cut into one contiguous run per core; `Err` if
+/// a thread panicked.
+pub fn per_seed<T: Send>(seeds: &[u64], f: impl Fn(u64) -> T + Sync) -> std::thread::Result<Vec<T>> {
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(seeds.len().max(1));
     let chunk = seeds.len().div_ceil(threads.max(1)).max(1);
-    let results: Vec<Vec<EpisodeMetrics>> = std::thread::scope(|s| {
+    let f = &f;
+    std::thread::scope(|s| {
         let handles: Vec<_> = seeds
             .chunks(chunk)
-            .map(|part| {
-                let site = site.clone();
-                s.spawn(move || part.iter().map(|&seed| run_one(site.clone(), seed, make(seed))).collect::<Vec<_>>())
-            })
+            .map(|part| s.spawn(move || part.iter().map(|&seed| f(seed)).collect::<Vec<T>>()))
             .collect();
-        handles.into_iter().map(|h| h.join().expect("an evaluation thread panicked")).collect()
-    });
-    Ok(results.into_iter().flatten().collect())
+        let mut out = Vec::with_capacity(seeds.len());
+        for h in handles {
+            out.extend(h.join()?);
+        }
+        Ok(out)
+    })
 }
 
 /// Runs one episode of environment 0 of a fresh [`VecEnv`] seeded with `seed`.
