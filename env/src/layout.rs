@@ -3,16 +3,18 @@
 //! Observation of robot i (for the decentralized actor), in this order:
 //! `scan[rays]` (distance / max_range) · `velocity[2]` (v/v_max, ω/ω_max) · `pose[4]`
 //! (x/width, y/height, cos θ, sin θ) · `goal[6]` (has goal, Δx, Δy in the robot frame over the site
-//! diagonal, distance over the diagonal, cos and sin of the heading error) · `phase[2]` (serving,
+//! diagonal, the distance within [`GOAL_NEAR_M`] over it (1 farther), cos and sin of the heading
+//! error) · `phase[2]` (serving,
 //! carrying a brick) · `role[3]` one-hot · `agent_id[n_robots]` one-hot · `candidates[K × 8]`
 //! (exists, Δx, Δy in the robot frame, distance, role match, ready, blocked, taken) ·
 //! `time[2]` (idle fraction, elapsed / max duration) · `neighbours[M × 9]`, with the scan on:
 //! the moving obstacles within the scan's range, nearest first, then the other robots within it,
 //! nearest first, M of them at most (seen, is a moving obstacle, Δx, Δy in the robot frame over
 //! the range, distance over the range, their velocity relative to the robot's, in the robot
-//! frame, over the robot's top speed, and the closest approach if both keep their velocities:
-//! its time over a 5 s horizon and the gap between the outlines then, over the range, negative on
-//! a collision course). A single scan shows where things are, not where they are going, and its
+//! frame, over the robot's top speed, and the closest approach if the robot keeps its velocity
+//! and the other its course, a robot's straight on, a moving obstacle's along its loop: its time
+//! over a 5 s horizon and the gap between the outlines then, over the range, negative on a
+//! collision course). A single scan shows where things are, not where they are going, and its
 //! rays can pass beside a small thing: this block is how the policy sees motion; the closest
 //! approach is the velocity-obstacle test a network would otherwise have to learn to compute.
 //! Moving obstacles come first because they do not give way: a worker is never crowded out of
@@ -25,6 +27,9 @@
 
 use crate::config::Scenario;
 
+/// Range of the goal block's distance feature, metres: the far distance is in Δx and Δy over the
+/// site's diagonal, where the last centimetres to a goal's tolerance are too small to see.
+pub const GOAL_NEAR_M: f32 = 0.5;
 /// Features per candidate task.
 pub const CANDIDATE_FEATURES: usize = 8;
 /// State features per robot.

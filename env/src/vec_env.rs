@@ -23,7 +23,7 @@ use crate::config::{ActionMode, DRIVE_LIMIT, OnCollision, Role, Scenario};
 use crate::error::EnvError;
 use crate::grid::{DistanceField, FieldScratch, OccupancyGrid};
 use crate::layout::{
-    CANDIDATE_FEATURES, Dims, MAX_NEIGHBOURS, NEIGHBOUR_FEATURES, ObsLayout, STATE_MOVER_FEATURES,
+    CANDIDATE_FEATURES, Dims, GOAL_NEAR_M, MAX_NEIGHBOURS, NEIGHBOUR_FEATURES, ObsLayout, STATE_MOVER_FEATURES,
     STATE_ROBOT_FEATURES, STATE_TASK_FEATURES,
 };
 use crate::metrics::{EndReason, EpisodeMetrics};
@@ -97,6 +97,43 @@ impl Site {
         let f = if seg > 0.0 { (s - cum[k]) / seg } else { 0.0 };
         let d = b - a;
         (a + d * f, d.y.atan2(d.x))
+    }
+
+    /// [`closest_approach`] of a robot at `pos` holding velocity `vel` to moving obstacle `m`,
+    /// which is at arc length `s` of its loop and follows it, turning at its corners, within the
+    /// next [`CLOSEST_APPROACH_HORIZON_S`]: `(t, centre distance at t − radii)`. The loop is
+    /// known to the site, so unlike a robot's the mover's course is not assumed straight.
+    pub fn mover_closest_approach(&self, m: usize, s: f32, pos: Vector, vel: Vector, radii: f32) -> (f32, f32) {
+        let (pts, cum) = &self.loops[m];
+        let total = *cum.last().unwrap_or(&0.0);
+        let speed = self.scenario.site.moving_obstacles[m].speed;
+        let (p, h) = self.mover_pose(m, s);
+        if total <= 0.0 || speed <= 0.0 {
+            return closest_approach(p - pos, Vector::new(h.cos(), h.sin()) * speed - vel, radii);
+        }
+        let mut s = s.rem_euclid(total);
+        let (mut t0, mut best) = (0.0, (0.0, f32::INFINITY));
+        // One straight piece of the mover's course per pass; a loop has as many pieces as
+        // points, and the horizon covers it at most a few times over.
+        for _ in 0..4 * pts.len() + 2 {
+            let k = cum.partition_point(|&c| c <= s).saturating_sub(1).min(pts.len() - 1);
+            let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
+            let seg = cum[k + 1] - cum[k];
+            let dir = if seg > 0.0 { (b - a) / seg } else { Vector::ZERO };
+            let start = a + dir * (s - cum[k]);
+            let dur = ((cum[k + 1] - s) / speed).min(CLOSEST_APPROACH_HORIZON_S - t0);
+            let rel = start - (pos + vel * t0);
+            let (t, gap) = approach_within(rel, dir * speed - vel, radii, dur.max(0.0));
+            if gap < best.1 {
+                best = (t0 + t, gap);
+            }
+            t0 += dur.max(0.0);
+            if t0 >= CLOSEST_APPROACH_HORIZON_S {
+                break;
+            }
+            s = if k + 1 == pts.len() { 0.0 } else { cum[k + 1] };
+        }
+        best
     }
 }
 
@@ -1139,7 +1176,7 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
                 g[0] = 1.0;
                 g[1] = rel.x / diag;
                 g[2] = rel.y / diag;
-                g[3] = dist / diag;
+                g[3] = dist.min(GOAL_NEAR_M) / GOAL_NEAR_M;
                 if dist > 1e-6 {
                     g[4] = rel.x / dist;
                     g[5] = rel.y / dist;
@@ -1201,16 +1238,16 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
     let range = sc.scan.max_range;
     let me = &env.robots[i];
     let my_vel = me.facing * me.v;
-    // (rank, distance, position, velocity, is a mover) of the first M, kept sorted by rank: the
-    // distance, plus a constant above any distance for a robot, so that movers come first.
+    // The first M, kept sorted by rank: the distance, plus a constant above any distance for a
+    // robot, so that movers come first. Each is (rank, distance, position, velocity, bounding
+    // radius, the mover's index if it is one).
     let robot_rank = 2.0 * range + 1.0;
-    // (rank, distance, position, velocity, bounding radius, is a mover).
-    let mut near: [(f32, f32, Vector, Vector, f32, bool); MAX_NEIGHBOURS] =
-        [(f32::INFINITY, f32::INFINITY, Vector::ZERO, Vector::ZERO, 0.0, false); MAX_NEIGHBOURS];
+    let mut near: [(f32, f32, Vector, Vector, f32, Option<usize>); MAX_NEIGHBOURS] =
+        [(f32::INFINITY, f32::INFINITY, Vector::ZERO, Vector::ZERO, 0.0, None); MAX_NEIGHBOURS];
     let slots = out.len() / NEIGHBOUR_FEATURES;
-    let mut consider = |p: Vector, v: Vector, radius: f32, mover: bool| {
+    let mut consider = |p: Vector, v: Vector, radius: f32, mover: Option<usize>| {
         let d = (p - me.pos).length();
-        let rank = if mover { d } else { d + robot_rank };
+        let rank = if mover.is_some() { d } else { d + robot_rank };
         if d > range || slots == 0 || rank >= near[slots - 1].0 {
             return;
         }
@@ -1223,12 +1260,12 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
     };
     for (j, r) in env.robots.iter().enumerate() {
         if j != i {
-            consider(r.pos, r.facing * r.v, sc.robot.radius, false);
+            consider(r.pos, r.facing * r.v, sc.robot.radius, None);
         }
     }
     for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
         let (p, h) = site.mover_pose(m, env.movers[m]);
-        consider(p, Vector::new(h.cos(), h.sin()) * mo.speed, mo.bounding_radius(), true);
+        consider(p, Vector::new(h.cos(), h.sin()) * mo.speed, mo.bounding_radius(), Some(m));
     }
     let (c, s) = (me.facing.x, me.facing.y);
     let to_local = |d: Vector| Vector::new(c * d.x + s * d.y, -s * d.x + c * d.y);
@@ -1239,10 +1276,14 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
         }
         let rel = to_local(p - me.pos);
         let vel = to_local(v - my_vel);
-        let (t_closest, gap) = closest_approach(p - me.pos, v - my_vel, sc.robot.radius + radius);
+        let radii = sc.robot.radius + radius;
+        let (t_closest, gap) = match mover {
+            Some(m) => site.mover_closest_approach(m, env.movers[m], me.pos, my_vel, radii),
+            None => closest_approach(p - me.pos, v - my_vel, radii),
+        };
         f.copy_from_slice(&[
             1.0,
-            mover as u8 as f32,
+            mover.is_some() as u8 as f32,
             rel.x / range,
             rel.y / range,
             d / range,
@@ -1261,8 +1302,13 @@ pub const CLOSEST_APPROACH_HORIZON_S: f32 = 5.0;
 /// velocities) come closest within the next [`CLOSEST_APPROACH_HORIZON_S`], and the gap between
 /// their outlines then: `(t, centre distance at t − radii)`. A negative gap is a collision course.
 pub fn closest_approach(rel: Vector, vel: Vector, radii: f32) -> (f32, f32) {
+    approach_within(rel, vel, radii, CLOSEST_APPROACH_HORIZON_S)
+}
+
+/// [`closest_approach`] within the next `horizon` seconds.
+fn approach_within(rel: Vector, vel: Vector, radii: f32, horizon: f32) -> (f32, f32) {
     let speed2 = vel.length_squared();
-    let t = if speed2 > 1e-9 { (-rel.dot(vel) / speed2).clamp(0.0, CLOSEST_APPROACH_HORIZON_S) } else { 0.0 };
+    let t = if speed2 > 1e-9 { (-rel.dot(vel) / speed2).clamp(0.0, horizon) } else { 0.0 };
     (t, (rel + vel * t).length() - radii)
 }
 

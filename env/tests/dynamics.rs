@@ -463,10 +463,38 @@ fn closest_approach_finds_a_collision_course() {
 }
 
 #[test]
+fn a_moving_obstacles_closest_approach_follows_its_loop_around_the_turn() {
+    use sitecrew_env::Vector;
+    use sitecrew_env::vec_env::{Site, closest_approach};
+    // The worker walks (2, 3) → (6, 3) → back at 0.5 m/s. At arc length 3.8 it is at (5.8, 3),
+    // walking away from a robot standing at (4, 3): straight on it would never come nearer, but
+    // it turns 0.2 m on and is back at (4, 3) 0.4 + 4 s from now.
+    let site = Site::new(parse(&worker_site(0.25, [4.0, 4.0], [7.5, 5.5], ""))).unwrap();
+    let (robot, radii) = (Vector::new(4.0, 3.0), 0.45);
+    let (t, gap) = site.mover_closest_approach(0, 3.8, robot, Vector::ZERO, radii);
+    close(t, 4.4, 1e-4, "t");
+    close(gap, -radii, 1e-4, "gap");
+    let (t_line, gap_line) = closest_approach(Vector::new(1.8, 0.0), Vector::new(0.5, 0.0), radii);
+    assert_eq!(t_line, 0.0, "a straight course moves away");
+    close(gap_line, 1.8 - radii, 1e-5, "gap now");
+    // A robot driving +y at 0.25 m/s from (5, 1) toward the line while the worker walks to its
+    // end and back: nearest at 3.52 s, 0.80 m of gap (sampled every millisecond), where a
+    // straight course would give 0.32 s and 1.70 m.
+    let (t, gap) = site.mover_closest_approach(0, 3.8, Vector::new(5.0, 1.0), Vector::new(0.0, 0.25), radii);
+    close(t, 3.52, 2e-3, "t after the turn");
+    close(gap, 0.8022, 1e-3, "gap after the turn");
+    // Within one straight piece it is the straight-line approach.
+    let (t, gap) = site.mover_closest_approach(0, 0.5, Vector::new(4.0, 3.5), Vector::ZERO, radii);
+    let (t_line, gap_line) = closest_approach(Vector::new(-1.5, -0.5), Vector::new(0.5, 0.0), radii);
+    close(t, t_line, 1e-4, "t on a straight piece");
+    close(gap, gap_line, 1e-4, "gap on a straight piece");
+}
+
+#[test]
 fn the_neighbours_block_lists_the_worker_first_with_its_closest_approach() {
     use sitecrew_env::ObsLayout;
     use sitecrew_env::layout::NEIGHBOUR_FEATURES;
-    use sitecrew_env::vec_env::{CLOSEST_APPROACH_HORIZON_S, closest_approach};
+    use sitecrew_env::vec_env::CLOSEST_APPROACH_HORIZON_S;
     // The worker loops (2, 3) ↔ (6, 3), always within 2 m of the bricklayer at (4, 3); the
     // deliveryman stands 1 m to the bricklayer's left, the inspector beyond the scan's 3.5 m.
     let scan = "[scan]\nenabled = true\nmax_range = 3.5";
@@ -477,15 +505,20 @@ fn the_neighbours_block_lists_the_worker_first_with_its_closest_approach() {
     let sim = Sim::new(scenario, 5);
     let obs = sim.obs(0);
     let slot = |k: usize| &obs[lay.neighbour + k * NEIGHBOUR_FEATURES..lay.neighbour + (k + 1) * NEIGHBOUR_FEATURES];
-    // Slot 0, the worker: its closest approach to the (standing, +x facing) bricklayer.
-    let (p, h) = sim.env.mover(0, 0);
+    // Slot 0, the worker: its closest approach to the (standing, +x facing) bricklayer along the
+    // worker's loop, sampled here every millisecond (0.5 mm of the worker's course).
     let me = sim.env.robot(0, 0).pos;
-    let vel = sitecrew_env::Vector::new(h.cos(), h.sin()) * 0.5;
-    let (t, gap) = closest_approach(p - me, vel, 0.2 + 0.25);
+    let (t, gap) = (0..=5000)
+        .map(|k| {
+            let t = k as f32 * 1e-3;
+            (t, (sim.env.mover_ahead(0, 0, 0.5 * t).0 - me).length() - (0.2 + 0.25))
+        })
+        .fold((0.0, f32::INFINITY), |best, x| if x.1 < best.1 { x } else { best });
+    assert!(t <= CLOSEST_APPROACH_HORIZON_S);
     let w = slot(0);
     assert_eq!(&w[..2], &[1.0, 1.0], "seen, a moving obstacle");
-    close(w[7], t / CLOSEST_APPROACH_HORIZON_S, 1e-5, "time of closest approach");
-    close(w[8], gap / 3.5, 1e-5, "gap at closest approach");
+    close(w[7], t / CLOSEST_APPROACH_HORIZON_S, 1e-3, "time of closest approach");
+    close(w[8], gap / 3.5, 1e-3, "gap at closest approach");
     // Slot 1, the deliveryman: 1 m to the left, both standing: closest now, 0.6 m of gap.
     let d = slot(1);
     let want = [1.0, 0.0, 0.0, 1.0 / 3.5, 1.0 / 3.5, 0.0, 0.0, 0.0, 0.6 / 3.5];

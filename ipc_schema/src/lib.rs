@@ -62,8 +62,10 @@ pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscri
 /// The iceoryx2 this crate is built on, for services it does not wrap.
 pub use iceoryx2;
 
-/// Version of the shared-memory message layouts. A process refuses a peer whose version differs.
-pub const SCHEMA_VERSION: u32 = 7;
+/// Version of the shared-memory message layouts and of what the observations in them mean (the
+/// features of `sitecrew_env::layout`). A process refuses a peer whose version differs, and a
+/// checkpoint of another version is refused: its policy was trained on other observations.
+pub const SCHEMA_VERSION: u32 = 8;
 
 /// Actor ids of joined host `h` start at `h × ACTOR_IDS_PER_HOST`; the learner's own host has
 /// ids below it. The learner counts a remote actor's chunk it already had as resent by a bridge

@@ -16,7 +16,8 @@
 //! the sequence numbers seen per actor), `ppo_config` (JSON [`PpoConfig`]) and `writer`.
 //!
 //! **Reading validates everything** before anything is used ([`read`]): the header, the format
-//! and its version, every metadata key (no key missing, none unknown), the layout hash, every
+//! and its version, every metadata key (no key missing, none unknown), the schema version (this
+//! build's: the observations' meaning is part of it), the layout hash, every
 //! tensor's presence, dtype and shape, no unknown tensor, finite values everywhere and
 //! non-negative second moments. An error names the file and the offending key or tensor; a
 //! truncated or corrupt file never loads in part.
@@ -331,6 +332,13 @@ fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
         return Err(format!("unknown metadata key `{key}`"));
     }
     let schema_version: u32 = parse(map, "schema_version")?;
+    if schema_version != sitecrew_ipc_schema::SCHEMA_VERSION {
+        return Err(format!(
+            "metadata key `schema_version` = {schema_version}; this build's messages and observations are version {}: \
+             a policy trained on other observations would read this build's wrongly",
+            sitecrew_ipc_schema::SCHEMA_VERSION
+        ));
+    }
 
     // Dims and the layout hash.
     let mut d = [0u32; 5];

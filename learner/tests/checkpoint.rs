@@ -180,8 +180,9 @@ fn bad_metadata_is_named_by_key() {
     let d = dir("meta");
     let path = trained(&d);
     let out = d.join("bad.safetensors");
-    let cases: [(&str, Option<&str>, &str); 8] = [
+    let cases: [(&str, Option<&str>, &str); 9] = [
         ("format_version", Some("2"), "format version 2"),
+        ("schema_version", Some("1"), "`schema_version` = 1"),
         ("policy_version", None, "`policy_version` is missing"),
         ("policy_version", Some("two"), "`policy_version`"),
         ("layout_hash", Some("12345"), "`layout_hash`"),
