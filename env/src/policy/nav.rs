@@ -21,14 +21,6 @@ const MOVER_LATE_S: f32 = 0.75;
 /// Spacing along a timed path at which the movers' poses are predicted, metres.
 const TIMED_BIN_M: f32 = 0.05;
 
-/// Radius of a moving obstacle's bounding circle.
-pub fn mover_bound(m: &crate::config::MovingObstacleConfig) -> f32 {
-    match (m.size, m.radius) {
-        (Some(sz), _) => 0.5 * sz[0].hypot(sz[1]),
-        (_, r) => r.unwrap_or(0.0),
-    }
-}
-
 /// Distance from `p` to the outline of moving obstacle `mo` at centre `c` and heading `h` (0
 /// inside it): a box's long side lies along its heading.
 pub fn mover_gap(mo: &crate::config::MovingObstacleConfig, c: Vector, h: f32, p: Vector) -> f32 {
@@ -153,7 +145,7 @@ impl Navigator {
             let mut others = robots.clone();
             if avoid_robots {
                 for (m, mo) in sc.site.moving_obstacles.iter().enumerate() {
-                    let bound = mover_bound(mo) + sc.robot.radius + ROBOT_MARGIN;
+                    let bound = mo.bounding_radius() + sc.robot.radius + ROBOT_MARGIN;
                     for k in 0..=MOVER_LOOKAHEAD_STEPS {
                         others.push((env.mover_ahead(e, m, 0.5 * k as f32).0, bound));
                     }
