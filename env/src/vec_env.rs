@@ -135,7 +135,37 @@ impl Site {
         }
         best
     }
+
+    /// Distance from `p` to moving obstacle `m`'s loop (the course of its centre), metres.
+    pub fn lane_distance(&self, m: usize, p: Vector) -> f32 {
+        let pts = &self.loops[m].0;
+        (0..pts.len())
+            .map(|k| {
+                let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
+                let ab = b - a;
+                let len2 = ab.length_squared();
+                let f = if len2 > 0.0 { ((p - a).dot(ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
+                (a + ab * f - p).length()
+            })
+            .fold(f32::INFINITY, f32::min)
+    }
+
+    /// Whether a robot at `p` stands in a moving obstacle's lane: nearer to its loop than the
+    /// obstacle's bounding radius, the robot's radius and [`LANE_MARGIN`], where the obstacle
+    /// can walk into it.
+    pub fn in_lane(&self, p: Vector) -> bool {
+        let sc = &self.scenario;
+        sc.site
+            .moving_obstacles
+            .iter()
+            .enumerate()
+            .any(|(m, mo)| self.lane_distance(m, p) < mo.bounding_radius() + sc.robot.radius + LANE_MARGIN)
+    }
 }
+
+/// Clearance beyond the outlines within which a robot counts as in a moving obstacle's lane
+/// ([`Site::in_lane`]), metres.
+pub const LANE_MARGIN: f32 = 0.03;
 
 /// What a robot is doing.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -751,7 +781,7 @@ fn pre_step(
                 }
             }
         }
-        let parked = finished(env, i);
+        let parked = finished(site, env, i);
         let r = &mut env.robots[i];
         let clip = |x: f32| if x.is_finite() { x.clamp(-DRIVE_LIMIT, DRIVE_LIMIT) } else { 0.0 };
         let a0 = clip(act.drive[dr * a]);
@@ -1090,12 +1120,14 @@ fn potentials(site: &Site, env: &EnvState, phi: &mut [f32]) {
     }
 }
 
-/// Whether robot `i` is done for the episode: it holds no task and every task of its role is
-/// done. It then parks where it stands (its drive commands are ignored) until the episode ends.
-fn finished(env: &EnvState, i: usize) -> bool {
+/// Whether robot `i` is done for the episode: it holds no task, every task of its role is done,
+/// and it stands outside every moving obstacle's lane. It then parks where it stands (its drive
+/// commands are ignored) until the episode ends; in a lane it still drives, to get out of it.
+fn finished(site: &Site, env: &EnvState, i: usize) -> bool {
     let r = &env.robots[i];
     r.task.is_none()
         && env.schedule.tasks.iter().filter(|t| t.kind.role() == r.role).all(|t| t.status == TaskStatus::Done)
+        && !site.in_lane(r.pos)
 }
 
 fn goal_of(env: &EnvState, j: usize) -> Option<Vector> {

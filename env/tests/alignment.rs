@@ -219,8 +219,8 @@ fn returns_rank_the_schedules_on_vmas_equal() {
     check("vmas-equal");
 }
 
-/// r^h of each robot at the steps where it finished a task and where it took one, under the
-/// oracle on `seeds` of `scenario_name`.
+/// r^h of each robot at the steps where it finished a task (and no robot of its role took one)
+/// and where it took one, under the oracle on `seeds` of `scenario_name`.
 fn shaping_at_events(scenario_name: &str, seeds: std::ops::Range<u64>) -> (Vec<f32>, Vec<f32>) {
     let scenario = Scenario::embedded(scenario_name).expect("embedded scenario");
     let heading = TERM_NAMES.iter().position(|t| *t == "heading").expect("a heading term");
@@ -240,10 +240,16 @@ fn shaping_at_events(scenario_name: &str, seeds: std::ops::Range<u64>) -> (Vec<f
             if env.finished().contains(&0) {
                 break;
             }
+            // The robots of a role share its Φ: a finish is counted alone only where no robot of
+            // its role took a task in the same step (that one's cost is a take's).
+            let took = |role| {
+                (0..d.n_robots)
+                    .any(|j| env.robot(0, j).role == role && before[j].is_none() && env.robot(0, j).task.is_some())
+            };
             for (i, held) in before.iter().enumerate() {
                 let r_h = buf.terms[i * TERM_NAMES.len() + heading];
                 match (held, env.robot(0, i).task) {
-                    (Some(t), now) if now != Some(*t) => finished.push(r_h),
+                    (Some(t), now) if now != Some(*t) && !took(env.robot(0, i).role) => finished.push(r_h),
                     (None, Some(_)) => taken.push(r_h),
                     _ => {}
                 }

@@ -66,7 +66,9 @@ fn a_movers_gap_follows_its_outline() {
 /// In `docs/sites/corridor.toml` a forklift sweeps a 2.6 m corridor from wall to wall and every
 /// delivery crosses its lane. An oracle that only looks a few seconds ahead steps into the lane,
 /// meets the forklift there and backs off again, forever (it solved none of 50 seeds); one that
-/// crosses only when it gets across before the forklift comes back finishes most of them.
+/// crosses only when it gets across before the forklift comes back, but sets off at once, waits
+/// at the lane's edge where no gap is long enough (10 of these 16 seeds solved); and two robots
+/// that each stopped for the other in the narrow execution area waited there for good.
 #[test]
 fn oracle_crosses_a_forklifts_lane_in_the_corridor() {
     let text = include_str!("../../docs/sites/corridor.toml");
@@ -74,14 +76,15 @@ fn oracle_crosses_a_forklifts_lane_in_the_corridor() {
     let make = |_: u64| -> Box<dyn Policy + Send> { Box::new(OraclePolicy::default()) };
     let results = policy::run_episodes(&scenario, 0..16, &make).expect("runs");
     let solved = results.iter().filter(|m| m.success()).count();
-    let moving: u32 = results.iter().map(|m| m.collisions[3]).sum();
+    let [robot, wall, _, moving] = [0, 1, 2, 3].map(|k| results.iter().map(|m| m.collisions[k]).sum::<u32>());
     let tasks: u32 = results.iter().map(|m| m.tasks_done).sum();
     let total: u32 = results.iter().map(|m| m.tasks_total).sum();
-    // Measured: 10 of these 16 seeds solved, 69% of the tasks done, 2 contacts with the forklift;
-    // the oracle without timing solved none and did a task or two an episode.
-    assert!(solved >= 6, "solved {solved} of 16 seeds ({tasks} of {total} tasks)");
-    assert!(tasks * 5 >= total * 3, "{tasks} of {total} tasks done");
+    // Measured: 15 of these 16 seeds solved, 98% of the tasks done; contacts: 0 robot, 3 wall,
+    // 2 forklift (before waiting for a gap and backing off face to face: 10 solved, 69% done).
+    assert!(solved >= 13, "solved {solved} of 16 seeds ({tasks} of {total} tasks)");
+    assert!(tasks * 10 >= total * 9, "{tasks} of {total} tasks done");
     assert!(moving <= 10, "{moving} contacts with the forklift in 16 episodes");
+    assert!(robot + wall <= 10, "{robot} robot and {wall} wall contacts in 16 episodes");
 }
 
 /// A timed path goes around a place only while something is there when the path gets to it.

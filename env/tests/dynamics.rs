@@ -438,6 +438,36 @@ fn a_robot_with_no_task_left_parks() {
 }
 
 #[test]
+fn a_robot_with_no_task_left_parks_only_outside_a_moving_obstacles_lane() {
+    // As above, with a slow worker on x = 4.91: the deliveryman ends its delivery at (4.45, 2.15),
+    // 0.46 m from the worker's course, inside the band the worker can walk into it (0.25 + 0.2 +
+    // 0.03 m). It still drives until it has backed out of the band, then parks.
+    let worker = "[[site.moving_obstacles]]\nradius = 0.25\nspeed = 0.01\nwaypoints = [[4.91, 2.15], [4.91, 5.0]]";
+    let text = near(60.0, "service = { pick = 0.0, drop = 0.0, lay = 100.0, inspect = 0.0 }", &rewards(&[]), worker);
+    let mut sim = Sim::new(parse(&text), 3);
+    for _ in 0..2 {
+        let acts: Vec<(u32, [f32; 2])> = (0..3).map(|a| (first_allowed(&sim, a), STOP)).collect();
+        sim.step(&acts);
+    }
+    assert!(sim.env.robot(0, 1).task.is_none(), "the delivery is done");
+    let done_at = sim.env.robot(0, 1).pos;
+    assert!(sim.env.site().in_lane(done_at), "it is done inside the worker's lane");
+    let w = sim.wait();
+    let back = [-1.0, 0.0];
+    sim.step(&[(w, STOP), (w, back), (w, STOP)]);
+    assert_eq!(sim.buf.steered[1], 1, "in the lane its drive counts");
+    let out = sim.env.robot(0, 1).pos;
+    close((out - done_at).length(), STEP_M, 1e-3, "one step backwards");
+    assert!(!sim.env.site().in_lane(out), "0.51 m from the worker's course: out of its lane");
+    for _ in 0..3 {
+        sim.step(&[(w, STOP), (w, back), (w, STOP)]);
+    }
+    assert_eq!(sim.buf.steered[1], 0, "out of the lane it parks");
+    assert!((sim.env.robot(0, 1).pos - out).length() < 1e-4, "and stands still");
+    assert_eq!(sim.buf.terminated[0], 0);
+}
+
+#[test]
 fn closest_approach_finds_a_collision_course() {
     use sitecrew_env::Vector;
     use sitecrew_env::vec_env::{CLOSEST_APPROACH_HORIZON_S, closest_approach};

@@ -1,5 +1,9 @@
 //! Path following for the baselines: A* paths on the occupancy grid, followed with a
 //! pure-pursuit-style controller that turns `(v, ω)` into the env's normalized drive command.
+//! Where moving obstacles are, a path is timed against their loops; where none gets through
+//! setting off now, the robot waits where it stands (if it stands clear meanwhile) for the
+//! earliest start, in half seconds, from which one does: a forklift that sweeps a corridor wall
+//! to wall leaves a gap behind it only for a few seconds.
 
 use crate::Vector;
 use crate::config::ActionMode;
@@ -20,6 +24,11 @@ const MOVER_PLAN_MARGIN: f32 = 0.06;
 const MOVER_LATE_S: f32 = 0.75;
 /// Spacing along a timed path at which the movers' poses are predicted, metres.
 const TIMED_BIN_M: f32 = 0.05;
+/// Where no timed path gets through when the robot sets off now, it tries setting off this much
+/// later, then twice as late, and so on up to [`TIMED_MAX_DELAY_S`], seconds.
+const TIMED_DELAY_STEP_S: f32 = 0.5;
+/// See [`TIMED_DELAY_STEP_S`], seconds.
+const TIMED_MAX_DELAY_S: f32 = 10.0;
 
 /// Distance from `p` to the outline of moving obstacle `mo` at centre `c` and heading `h` (0
 /// inside it): a box's long side lies along its heading.
@@ -42,6 +51,8 @@ pub struct Navigator {
     paths: Vec<Vec<Vector>>,
     targets: Vec<Option<Vector>>,
     age: Vec<u32>,
+    /// Steps since its last plan that each robot stands still before it sets off.
+    hold: Vec<u32>,
     /// Scratch of a timed plan: each mover's predicted poses.
     mover_poses: Vec<(Vector, f32)>,
 }
@@ -55,6 +66,8 @@ impl Navigator {
         self.targets.resize(n_robots, None);
         self.age.clear();
         self.age.resize(n_robots, 0);
+        self.hold.clear();
+        self.hold.resize(n_robots, 0);
     }
 
     /// Robot `i`'s current path: the waypoints still ahead of it (empty without a plan).
@@ -100,6 +113,7 @@ impl Navigator {
             || (avoid_robots && self.age[i] >= REPLAN_EVERY);
         if stale {
             self.age[i] = 0;
+            self.hold[i] = 0;
             self.targets[i] = Some(target);
             let keep = 2.0 * sc.robot.radius + ROBOT_MARGIN;
             let grid = &site.grid;
@@ -113,13 +127,17 @@ impl Navigator {
                 .collect();
             let robots_at = |p: Vector| robots.iter().any(|(o, keep)| (*o - p).length() < *keep);
             // First a path on which every moving obstacle is out of the way when the robot gets
-            // there at full speed (or a little later); then one around where they are now and
-            // over the next metres of their loops; then one around the static site only.
+            // there at full speed (or a little later), setting off now or after a wait; then one
+            // around where they are now and over the next metres of their loops; then one around
+            // the other robots only.
             let mover_keep = sc.robot.radius + MOVER_PLAN_MARGIN;
             // The movers' poses every TIMED_BIN_M metres of the robot's path, up to as far as
             // twice around the site (no further prediction is worth its cost).
             let bins = ((2.0 * (sc.site.width + sc.site.height) / TIMED_BIN_M) as usize).max(1);
             let late = (MOVER_LATE_S * sc.robot.max_speed / TIMED_BIN_M).round() as usize;
+            let delay_bin = (TIMED_DELAY_STEP_S * sc.robot.max_speed / TIMED_BIN_M).round().max(1.0) as usize;
+            let delays = (TIMED_MAX_DELAY_S / TIMED_DELAY_STEP_S) as usize;
+            let bins = bins + delays * delay_bin;
             let timed = avoid_robots && !sc.site.moving_obstacles.is_empty();
             let poses = &mut self.mover_poses;
             poses.clear();
@@ -130,17 +148,18 @@ impl Navigator {
                 );
             }
             let poses = &self.mover_poses;
-            let in_time = |c: Cell, s: f32| {
+            let mover_at = |p: Vector, k: usize| {
+                k < bins
+                    && sc.site.moving_obstacles.iter().enumerate().any(|(m, mo)| {
+                        [k, k + late].into_iter().any(|k| {
+                            let (q, h) = poses[m * (bins + late) + k];
+                            mover_gap(mo, q, h, p) < mover_keep
+                        })
+                    })
+            };
+            let in_time = |c: Cell, s: f32, wait: usize| {
                 let p = grid.center(c);
-                let k = (s / TIMED_BIN_M).round() as usize;
-                robots_at(p)
-                    || (k < bins
-                        && sc.site.moving_obstacles.iter().enumerate().any(|(m, mo)| {
-                            [k, k + late].into_iter().any(|k| {
-                                let (q, h) = poses[m * (bins + late) + k];
-                                mover_gap(mo, q, h, p) < mover_keep
-                            })
-                        }))
+                robots_at(p) || mover_at(p, (s / TIMED_BIN_M).round() as usize + wait * delay_bin)
             };
             let mut others = robots.clone();
             if avoid_robots {
@@ -156,8 +175,28 @@ impl Navigator {
                 others.iter().any(|(o, keep)| (*o - p).length() < *keep)
             };
             let path = &mut self.paths[i];
-            let timed = timed && grid.shortest_path_timed(r.pos, target, &in_time, path).is_some();
-            if !timed && grid.shortest_path_avoiding(r.pos, target, &blocked, path).is_none() {
+            // Waiting is only planned where the robot stands clear of every mover while it waits.
+            let mut stands_clear = true;
+            let timed = timed
+                && (0..=delays).any(|wait| {
+                    stands_clear &= wait == 0 || !mover_at(r.pos, wait * delay_bin);
+                    if !stands_clear {
+                        return false;
+                    }
+                    let found = grid.shortest_path_timed(r.pos, target, &|c, s| in_time(c, s, wait), path).is_some();
+                    if found {
+                        self.hold[i] = (wait as f32 * TIMED_DELAY_STEP_S / sc.dt).round() as u32;
+                    }
+                    found
+                });
+            // Where the movers' discs close every way for now (a forklift across a corridor),
+            // the way around the robots alone: the robot drives up to the lane and waits there
+            // (the oracle's crossing rule) instead of heading straight for its target, through
+            // whoever stands between.
+            if !timed
+                && grid.shortest_path_avoiding(r.pos, target, &blocked, path).is_none()
+                && grid.shortest_path_avoiding(r.pos, target, &|c| robots_at(grid.center(c)), path).is_none()
+            {
                 path.clear();
                 path.push(target);
             }
@@ -172,7 +211,7 @@ impl Navigator {
         let err = wrap(to.y.atan2(to.x) - r.heading);
         let w = (3.0 * err / sc.robot.max_turn_rate).clamp(-1.0, 1.0);
         let remaining = (target - r.pos).length();
-        let v = if err.abs() > 0.5 {
+        let v = if err.abs() > 0.5 || self.age[i] < self.hold[i] {
             0.0
         } else {
             let slow = (remaining / 0.25).clamp(0.35, 1.0);

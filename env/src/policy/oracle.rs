@@ -5,11 +5,16 @@
 //!   (`pathfinding::kuhn_munkres_min`) on A* path lengths.
 //! - **Look-ahead**: an idle robot left without a ready task drives to the first goal of the next
 //!   blocked task of its role and waits there, so it starts the moment the task becomes ready.
-//! - **Paths**: A* on the occupancy grid, planned around the other robots and replanned often.
+//! - **Paths**: A* on the occupancy grid, planned around the other robots and replanned often;
+//!   where moving obstacles are, timed against them, setting off now or after a wait
+//!   ([`super::nav`]).
 //! - **Yield**: a robot stops when another robot with priority (serving, or a lower index while
-//!   both move) is close ahead, and waits for a robot serving at its own goal. It crosses a
-//!   moving obstacle's lane only when its path gets it across before the obstacle comes by, and
-//!   otherwise waits at the lane's edge; it backs off when the obstacle comes toward it.
+//!   both move) is close ahead, or when driving on would bring it nearly into contact with
+//!   anyone else, and waits for a robot serving at its own goal. Of two robots stopped face to
+//!   face, the one of higher index backs off, if nothing is behind it. It crosses a moving
+//!   obstacle's lane only when its path gets it across before the obstacle comes by, and
+//!   otherwise waits at the lane's edge; it backs off when the obstacle comes toward it, never
+//!   against a wall.
 
 use pathfinding::kuhn_munkres::kuhn_munkres_min;
 use pathfinding::matrix::Matrix;
@@ -33,6 +38,14 @@ const MOVER_HORIZON_STEPS: usize = 6;
 const CROSSING_HORIZON_STEPS: usize = 24;
 /// Clearance a robot keeps from a moving obstacle's outline, beyond its radius, metres.
 const MOVER_MARGIN: f32 = 0.03;
+/// A robot that backs off (or drives on) out of a moving obstacle's way keeps [`MOVER_MARGIN`]
+/// from the walls and static obstacles where it is this much later, seconds.
+const BACK_OFF_CHECK_S: f32 = 0.5;
+/// A robot without priority is stopped for when driving on at full speed for this long would
+/// bring the two within [`YIELD_MARGIN`] of contact, seconds.
+const YIELD_LOOKAHEAD_S: f32 = 0.5;
+/// See [`YIELD_LOOKAHEAD_S`], metres.
+const YIELD_MARGIN: f32 = 0.06;
 
 /// Hungarian assignment over task waves, look-ahead positioning, A* paths and yielding.
 #[derive(Default)]
@@ -164,7 +177,7 @@ impl Policy for OraclePolicy {
                 let a = e * n + i;
                 let mut cmd = self.nav[e].command(env, e, i, target, true);
                 if cmd[0] > 0.0 && must_yield(env, e, i, target) {
-                    cmd[0] = 0.0;
+                    cmd[0] = if makes_way(env, e, i) { -1.0 } else { 0.0 };
                 }
                 if let Some(v) = clear_of_movers(env, e, i, cmd[0], self.nav[e].path(i)) {
                     cmd[0] = v;
@@ -203,7 +216,7 @@ fn clear_of_movers(env: &VecEnv, e: usize, i: usize, v: f32, path: &[Vector]) ->
     };
     let in_lane = |m: usize, p: Vector| {
         let band = sc.site.moving_obstacles[m].bounding_radius() + keep;
-        lane_distance(&site.loops[m].0, p) < band
+        site.lane_distance(m, p) < band
     };
     let ahead = Vector::new(me.heading.cos(), me.heading.sin());
     // Straight along the heading for the short horizon (standing still, backing off).
@@ -244,7 +257,14 @@ fn clear_of_movers(env: &VecEnv, e: usize, i: usize, v: f32, path: &[Vector]) ->
     } else if !meets_straight(v) {
         return None;
     }
-    [0.0, -1.0, 1.0].into_iter().find(|&alt| alt != v && !meets_straight(alt))
+    // Backing off or driving on must not put the robot against a wall or a static obstacle.
+    let statics = &site.scanner.statics;
+    let clear_at = |p: Vector| crate::safety::clearance(statics, &[], 0, p, sc.robot.radius, 1.0);
+    let into_static = |alt: f32| {
+        let next = clear_at(me.pos + ahead * (alt * sc.robot.max_speed * BACK_OFF_CHECK_S));
+        alt != 0.0 && next < MOVER_MARGIN && next < clear_at(me.pos)
+    };
+    [0.0, -1.0, 1.0].into_iter().find(|&alt| alt != v && !meets_straight(alt) && !into_static(alt))
 }
 
 /// The point `s` metres along `path` from `from` (the path's last point when it is shorter).
@@ -261,17 +281,39 @@ fn along(from: Vector, path: &[Vector], mut s: f32) -> Vector {
     at
 }
 
-/// Distance from `p` to the closed polyline `pts` (a mover's loop).
-fn lane_distance(pts: &[Vector], p: Vector) -> f32 {
-    (0..pts.len())
-        .map(|k| {
-            let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
-            let ab = b - a;
-            let f =
-                if ab.length_squared() > 0.0 { ((p - a).dot(ab) / ab.length_squared()).clamp(0.0, 1.0) } else { 0.0 };
-            (a + ab * f - p).length()
-        })
-        .fold(f32::INFINITY, f32::min)
+/// Whether robot `i`, stopped face to face with a robot of lower index (a narrow way, where
+/// neither path leads past the other), backs off to let it through: when nothing is behind it.
+fn makes_way(env: &VecEnv, e: usize, i: usize) -> bool {
+    let site = env.site();
+    let sc = &site.scenario;
+    let radius = sc.robot.radius;
+    let me = env.robot(e, i);
+    let ahead = Vector::new(me.heading.cos(), me.heading.sin());
+    let facing = |from: &crate::vec_env::Robot, to: Vector| {
+        let rel = to - from.pos;
+        let dist = rel.length();
+        dist > 1e-6 && rel.dot(Vector::new(from.heading.cos(), from.heading.sin())) / dist > 0.4
+    };
+    let blocked_by = (0..i).any(|j| {
+        let other = env.robot(e, j);
+        !matches!(other.phase, Phase::Serving(_))
+            && (other.pos - me.pos).length() < 2.0 * radius + 0.2
+            && facing(me, other.pos)
+            && facing(other, me.pos)
+    });
+    if !blocked_by {
+        return false;
+    }
+    let back = me.pos - ahead * (sc.robot.max_speed * BACK_OFF_CHECK_S);
+    let statics = &site.scanner.statics;
+    let clear_at = |p: Vector| crate::safety::clearance(statics, &[], 0, p, radius, 1.0);
+    let wall_behind = clear_at(back) < MOVER_MARGIN && clear_at(back) < clear_at(me.pos);
+    let robot_behind = (0..sc.robots.len()).filter(|&k| k != i).any(|k| {
+        let rel = env.robot(e, k).pos - me.pos;
+        let dist = rel.length();
+        dist < 2.0 * radius + 0.2 && rel.dot(-ahead) / dist.max(1e-6) > 0.4
+    });
+    !wall_behind && !robot_behind
 }
 
 /// Whether robot `i` should hold still this step to let another robot pass or finish.
@@ -294,8 +336,18 @@ fn must_yield(env: &VecEnv, e: usize, i: usize, target: Option<Vector>) -> bool 
             return true;
         }
         let moving = other.v.abs() > 1e-3;
-        let priority = serving || (moving && j < i);
-        let close = if priority { 2.0 * radius + 0.2 } else { 2.0 * radius + 0.06 };
-        in_front && dist < close
+        if serving || (moving && j < i) {
+            // It has priority: keep well clear of it.
+            return in_front && dist < 2.0 * radius + 0.2;
+        }
+        // Otherwise stop only where driving on would bring the two nearly into contact. Two
+        // robots that each stop for whoever stands in front of them wait for each other forever
+        // (one parked beside the other's goal, the other facing it); turned onto a path that
+        // leads past, a robot drives on.
+        let next = me.pos + ahead * (YIELD_LOOKAHEAD_S * site.scenario.robot.max_speed);
+        let other_next =
+            other.pos + Vector::new(other.heading.cos(), other.heading.sin()) * (other.v * YIELD_LOOKAHEAD_S);
+        let gap_next = (other_next - next).length();
+        in_front && gap_next < 2.0 * radius + YIELD_MARGIN && gap_next < dist
     })
 }
