@@ -24,7 +24,7 @@ use super::nav::{Navigator, mover_gap};
 use crate::Vector;
 use crate::config::Role;
 use crate::schedule::TaskStatus;
-use crate::vec_env::{Buffers, NO_TASK, Phase, VecEnv};
+use crate::vec_env::{Buffers, NO_TASK, Phase, Robot, Site, VecEnv};
 
 /// Cost of a pair that cannot be matched (the task is not in the robot's candidate slots).
 const UNREACHABLE: i64 = 1 << 40;
@@ -46,6 +46,9 @@ const BACK_OFF_CHECK_S: f32 = 0.5;
 const YIELD_LOOKAHEAD_S: f32 = 0.5;
 /// See [`YIELD_LOOKAHEAD_S`], metres.
 const YIELD_MARGIN: f32 = 0.06;
+/// A point is in front of a robot when the cosine of its bearing from the heading exceeds this
+/// (about ±66°).
+const FRONT_COS: f32 = 0.4;
 
 /// Hungarian assignment over task waves, look-ahead positioning, A* paths and yielding.
 #[derive(Default)]
@@ -218,7 +221,7 @@ fn clear_of_movers(env: &VecEnv, e: usize, i: usize, v: f32, path: &[Vector]) ->
         let band = sc.site.moving_obstacles[m].bounding_radius() + keep;
         site.lane_distance(m, p) < band
     };
-    let ahead = Vector::new(me.heading.cos(), me.heading.sin());
+    let ahead = facing(me);
     // Straight along the heading for the short horizon (standing still, backing off).
     let meets_straight = |v: f32| {
         (0..sc.site.moving_obstacles.len()).any(|m| {
@@ -258,13 +261,32 @@ fn clear_of_movers(env: &VecEnv, e: usize, i: usize, v: f32, path: &[Vector]) ->
         return None;
     }
     // Backing off or driving on must not put the robot against a wall or a static obstacle.
+    let into_static = |alt: f32| alt != 0.0 && drives_into_static(site, me, alt);
+    [0.0, -1.0, 1.0].into_iter().find(|&alt| alt != v && !meets_straight(alt) && !into_static(alt))
+}
+
+/// Whether `to` lies in front of a robot at `from` facing the unit vector `dir` (see
+/// [`FRONT_COS`]).
+fn in_front(from: Vector, dir: Vector, to: Vector) -> bool {
+    let rel = to - from;
+    let dist = rel.length();
+    dist > 1e-6 && rel.dot(dir) / dist > FRONT_COS
+}
+
+/// The unit vector along a robot's heading.
+fn facing(r: &Robot) -> Vector {
+    Vector::new(r.heading.cos(), r.heading.sin())
+}
+
+/// Whether robot `me`, driving at `v` (a fraction of full speed, negative backwards) for
+/// [`BACK_OFF_CHECK_S`], ends within [`MOVER_MARGIN`] of a wall or a static obstacle and closer
+/// to it than it stands now.
+fn drives_into_static(site: &Site, me: &Robot, v: f32) -> bool {
+    let sc = &site.scenario;
     let statics = &site.scanner.statics;
     let clear_at = |p: Vector| crate::safety::clearance(statics, &[], 0, p, sc.robot.radius, 1.0);
-    let into_static = |alt: f32| {
-        let next = clear_at(me.pos + ahead * (alt * sc.robot.max_speed * BACK_OFF_CHECK_S));
-        alt != 0.0 && next < MOVER_MARGIN && next < clear_at(me.pos)
-    };
-    [0.0, -1.0, 1.0].into_iter().find(|&alt| alt != v && !meets_straight(alt) && !into_static(alt))
+    let next = clear_at(me.pos + facing(me) * (v * sc.robot.max_speed * BACK_OFF_CHECK_S));
+    next < MOVER_MARGIN && next < clear_at(me.pos)
 }
 
 /// The point `s` metres along `path` from `from` (the path's last point when it is shorter).
@@ -288,32 +310,22 @@ fn makes_way(env: &VecEnv, e: usize, i: usize) -> bool {
     let sc = &site.scenario;
     let radius = sc.robot.radius;
     let me = env.robot(e, i);
-    let ahead = Vector::new(me.heading.cos(), me.heading.sin());
-    let facing = |from: &crate::vec_env::Robot, to: Vector| {
-        let rel = to - from.pos;
-        let dist = rel.length();
-        dist > 1e-6 && rel.dot(Vector::new(from.heading.cos(), from.heading.sin())) / dist > 0.4
-    };
+    let near = |p: Vector| (p - me.pos).length() < 2.0 * radius + 0.2;
     let blocked_by = (0..i).any(|j| {
         let other = env.robot(e, j);
         !matches!(other.phase, Phase::Serving(_))
-            && (other.pos - me.pos).length() < 2.0 * radius + 0.2
-            && facing(me, other.pos)
-            && facing(other, me.pos)
+            && near(other.pos)
+            && in_front(me.pos, facing(me), other.pos)
+            && in_front(other.pos, facing(other), me.pos)
     });
     if !blocked_by {
         return false;
     }
-    let back = me.pos - ahead * (sc.robot.max_speed * BACK_OFF_CHECK_S);
-    let statics = &site.scanner.statics;
-    let clear_at = |p: Vector| crate::safety::clearance(statics, &[], 0, p, radius, 1.0);
-    let wall_behind = clear_at(back) < MOVER_MARGIN && clear_at(back) < clear_at(me.pos);
-    let robot_behind = (0..sc.robots.len()).filter(|&k| k != i).any(|k| {
-        let rel = env.robot(e, k).pos - me.pos;
-        let dist = rel.length();
-        dist < 2.0 * radius + 0.2 && rel.dot(-ahead) / dist.max(1e-6) > 0.4
-    });
-    !wall_behind && !robot_behind
+    let behind = -facing(me);
+    let robot_behind = (0..sc.robots.len())
+        .filter(|&k| k != i)
+        .any(|k| near(env.robot(e, k).pos) && in_front(me.pos, behind, env.robot(e, k).pos));
+    !drives_into_static(site, me, -1.0) && !robot_behind
 }
 
 /// Whether robot `i` should hold still this step to let another robot pass or finish.
@@ -321,12 +333,11 @@ fn must_yield(env: &VecEnv, e: usize, i: usize, target: Option<Vector>) -> bool 
     let site = env.site();
     let radius = site.scenario.robot.radius;
     let me = env.robot(e, i);
-    let ahead = Vector::new(me.heading.cos(), me.heading.sin());
+    let ahead = facing(me);
     (0..site.scenario.robots.len()).filter(|&j| j != i).any(|j| {
         let other = env.robot(e, j);
-        let rel = other.pos - me.pos;
-        let dist = rel.length();
-        let in_front = dist > 1e-6 && rel.dot(ahead) / dist > 0.4;
+        let dist = (other.pos - me.pos).length();
+        let in_front = in_front(me.pos, ahead, other.pos);
         let serving = matches!(other.phase, Phase::Serving(_));
         // Someone serving at (or next to) my goal: wait for them to finish.
         if serving
@@ -345,8 +356,7 @@ fn must_yield(env: &VecEnv, e: usize, i: usize, target: Option<Vector>) -> bool 
         // (one parked beside the other's goal, the other facing it); turned onto a path that
         // leads past, a robot drives on.
         let next = me.pos + ahead * (YIELD_LOOKAHEAD_S * site.scenario.robot.max_speed);
-        let other_next =
-            other.pos + Vector::new(other.heading.cos(), other.heading.sin()) * (other.v * YIELD_LOOKAHEAD_S);
+        let other_next = other.pos + facing(other) * (other.v * YIELD_LOOKAHEAD_S);
         let gap_next = (other_next - next).length();
         in_front && gap_next < 2.0 * radius + YIELD_MARGIN && gap_next < dist
     })
