@@ -221,7 +221,7 @@ fn clear_of_movers(env: &VecEnv, e: usize, i: usize, v: f32, path: &[Vector]) ->
         let band = sc.site.moving_obstacles[m].bounding_radius() + keep;
         site.lane_distance(m, p) < band
     };
-    let ahead = facing(me);
+    let ahead = me.facing;
     // Straight along the heading for the short horizon (standing still, backing off).
     let meets_straight = |v: f32| {
         (0..sc.site.moving_obstacles.len()).any(|m| {
@@ -273,11 +273,6 @@ fn in_front(from: Vector, dir: Vector, to: Vector) -> bool {
     dist > 1e-6 && rel.dot(dir) / dist > FRONT_COS
 }
 
-/// The unit vector along a robot's heading.
-fn facing(r: &Robot) -> Vector {
-    Vector::new(r.heading.cos(), r.heading.sin())
-}
-
 /// Whether robot `me`, driving at `v` (a fraction of full speed, negative backwards) for
 /// [`BACK_OFF_CHECK_S`], ends within [`MOVER_MARGIN`] of a wall or a static obstacle and closer
 /// to it than it stands now.
@@ -285,7 +280,7 @@ fn drives_into_static(site: &Site, me: &Robot, v: f32) -> bool {
     let sc = &site.scenario;
     let statics = &site.scanner.statics;
     let clear_at = |p: Vector| crate::safety::clearance(statics, &[], 0, p, sc.robot.radius, 1.0);
-    let next = clear_at(me.pos + facing(me) * (v * sc.robot.max_speed * BACK_OFF_CHECK_S));
+    let next = clear_at(me.pos + me.facing * (v * sc.robot.max_speed * BACK_OFF_CHECK_S));
     next < MOVER_MARGIN && next < clear_at(me.pos)
 }
 
@@ -315,13 +310,13 @@ fn makes_way(env: &VecEnv, e: usize, i: usize) -> bool {
         let other = env.robot(e, j);
         !matches!(other.phase, Phase::Serving(_))
             && near(other.pos)
-            && in_front(me.pos, facing(me), other.pos)
-            && in_front(other.pos, facing(other), me.pos)
+            && in_front(me.pos, me.facing, other.pos)
+            && in_front(other.pos, other.facing, me.pos)
     });
     if !blocked_by {
         return false;
     }
-    let behind = -facing(me);
+    let behind = -me.facing;
     let robot_behind = (0..sc.robots.len())
         .filter(|&k| k != i)
         .any(|k| near(env.robot(e, k).pos) && in_front(me.pos, behind, env.robot(e, k).pos));
@@ -333,7 +328,7 @@ fn must_yield(env: &VecEnv, e: usize, i: usize, target: Option<Vector>) -> bool 
     let site = env.site();
     let radius = site.scenario.robot.radius;
     let me = env.robot(e, i);
-    let ahead = facing(me);
+    let ahead = me.facing;
     (0..site.scenario.robots.len()).filter(|&j| j != i).any(|j| {
         let other = env.robot(e, j);
         let dist = (other.pos - me.pos).length();
@@ -356,7 +351,7 @@ fn must_yield(env: &VecEnv, e: usize, i: usize, target: Option<Vector>) -> bool 
         // (one parked beside the other's goal, the other facing it); turned onto a path that
         // leads past, a robot drives on.
         let next = me.pos + ahead * (YIELD_LOOKAHEAD_S * site.scenario.robot.max_speed);
-        let other_next = other.pos + facing(other) * (other.v * YIELD_LOOKAHEAD_S);
+        let other_next = other.pos + other.facing * (other.v * YIELD_LOOKAHEAD_S);
         let gap_next = (other_next - next).length();
         in_front && gap_next < 2.0 * radius + YIELD_MARGIN && gap_next < dist
     })
