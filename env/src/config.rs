@@ -373,6 +373,15 @@ pub struct RewardWeights {
     /// r^ob: clearance (scan distance minus robot radius) below which r^ob applies, metres.
     #[serde(default = "defaults::obstacle_distance")]
     pub obstacle_distance: f32,
+    /// r^ob of a moving obstacle: penalty per step on a collision course with one, in full when
+    /// the closest approach (the robot holding its velocity, the obstacle keeping to its loop)
+    /// is a contact now, falling linearly to 0 at `mover_margin` of gap and at the end of the
+    /// closest approach's horizon. 0 switches it off.
+    #[serde(default = "defaults::mover")]
+    pub mover: f32,
+    /// Gap at the closest approach to a moving obstacle above which r^ob's moving part is 0, metres.
+    #[serde(default = "defaults::mover_margin")]
+    pub mover_margin: f32,
     /// f: reaching a goal no other robot holds.
     #[serde(default = "defaults::unique_goal")]
     pub unique_goal: f32,
@@ -491,6 +500,12 @@ mod defaults {
     }
     pub fn obstacle_distance() -> f32 {
         0.2
+    }
+    pub fn mover() -> f32 {
+        0.1
+    }
+    pub fn mover_margin() -> f32 {
+        0.3
     }
     pub fn unique_goal() -> f32 {
         1.0
@@ -771,6 +786,8 @@ impl Scenario {
             ("rewards.same_goal", w.same_goal),
             ("rewards.obstacle", w.obstacle),
             ("rewards.obstacle_distance", w.obstacle_distance),
+            ("rewards.mover", w.mover),
+            ("rewards.mover_margin", w.mover_margin),
             ("rewards.unique_goal", w.unique_goal),
             ("rewards.occupied_goal", w.occupied_goal),
             ("rewards.collision", w.collision),
@@ -792,6 +809,16 @@ impl Scenario {
         }
         if w.obstacle > 0.0 && !self.scan.enabled {
             return bad("rewards.obstacle", "r^ob reads the laser scan: set it to 0 or turn scan.enabled on".into());
+        }
+        if w.mover > 0.0 && !self.scan.enabled && !self.site.moving_obstacles.is_empty() {
+            return bad(
+                "rewards.mover",
+                "r^ob of moving obstacles reads the neighbours the scan sees: set it to 0 or turn scan.enabled on"
+                    .into(),
+            );
+        }
+        if w.mover > 0.0 && w.mover_margin <= 0.0 {
+            return bad("rewards.mover_margin", "must be > 0 while rewards.mover is on".into());
         }
         if w.obstacle > 0.0 && w.obstacle_distance <= 0.0 {
             return bad("rewards.obstacle_distance", "must be > 0 while rewards.obstacle is on".into());

@@ -22,7 +22,8 @@
 //! of work in front of a robot, every step). The two differ by (γ − 1)·Φ(s′) a step, only in r^h.
 //!
 //! Names used here for the paper's symbols: r_logic → `logic` (a, b, c), r_idle → `idle` (d, e),
-//! r^h → `heading`, r^o → `same_goal`, r^ob → `obstacle`, f/g → `goal`, h → `collision`,
+//! r^h → `heading`, r^o → `same_goal`, r^ob → `obstacle` (the scan's clearance, [`obstacle`], and a
+//! collision course with a moving obstacle, [`mover`]), f/g → `goal`, h → `collision`,
 //! r_dis → `distance` (i, j); sitecrew's own: `time`, `travel`.
 
 use crate::config::RewardWeights;
@@ -134,6 +135,16 @@ pub fn obstacle(clearance: f32, w: &RewardWeights) -> f32 {
         return 0.0;
     }
     -w.obstacle * (1.0 - clearance.max(0.0) / w.obstacle_distance).max(0.0)
+}
+
+/// r^ob of a moving obstacle: −weight × (1 − `t_frac`) × (1 − gap⁺ / `mover_margin`)⁺, for the
+/// closest approach `t_frac` of the way through its horizon with `gap` metres between outlines
+/// (negative: a contact).
+pub fn mover(t_frac: f32, gap: f32, w: &RewardWeights) -> f32 {
+    if w.mover == 0.0 || w.mover_margin <= 0.0 {
+        return 0.0;
+    }
+    -w.mover * (1.0 - t_frac).clamp(0.0, 1.0) * (1.0 - gap.max(0.0) / w.mover_margin).max(0.0)
 }
 
 /// How a robot reached its goal.

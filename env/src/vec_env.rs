@@ -218,6 +218,8 @@ pub struct Robot {
     contacts: u32,
     /// Smallest scan distance minus the radius after the last step, metres.
     pub clearance: f32,
+    /// r^ob of the moving obstacle it is most on a collision course with, after the last step.
+    pub mover_penalty: f32,
 }
 
 /// State of one environment.
@@ -433,6 +435,7 @@ impl VecEnv {
                         travel: 0.0,
                         contacts: 0,
                         clearance: f32::INFINITY,
+                        mover_penalty: 0.0,
                     })
                     .collect(),
                 schedule: Schedule::empty(&site.topology),
@@ -694,6 +697,7 @@ fn reset_env(
             travel: 0.0,
             contacts: 0,
             clearance: f32::INFINITY,
+            mover_penalty: 0.0,
         };
         physics.place_robot(e, i, pos, heading);
     }
@@ -999,7 +1003,7 @@ fn post_step(
         // γΦ(s′) − Φ(s) less the reported Φ(s′) − Φ(s).
         let discount_shaping = (w.shaping_gamma - 1.0) * phi;
         r.phi = phi;
-        env.terms[i].obstacle += reward::obstacle(r.clearance, w);
+        env.terms[i].obstacle += reward::obstacle(r.clearance, w) + r.mover_penalty;
         env.terms[i].idle += reward::idle(r.idle_s, env.t, w);
         env.terms[i].time += reward::time(dt + time_left, w);
         let a = e * n + i;
@@ -1128,6 +1132,20 @@ fn finished(site: &Site, env: &EnvState, i: usize) -> bool {
     r.task.is_none()
         && env.schedule.tasks.iter().filter(|t| t.kind.role() == r.role).all(|t| t.status == TaskStatus::Done)
         && !site.in_lane(r.pos)
+        && !blocks_a_goal(site, env, r.pos)
+}
+
+/// Whether a robot standing at `p` keeps another from reaching the goal of a task not yet done:
+/// nearer to it than two radii, the goal tolerance and [`LANE_MARGIN`]. A robot whose work is
+/// done parks only where it blocks no goal, as it parks only outside a lane.
+fn blocks_a_goal(site: &Site, env: &EnvState, p: Vector) -> bool {
+    let sc = &site.scenario;
+    let reach = 2.0 * sc.robot.radius + sc.schedule.goal_tolerance + LANE_MARGIN;
+    env.schedule
+        .tasks
+        .iter()
+        .filter(|t| t.status != TaskStatus::Done)
+        .any(|t| t.legs[..t.n_legs as usize].iter().any(|&g| (g - p).length() < reach))
 }
 
 fn goal_of(env: &EnvState, j: usize) -> Option<Vector> {
@@ -1255,17 +1273,21 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
         mask[k] = 1;
         o[lay.time] = if env.t > 0.0 { r.idle_s / env.t } else { 0.0 };
         o[lay.time + 1] = tf;
-        if lay.neighbours > 0 {
-            write_neighbours(site, env, i, &mut o[lay.neighbour..lay.neighbour + lay.neighbours * NEIGHBOUR_FEATURES]);
-        }
+        let mover_penalty = if lay.neighbours > 0 {
+            write_neighbours(site, env, i, &mut o[lay.neighbour..lay.neighbour + lay.neighbours * NEIGHBOUR_FEATURES])
+        } else {
+            0.0
+        };
         env.robots[i].clearance = clearance;
+        env.robots[i].mover_penalty = mover_penalty;
     }
 }
 
 /// Writes robot `i`'s neighbours block: the moving obstacles within the scan's range, then the
 /// other robots within it, each nearest first, with their velocity relative to robot `i`'s, in
-/// its frame (see [`crate::layout`]).
-fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
+/// its frame (see [`crate::layout`]). Returns r^ob of the moving obstacle among them it is most
+/// on a collision course with.
+fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) -> f32 {
     let sc = &site.scenario;
     let range = sc.scan.max_range;
     let me = &env.robots[i];
@@ -1301,6 +1323,7 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
     }
     let (c, s) = (me.facing.x, me.facing.y);
     let to_local = |d: Vector| Vector::new(c * d.x + s * d.y, -s * d.x + c * d.y);
+    let mut penalty = 0.0f32;
     for (f, &(_, d, p, v, radius, mover)) in out.chunks_exact_mut(NEIGHBOUR_FEATURES).zip(&near) {
         if !d.is_finite() {
             f.fill(0.0);
@@ -1313,6 +1336,9 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
             Some(m) => site.mover_closest_approach(m, env.movers[m], me.pos, my_vel, radii),
             None => closest_approach(p - me.pos, v - my_vel, radii),
         };
+        if mover.is_some() {
+            penalty = penalty.min(reward::mover(t_closest / CLOSEST_APPROACH_HORIZON_S, gap, &sc.rewards));
+        }
         f.copy_from_slice(&[
             1.0,
             mover.is_some() as u8 as f32,
@@ -1325,6 +1351,7 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) {
             (gap / range).clamp(-1.0, 1.0),
         ]);
     }
+    penalty
 }
 
 /// How far ahead [`closest_approach`] looks, seconds.

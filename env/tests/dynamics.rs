@@ -468,6 +468,42 @@ fn a_robot_with_no_task_left_parks_only_outside_a_moving_obstacles_lane() {
 }
 
 #[test]
+fn a_robot_with_no_task_left_parks_only_where_it_blocks_no_goal() {
+    // As above, with the inspection viewpoint moved to V = (4.8, 2.1) (monitor area
+    // [4.6, 1.9, 4.7, 2.0], V at its corner + 0.2): the deliveryman ends its delivery at
+    // (4.45, 2.15), 0.35 m from V, nearer than an inspector at V allows (2 · 0.2 + 0.12 + 0.03 m).
+    // It still drives until it has backed out of that reach, then parks.
+    let text = near(60.0, "service = { pick = 0.0, drop = 0.0, lay = 100.0, inspect = 0.0 }", &rewards(&[]), "")
+        .replace("monitor_area = [6.0, 4.5, 6.3, 4.8]", "monitor_area = [4.6, 1.9, 4.7, 2.0]");
+    let mut sim = Sim::new(parse(&text), 3);
+    let v = sim.env.schedule(0).tasks[2].legs[0]; // deliver, lay, inspect
+    close(v.x, 4.8, 1e-5, "V.x");
+    close(v.y, 2.1, 1e-5, "V.y");
+    for _ in 0..2 {
+        let acts: Vec<(u32, [f32; 2])> = (0..3).map(|a| (first_allowed(&sim, a), STOP)).collect();
+        sim.step(&acts);
+    }
+    assert!(sim.env.robot(0, 1).task.is_none(), "the delivery is done");
+    let w = sim.wait();
+    let back = [-1.0, 0.0];
+    let mut steps = 0;
+    while (sim.env.robot(0, 1).pos - v).length() < 0.55 {
+        sim.step(&[(w, STOP), (w, back), (w, STOP)]);
+        assert_eq!(sim.buf.steered[1], 1, "within reach of V its drive counts");
+        steps += 1;
+        assert!(steps < 10, "it backs away from V");
+    }
+    assert_eq!(steps, 4, "0.35 m from V, 0.052 m a step: 4 steps to 0.55 m");
+    let out = sim.env.robot(0, 1).pos;
+    for _ in 0..3 {
+        sim.step(&[(w, STOP), (w, back), (w, STOP)]);
+    }
+    assert_eq!(sim.buf.steered[1], 0, "out of V's reach it parks");
+    assert!((sim.env.robot(0, 1).pos - out).length() < 1e-4, "and stands still");
+    assert_eq!(sim.buf.terminated[0], 0);
+}
+
+#[test]
 fn closest_approach_finds_a_collision_course() {
     use sitecrew_env::Vector;
     use sitecrew_env::vec_env::{CLOSEST_APPROACH_HORIZON_S, closest_approach};
@@ -518,6 +554,38 @@ fn a_moving_obstacles_closest_approach_follows_its_loop_around_the_turn() {
     let (t_line, gap_line) = closest_approach(Vector::new(-1.5, -0.5), Vector::new(0.5, 0.0), radii);
     close(t, t_line, 1e-4, "t on a straight piece");
     close(gap, gap_line, 1e-4, "gap on a straight piece");
+}
+
+#[test]
+fn a_collision_course_with_a_moving_obstacle_costs_r_ob_before_the_contact() {
+    use sitecrew_env::ObsLayout;
+    use sitecrew_env::layout::NEIGHBOUR_FEATURES;
+    // The bricklayer stands in the worker's path at (4, 3); the deliveryman 1 m beside it at
+    // (4, 4), 0.55 m of gap from the worker's course, beyond the 0.3 m margin; only r^ob of
+    // moving obstacles is on (weight 0.2).
+    let extra = format!("[scan]\nenabled = true\nmax_range = 3.5\n{}", rewards(&[("mover", 0.2)]));
+    let scenario = parse(&worker_site(0.25, [4.0, 4.0], [7.5, 5.5], &extra));
+    let lay = ObsLayout::new(&scenario);
+    let mut sim = Sim::new(scenario, 5);
+    let w = sim.wait();
+    let mut worst = 0.0f32;
+    for _ in 0..60 {
+        sim.step(&[(w, STOP), (w, STOP), (w, STOP)]);
+        if sim.buf.terminated[0] != 0 {
+            break;
+        }
+        // The worker is slot 0 of the bricklayer's neighbours: the penalty follows from the time
+        // and gap of the closest approach it sees, −0.2 · (1 − t/H) · (1 − gap⁺/0.3)⁺.
+        let f = &sim.obs(0)[lay.neighbour..lay.neighbour + NEIGHBOUR_FEATURES];
+        assert_eq!(&f[..2], &[1.0, 1.0]);
+        let gap = f[8] * 3.5;
+        let want = -0.2 * (1.0 - f[7]) * (1.0 - gap.max(0.0) / 0.3).max(0.0);
+        close(sim.term(0, "obstacle"), want, 1e-5, "the bricklayer's r^ob");
+        assert_eq!(sim.term(1, "obstacle"), 0.0, "the deliveryman is off the worker's course by more than the margin");
+        worst = worst.min(sim.term(0, "obstacle"));
+    }
+    assert!(worst < -0.1, "the worker walks into the bricklayer within the horizon: {worst}");
+    assert_eq!(sim.env.last_episode(0).end, EndReason::Collision, "and then hits it");
 }
 
 #[test]

@@ -126,6 +126,23 @@ fn obstacle_linear_in_clearance() {
 }
 
 #[test]
+fn mover_linear_in_time_and_gap_of_the_closest_approach() {
+    let w = RewardWeights { mover: 0.2, mover_margin: 0.3, ..weights() };
+    // A contact now: the full −0.2; half the horizon away: half of it.
+    eq(reward::mover(0.0, -0.4, &w), -0.2);
+    eq(reward::mover(0.5, 0.0, &w), -0.1);
+    // A third of the margin of gap, a quarter of the horizon: −0.2 · 0.75 · (2/3) = −0.1.
+    eq(reward::mover(0.25, 0.1, &w), -0.1);
+    // At the margin, beyond it, or at the horizon's end: 0.
+    eq(reward::mover(0.0, 0.3, &w), 0.0);
+    eq(reward::mover(0.0, 2.0, &w), 0.0);
+    eq(reward::mover(1.0, -0.4, &w), 0.0);
+    // Weight 0 switches it off (also with a zero margin: no 0/0).
+    let off = RewardWeights { mover: 0.0, mover_margin: 0.0, ..weights() };
+    assert_eq!(reward::mover(0.0, -0.4, &off), 0.0);
+}
+
+#[test]
 fn goal_plus_f_minus_g() {
     let w = weights();
     eq(reward::goal(Arrival::Unique, &w), 1.25); // +f

@@ -104,6 +104,18 @@ fn other_bad_values_name_their_keys() {
     // r^ob needs the scan.
     let text = valid().replace("obstacle = 0.0", "obstacle = 0.1") + "\n[scan]\nenabled = false\n";
     invalid_key(&text, "rewards.obstacle");
+    // So does r^ob of moving obstacles, where there are any, and it needs a margin.
+    let worker =
+        "[[site.moving_obstacles]]\nradius = 0.25\nspeed = 0.3\nwaypoints = [[2.0, 3.0], [6.0, 3.0]]\n\n[robot]";
+    let with_worker = valid().replace("[robot]", worker);
+    let text = with_worker.replace("mover = 0.0", "mover = 0.1") + "\n[scan]\nenabled = false\n";
+    invalid_key(&text, "rewards.mover");
+    let text = with_worker.replace("mover = 0.0", "mover = 0.1").replace("mover_margin = 0.3", "mover_margin = 0.0")
+        + "\n[scan]\nenabled = true\n";
+    invalid_key(&text, "rewards.mover_margin");
+    // Without a moving obstacle it has nothing to charge, and needs no scan.
+    let text = valid().replace("mover = 0.0", "mover = 0.1") + "\n[scan]\nenabled = false\n";
+    Scenario::from_toml(&text, "test").expect("r^ob of moving obstacles without any");
 }
 
 #[test]

@@ -124,7 +124,13 @@ fn outcome(m: &EpisodeMetrics) -> String {
     };
     let n = m.collision_count();
     let s = if n == 1 { "" } else { "s" };
-    format!("{result}, makespan {:.1} s, {n} collision{s}", m.makespan_s)
+    let v = m.logic_violations();
+    let violations = match v {
+        0 => String::new(),
+        1 => ", 1 logic violation".into(),
+        v => format!(", {v} logic violations"),
+    };
+    format!("{result}, makespan {:.1} s, {n} collision{s}{violations}", m.makespan_s)
 }
 
 type Area<'a> = DrawingArea<SVGBackend<'a>, Shift>;
