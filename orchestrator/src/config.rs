@@ -188,6 +188,16 @@ impl TrainConfig {
         Ok(format!("# sitecrew training config (`sitecrew train --config FILE`); flags override these values.\n{body}"))
     }
 
+    /// Robot-steps per update as the learner gathers them, for chunks of `chunk` robot-steps:
+    /// `samples_per_update`, raised to one chunk from each actor the run starts with where it is
+    /// less. With fewer, every update leaves one actor's chunk waiting behind another's; it is
+    /// read a version later and, where a chunk spans versions, past the `[ppo] max_lag` limit
+    /// and dropped (`site-large`, 6 robots to a chunk of 6,144 robot-steps, 2 actors: 30% of
+    /// the chunks at 6,144).
+    pub fn samples_per_update_for(&self, chunk: usize) -> usize {
+        self.samples_per_update.max(self.actors.saturating_mul(chunk))
+    }
+
     /// Refuses values that cannot work, naming the key.
     pub fn validate(&self) -> Result<()> {
         if self.actors == 0 && self.listen.is_none() {
@@ -276,6 +286,20 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_update_takes_a_chunk_from_each_starting_actor() {
+        let cfg = TrainConfig::default();
+        // default: 3 robots × 32 envs × 32 steps = 3,072 per chunk, two actors: 6,144 as set.
+        assert_eq!(cfg.samples_per_update_for(3072), 6144);
+        // site-large: 6 robots, 6,144 per chunk: two chunks.
+        assert_eq!(cfg.samples_per_update_for(6144), 12_288);
+        let four = TrainConfig { actors: 4, samples_per_update: 100_000, ..TrainConfig::default() };
+        assert_eq!(four.samples_per_update_for(6144), 100_000, "more than that is kept");
+        let remote_only =
+            TrainConfig { actors: 0, listen: Some("tcp/127.0.0.1:7447".into()), ..TrainConfig::default() };
+        assert_eq!(remote_only.samples_per_update_for(6144), 6144);
+    }
 
     #[test]
     fn printed_config_reads_back() {

@@ -182,7 +182,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
 
 /// Trains until a budget is reached and returns the summary.
 pub fn train(args: TrainArgs) -> Result<Value> {
-    let cfg = args.effective()?;
+    let mut cfg = args.effective()?;
     if cfg.learner.device == DeviceChoice::Wgpu && !sitecrew_learner::device::WGPU_BUILT {
         sitecrew_learner::device::open(DeviceChoice::Wgpu)?;
     }
@@ -199,6 +199,15 @@ pub fn train(args: TrainArgs) -> Result<Value> {
     }
     let (model, rdims) =
         sitecrew_actor::process::dims_for(&scenario, cfg.envs_per_actor, cfg.steps_per_chunk, cfg.hidden)?;
+    let per_update = cfg.samples_per_update_for(rdims.steps as usize * rdims.envs as usize * rdims.robots as usize);
+    if per_update != cfg.samples_per_update {
+        eprintln!(
+            "sitecrew train: samples_per_update {} raised to {per_update}, one chunk from each of the {} actors \
+             per update (with fewer, one actor's chunk waits an update and goes past the lag limit)",
+            cfg.samples_per_update, cfg.actors
+        );
+        cfg.samples_per_update = per_update;
+    }
     let run_id = format!(
         "r{:x}-{}",
         std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
