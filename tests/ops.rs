@@ -114,6 +114,23 @@ fn print_config_is_a_valid_config_and_bad_files_name_the_key() {
     let (ok, _, err) =
         common::sitecrew(&["train", "--scenario", site.to_str().unwrap(), "--run-dir", run.to_str().unwrap()]);
     assert!(!ok && err.contains("shaping_gamma = 0.9") && err.contains("gamma is 0.99"), "{err}");
+    // A chunk from each actor in every update would be more than an update may gather.
+    let (ok, _, err) = common::sitecrew(&[
+        "train",
+        "--actors",
+        "32",
+        "--envs-per-actor",
+        "512",
+        "--steps-per-chunk",
+        "512",
+        "--run-dir",
+        run.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("samples_per_update") && err.contains("32 actors") && !err.contains("panicked"),
+        "{err}"
+    );
+    assert!(!run.exists(), "nothing of a refused run is left behind");
     std::fs::remove_dir_all(dir).ok();
 }
 

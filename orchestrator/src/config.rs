@@ -16,6 +16,9 @@ use sitecrew_learner::ppo::PpoConfig;
 /// the dead slots of restarted actors until iceoryx2 reclaims them).
 pub const MAX_ACTORS: usize = 32;
 
+/// Most robot-steps one update may gather.
+pub const MAX_SAMPLES_PER_UPDATE: usize = 1 << 24;
+
 /// The whole effective training config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -219,7 +222,7 @@ impl TrainConfig {
             ("actors", self.actors, MAX_ACTORS),
             ("envs_per_actor", self.envs_per_actor, 4096),
             ("steps_per_chunk", self.steps_per_chunk, 4096),
-            ("samples_per_update", self.samples_per_update, 1 << 24),
+            ("samples_per_update", self.samples_per_update, MAX_SAMPLES_PER_UPDATE),
             ("chunks_in_flight", self.chunks_in_flight as usize, 16),
             ("hidden", self.hidden as usize, 4096),
         ];

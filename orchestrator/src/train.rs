@@ -200,6 +200,14 @@ pub fn train(args: TrainArgs) -> Result<Value> {
     let (model, rdims) =
         sitecrew_actor::process::dims_for(&scenario, cfg.envs_per_actor, cfg.steps_per_chunk, cfg.hidden)?;
     let per_update = cfg.samples_per_update_for(rdims.steps as usize * rdims.envs as usize * rdims.robots as usize);
+    if per_update > crate::config::MAX_SAMPLES_PER_UPDATE {
+        bail!(
+            "config `samples_per_update`: one chunk from each of the {} actors is {per_update} robot-steps, more than \
+             {}: use fewer `actors`, `envs_per_actor` or `steps_per_chunk`",
+            cfg.actors,
+            crate::config::MAX_SAMPLES_PER_UPDATE
+        );
+    }
     if per_update != cfg.samples_per_update {
         eprintln!(
             "sitecrew train: samples_per_update {} raised to {per_update}, one chunk from each of the {} actors \
