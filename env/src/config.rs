@@ -405,6 +405,11 @@ pub struct RewardWeights {
     /// paper's goal).
     #[serde(default = "defaults::travel_weight")]
     pub travel_weight: f32,
+    /// r_travel: penalty per metre driven without a task, on top of `travel_weight`. A metre
+    /// on a leg earns r^h's progress back; one driven while waiting buys nothing but a head
+    /// start, which the makespan's r_time already pays for. 0 (the default) switches it off.
+    #[serde(default)]
+    pub idle_travel_weight: f32,
     /// γ of the r^h trained on, γΦ(s′) − Φ(s) (see `reward.rs`): 1 (the default) trains on
     /// Φ(s′) − Φ(s), which for a discounting learner also charges (1 − γ)·w per metre of work
     /// in front of a robot every step; the learner's own γ makes the shaping exact for it (Ng,
@@ -795,6 +800,7 @@ impl Scenario {
             ("rewards.distance_threshold", w.distance_threshold),
             ("rewards.time_weight", w.time_weight),
             ("rewards.travel_weight", w.travel_weight),
+            ("rewards.idle_travel_weight", w.idle_travel_weight),
         ] {
             non_negative(key, v)?;
         }

@@ -41,6 +41,9 @@ pub struct EpisodeMetrics {
     pub leg_distance_m: f32,
     /// Sum of the shortest-path lengths of those legs.
     pub leg_shortest_m: f32,
+    /// Metres driven by robots without a task (waiting, positioning ahead, or done), part of
+    /// `distance_m`.
+    pub idle_distance_m: f32,
     /// Mean over robots of the fraction of time without a task.
     pub idle_fraction: f32,
     /// Contacts that started, by kind (see [`COLLISION_KINDS`]); a robot–robot contact counts once.

@@ -182,7 +182,8 @@ pub fn time(seconds: f32, w: &RewardWeights) -> f32 {
     -w.time_weight * seconds
 }
 
-/// r_travel for `metres` driven.
-pub fn travel(metres: f32, w: &RewardWeights) -> f32 {
-    -w.travel_weight * metres
+/// r_travel for `metres` driven, by a robot with a task or (`idle`) without one.
+pub fn travel(metres: f32, idle: bool, w: &RewardWeights) -> f32 {
+    let per_metre = if idle { w.travel_weight + w.idle_travel_weight } else { w.travel_weight };
+    -per_metre * metres
 }

@@ -901,7 +901,7 @@ fn post_step(
         let moved = (pos - r.pos).length();
         r.travel += moved;
         env.metrics.distance_m += moved;
-        env.terms[i].travel += reward::travel(moved, w);
+        env.terms[i].travel += reward::travel(moved, r.phase == Phase::Idle, w);
         if r.phase == Phase::Driving {
             r.leg_travel += moved;
         }
@@ -909,6 +909,7 @@ fn post_step(
         r.heading = heading;
         if r.phase == Phase::Idle {
             r.idle_s += dt;
+            env.metrics.idle_distance_m += moved;
         }
         if r.contacts > 0 {
             env.terms[i].collision += reward::collision(r.contacts, w);

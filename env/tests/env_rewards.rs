@@ -213,6 +213,25 @@ fn detour_leg_pays_distance_penalty() {
     close(m.leg_shortest_m, SHORTEST, 1e-4, "leg shortest");
     close(m.distance_ratio(), 1.3 / SHORTEST, 1e-4, "distance ratio");
     close(m.distance_m, 1.3, 1e-4, "distance driven by all robots");
+    close(m.idle_distance_m, 0.0, 1e-6, "every metre on the leg: none without a task");
+}
+
+#[test]
+fn metres_driven_without_a_task_are_idle_distance() {
+    // 10 steps (2 s); nobody takes a task, the inspector drives ahead at full speed throughout,
+    // charged 0.1 + 0.4 per metre.
+    let mut sim = far_sim(0.2 * 10.0, "", &[("travel_weight", 0.1), ("idle_travel_weight", 0.4)], "");
+    let w = sim.wait();
+    for _ in 0..10 {
+        sim.step(&[(w, STOP), (w, STOP), (w, FULL)]);
+        close(sim.term(I, "travel"), -0.5 * STEP_M, 1e-5, "r_travel without a task");
+        close(sim.term(B, "travel"), 0.0, 1e-6, "standing still");
+    }
+    assert_eq!(sim.buf.truncated[0], 1);
+    let m = sim.env.last_episode(0);
+    close(m.distance_m, 10.0 * STEP_M, 1e-4, "distance");
+    close(m.idle_distance_m, 10.0 * STEP_M, 1e-4, "all of it without a task");
+    close(m.leg_distance_m, 0.0, 1e-6, "no leg");
 }
 
 #[test]

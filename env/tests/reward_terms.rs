@@ -89,10 +89,15 @@ fn heading_is_a_potential_difference() {
 fn time_and_travel_cost_per_second_and_metre() {
     let w = RewardWeights { time_weight: 0.05, travel_weight: 0.1, ..RewardWeights::default() };
     eq(reward::time(0.2, &w), -0.01);
-    eq(reward::travel(0.3, &w), -0.03);
+    eq(reward::travel(0.3, false, &w), -0.03);
+    // Off by default: a metre without a task costs what one with a task does.
+    eq(reward::travel(0.3, true, &w), -0.03);
+    let idle = RewardWeights { idle_travel_weight: 0.4, ..w.clone() };
+    eq(reward::travel(0.3, false, &idle), -0.03);
+    eq(reward::travel(0.3, true, &idle), -0.15);
     let off = RewardWeights { time_weight: 0.0, travel_weight: 0.0, ..w };
     eq(reward::time(0.2, &off), 0.0);
-    eq(reward::travel(0.3, &off), 0.0);
+    eq(reward::travel(0.3, false, &off), 0.0);
 }
 
 #[test]

@@ -841,7 +841,7 @@ impl Ppo {
             value_norm: meta.value_norm.clone(),
             version: meta.policy_version,
             seed: meta.rng_seed,
-            lr_scale: 1.0,
+            budget_left: 1.0,
             loss_head,
         };
         if !ppo.adam_state()?.bitwise_eq(&ckpt.adam) {

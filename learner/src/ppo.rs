@@ -85,7 +85,7 @@ pub struct PpoConfig {
     /// Adam learning rate (actor and critic), at the start of the run.
     pub lr: f64,
     /// Anneal the learning rate linearly from `lr` to 0 over the run's budget (time, updates or
-    /// samples; [`Ppo::set_lr_scale`]), as CleanRL's PPO does: late updates refine the policy
+    /// samples; [`Ppo::set_budget_left`]), as CleanRL's PPO does: late updates refine the policy
     /// instead of moving it as far as early ones.
     pub anneal_lr: bool,
     /// Adam epsilon.
@@ -123,6 +123,12 @@ pub struct PpoConfig {
     /// policy acts through how often its commands saturate, and the expected executed command
     /// that the deterministic policy drives drifts away from the policy that was trained.
     pub max_log_std: Option<f32>,
+    /// The bound of the drive's `log_std` at the end of the run's budget (`None`: `max_log_std`
+    /// throughout): it falls linearly from `max_log_std` with the share of the budget used, on
+    /// the budget the learning rate anneals over ([`Ppo::set_budget_left`]). Early updates
+    /// explore with the wide σ; late ones refine a policy whose deterministic command (the
+    /// expected executed one) is close to what it was trained acting on.
+    pub final_max_log_std: Option<f32>,
     /// Updates at the start (policy versions below it) in which only the critic learns: the
     /// actor's gradients are dropped before the clip and Adam. For an actor that starts from a
     /// clone ([`crate::imitate`]), whose critic knows the returns of the demonstrations but not
@@ -162,6 +168,7 @@ impl Default for PpoConfig {
             norm_adv: true,
             max_lag: 4,
             max_log_std: Some(0.0),
+            final_max_log_std: None,
             critic_warmup_updates: 0,
             target_kl: None,
         }
@@ -210,6 +217,12 @@ impl PpoConfig {
         }
         if self.max_log_std.is_some_and(|m| !m.is_finite()) {
             return bad("max_log_std", "must be a finite number");
+        }
+        match (self.max_log_std, self.final_max_log_std) {
+            (_, Some(f)) if !f.is_finite() => return bad("final_max_log_std", "must be a finite number"),
+            (None, Some(_)) => return bad("final_max_log_std", "needs max_log_std, the bound it starts from"),
+            (Some(m), Some(f)) if f > m => return bad("final_max_log_std", "must be <= max_log_std"),
+            _ => {}
         }
         if !(0.0..1.0).contains(&self.value_norm_beta) {
             return bad("value_norm_beta", "must be in [0, 1)");
@@ -946,8 +959,8 @@ pub struct Ppo {
     pub(crate) value_norm: ValueNorm,
     pub(crate) version: u64,
     pub(crate) seed: u64,
-    /// Factor on `config.lr` for the next updates (1 unless annealed).
-    pub(crate) lr_scale: f64,
+    /// Share of the run's budget left, in [0, 1] (1 without a budget).
+    pub(crate) budget_left: f64,
     /// Where the loss head runs: the host on the CPU, the device on a GPU.
     pub(crate) loss_head: LossHead,
 }
@@ -978,7 +991,7 @@ impl Ppo {
         let policy = Policy::new(&dims, seed, &device);
         let optim = Self::adam(&config);
         let value_norm = ValueNorm::new(config.value_norm_beta);
-        Ok(Self { config, dims, device, policy, optim, value_norm, version: 0, seed, lr_scale: 1.0, loss_head })
+        Ok(Self { config, dims, device, policy, optim, value_norm, version: 0, seed, budget_left: 1.0, loss_head })
     }
 
     /// Chooses the loss head of the next updates (by default [`LossHead::for_device`]); both give
@@ -996,17 +1009,24 @@ impl Ppo {
         AdamConfig::new().with_beta_1(ADAM_BETA_1).with_beta_2(ADAM_BETA_2).with_epsilon(config.adam_eps).init()
     }
 
-    /// Sets the factor on `config.lr` of the next updates, clamped to [0, 1]; with `anneal_lr`
-    /// off it stays 1. The learner passes the share of the run's budget left.
-    pub fn set_lr_scale(&mut self, scale: f64) {
-        if self.config.anneal_lr {
-            self.lr_scale = if scale.is_finite() { scale.clamp(0.0, 1.0) } else { 1.0 };
-        }
+    /// Sets the share of the run's budget left (clamped to [0, 1]) that the next updates anneal
+    /// by: the learning rate with `anneal_lr`, the drive's σ bound with `final_max_log_std`.
+    pub fn set_budget_left(&mut self, left: f64) {
+        self.budget_left = if left.is_finite() { left.clamp(0.0, 1.0) } else { 1.0 };
     }
 
     /// The learning rate of the next update.
     pub fn lr(&self) -> f64 {
-        self.config.lr * self.lr_scale
+        if self.config.anneal_lr { self.config.lr * self.budget_left } else { self.config.lr }
+    }
+
+    /// The bound of the drive's `log_std` after the next update (`None`: unbounded).
+    pub fn log_std_bound(&self) -> Option<f32> {
+        let max = self.config.max_log_std?;
+        Some(match self.config.final_max_log_std {
+            Some(end) => end + (max - end) * self.budget_left as f32,
+            None => max,
+        })
     }
 
     /// The policy (autodiff parameters; use [`Policy::forward`] or `policy().valid()` for inference).
@@ -1369,10 +1389,10 @@ impl Ppo {
         self.version < self.config.critic_warmup_updates
     }
 
-    /// Clamps the drive's `log_std` to `max_log_std` after an optimizer step (gradient tracking
-    /// kept as it was).
+    /// Clamps the drive's `log_std` to [`Ppo::log_std_bound`] after an optimizer step (gradient
+    /// tracking kept as it was).
     pub(crate) fn bound_log_std(&mut self) {
-        if let Some(max) = self.config.max_log_std {
+        if let Some(max) = self.log_std_bound() {
             self.clamp_log_std(f32::NEG_INFINITY, max);
         }
     }
@@ -1885,6 +1905,35 @@ mod tests {
         ppo.update(&synthetic_batch(&dims, 4, 8, 2)).unwrap();
         assert!(ppo.policy().actor.log_std.val().is_require_grad());
         assert!(PpoConfig { max_log_std: Some(f32::NAN), ..PpoConfig::default() }.validate().is_err());
+    }
+
+    #[test]
+    fn the_drive_log_std_bound_falls_with_the_budget_used() {
+        let dims = ModelDims { obs: 4, state: 4, hidden: 8, choices: 3, drive: 2 };
+        let cfg = PpoConfig {
+            max_log_std: Some(0.0),
+            final_max_log_std: Some(-2.0),
+            epochs: 2,
+            minibatches: 2,
+            ..PpoConfig::default()
+        };
+        let mut ppo = Ppo::new(dims, cfg.clone(), 0).unwrap();
+        assert_eq!(ppo.log_std_bound(), Some(0.0), "no budget used");
+        ppo.set_budget_left(0.75);
+        assert_eq!(ppo.log_std_bound(), Some(-0.5));
+        ppo.update(&synthetic_batch(&dims, 4, 8, 1)).unwrap();
+        let log_std = to_vec(ppo.policy().actor.log_std.val()).unwrap();
+        assert!(log_std.iter().all(|&l| l <= -0.5), "a quarter of the budget used: {log_std:?}");
+        ppo.set_budget_left(0.0);
+        ppo.update(&synthetic_batch(&dims, 4, 8, 2)).unwrap();
+        let log_std = to_vec(ppo.policy().actor.log_std.val()).unwrap();
+        assert!(log_std.iter().all(|&l| l <= -2.0), "the whole budget used: {log_std:?}");
+        // The learning rate anneals on the same share, independently.
+        assert_eq!(ppo.lr(), 0.0);
+        let bad = |c: PpoConfig| c.validate().unwrap_err().to_string();
+        assert!(bad(PpoConfig { final_max_log_std: Some(0.5), ..cfg.clone() }).contains("final_max_log_std"));
+        assert!(bad(PpoConfig { max_log_std: None, ..cfg.clone() }).contains("needs max_log_std"));
+        assert!(bad(PpoConfig { final_max_log_std: Some(f32::INFINITY), ..cfg }).contains("final_max_log_std"));
     }
 
     #[test]

@@ -216,7 +216,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
         // Update.
         let (batch, lags) = batcher.take_batch();
         let update_start = Instant::now();
-        ppo.set_lr_scale(budget_left.at([status::unix_ns() / 1_000_000, updates, samples_total]));
+        ppo.set_budget_left(budget_left.at([status::unix_ns() / 1_000_000, updates, samples_total]));
         let stats = ppo.update(batch)?;
         let update_s = update_start.elapsed().as_secs_f64();
         weights.publish(ppo.version(), &ppo.weights()).map_err(ipc)?;

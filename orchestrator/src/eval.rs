@@ -202,6 +202,7 @@ pub fn summarize(policy: &str, scenario: &Scenario, eps: &[EpisodeMetrics]) -> V
         "mean_distance_m_ci": mean_ci(&of(&|m| m.distance_m as f64)),
         "mean_contacts": mean(eps.iter().map(|m| m.collision_count() as f64)),
         "mean_contacts_ci": mean_ci(&of(&|m| m.collision_count() as f64)),
+        "mean_idle_distance_m": mean(eps.iter().map(|m| m.idle_distance_m as f64)),
         "distance_ratio_to_shortest": mean(eps.iter().map(|m| m.distance_ratio() as f64)),
         "idle_fraction": mean(eps.iter().map(|m| m.idle_fraction as f64)),
         "tasks_done_fraction": mean(eps.iter().map(|m| m.tasks_done as f64 / m.tasks_total.max(1) as f64)),

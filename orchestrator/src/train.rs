@@ -607,8 +607,8 @@ impl Supervisor {
         if self.max_version > 0 {
             a.extend(["--min-version".into(), s(&(self.max_version + 1))]);
         }
-        // The budgets the learning rate is annealed over (`anneal_lr`); a restarted learner
-        // anneals over what is left of them.
+        // The budgets the learning rate (`anneal_lr`) and the drive's σ bound
+        // (`final_max_log_std`) anneal over; a restarted learner anneals over what is left.
         let b = &self.cfg.budget;
         if let Some(m) = b.minutes {
             let end = self.started_unix_ms + (m * 60_000.0) as u64;

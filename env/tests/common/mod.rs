@@ -94,7 +94,7 @@ impl Sim {
 
 /// The reward weights every env-level test starts from, as `(key, value)`: all terms that are
 /// not under test are switched off, so a term read from `buf.terms` has exactly one cause.
-pub const BASE_WEIGHTS: [(&str, f32); 19] = [
+pub const BASE_WEIGHTS: [(&str, f32); 20] = [
     ("logic_followed", 1.0),      // a
     ("logic_wrong_order", 0.5),   // b
     ("logic_no_task", 0.2),       // c
@@ -113,6 +113,7 @@ pub const BASE_WEIGHTS: [(&str, f32); 19] = [
     ("distance_threshold", 1.25), // j
     ("time_weight", 0.0),         // r_time
     ("travel_weight", 0.0),       // r_travel
+    ("idle_travel_weight", 0.0),  // r_travel without a task
     ("shaping_gamma", 1.0),       // γ of the trained r^h: the reward is then Σ terms
 ];
 
