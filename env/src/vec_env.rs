@@ -901,13 +901,14 @@ fn post_step(
         let moved = (pos - r.pos).length();
         r.travel += moved;
         env.metrics.distance_m += moved;
-        env.terms[i].travel += reward::travel(moved, r.phase == Phase::Idle, w);
+        let idle = r.phase == Phase::Idle;
+        env.terms[i].travel += reward::travel(moved, idle, w);
         if r.phase == Phase::Driving {
             r.leg_travel += moved;
         }
         r.pos = pos;
         r.heading = heading;
-        if r.phase == Phase::Idle {
+        if idle {
             r.idle_s += dt;
             env.metrics.idle_distance_m += moved;
         }

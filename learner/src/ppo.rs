@@ -127,7 +127,8 @@ pub struct PpoConfig {
     /// throughout): it falls linearly from `max_log_std` with the share of the budget used, on
     /// the budget the learning rate anneals over ([`Ppo::set_budget_left`]). Early updates
     /// explore with the wide σ; late ones refine a policy whose deterministic command (the
-    /// expected executed one) is close to what it was trained acting on.
+    /// expected executed one) is close to what it was trained acting on. On `site-large` it
+    /// led to more contacts, not fewer (docs/benchmarks.md).
     pub final_max_log_std: Option<f32>,
     /// Updates at the start (policy versions below it) in which only the critic learns: the
     /// actor's gradients are dropped before the clip and Adam. For an actor that starts from a
