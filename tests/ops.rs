@@ -109,7 +109,13 @@ fn print_config_is_a_valid_config_and_bad_files_name_the_key() {
     // A scenario that shapes its rewards for another discount than the learner's.
     let default = sitecrew_env::config::EMBEDDED.iter().find(|(n, _)| *n == "default").unwrap().1;
     let site = dir.join("site.toml");
-    std::fs::write(&site, format!("{default}\n[rewards]\nshaping_gamma = 0.9\n")).unwrap();
+    // Into the scenario's own `[rewards]` table where it has one (a table may appear only once).
+    let shaped = if default.contains("\n[rewards]\n") {
+        default.replacen("\n[rewards]\n", "\n[rewards]\nshaping_gamma = 0.9\n", 1)
+    } else {
+        format!("{default}\n[rewards]\nshaping_gamma = 0.9\n")
+    };
+    std::fs::write(&site, shaped).unwrap();
     let run = dir.join("run");
     let (ok, _, err) =
         common::sitecrew(&["train", "--scenario", site.to_str().unwrap(), "--run-dir", run.to_str().unwrap()]);
