@@ -338,6 +338,22 @@ pub struct CollisionConfig {
     /// a robot closer to anything is replaced by a stop. 0 switches it off.
     #[serde(default)]
     pub protective_stop: f32,
+    /// What the protective stop stops for: `everything` (the default) or `site`, the walls and
+    /// static obstacles of the site's map only.
+    #[serde(default)]
+    pub protective_stop_for: StopFor,
+}
+
+/// What the protective stop stops for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StopFor {
+    /// Walls, static obstacles, moving obstacles and other robots: a safety scanner's field.
+    #[default]
+    Everything,
+    /// The walls and static obstacles of the site's map: a map-based filter under the drive,
+    /// which leaves getting past robots and moving obstacles to the policy.
+    Site,
 }
 
 /// Reward weights, named after the paper's letters (see `reward.rs` for each term).
@@ -382,6 +398,16 @@ pub struct RewardWeights {
     /// Gap at the closest approach to a moving obstacle above which r^ob's moving part is 0, metres.
     #[serde(default = "defaults::mover_margin")]
     pub mover_margin: f32,
+    /// r^ob of another robot: penalty per step while two robots close in on each other, in full
+    /// when the closest approach (both holding their velocities) is a contact now, falling
+    /// linearly to 0 at `robot_margin` of gap and at the end of the closest approach's horizon.
+    /// Robots standing still or drawing apart are not charged, so neighbours at adjacent work
+    /// points cost nothing. 0 (the default) switches it off.
+    #[serde(default)]
+    pub robot: f32,
+    /// Gap at the closest approach of two robots above which r^ob's robot part is 0, metres.
+    #[serde(default = "defaults::robot_margin")]
+    pub robot_margin: f32,
     /// f: reaching a goal no other robot holds.
     #[serde(default = "defaults::unique_goal")]
     pub unique_goal: f32,
@@ -511,6 +537,9 @@ mod defaults {
     }
     pub fn mover_margin() -> f32 {
         0.3
+    }
+    pub fn robot_margin() -> f32 {
+        0.1
     }
     pub fn unique_goal() -> f32 {
         1.0
@@ -793,6 +822,8 @@ impl Scenario {
             ("rewards.obstacle_distance", w.obstacle_distance),
             ("rewards.mover", w.mover),
             ("rewards.mover_margin", w.mover_margin),
+            ("rewards.robot", w.robot),
+            ("rewards.robot_margin", w.robot_margin),
             ("rewards.unique_goal", w.unique_goal),
             ("rewards.occupied_goal", w.occupied_goal),
             ("rewards.collision", w.collision),
@@ -825,6 +856,9 @@ impl Scenario {
         }
         if w.mover > 0.0 && w.mover_margin <= 0.0 {
             return bad("rewards.mover_margin", "must be > 0 while rewards.mover is on".into());
+        }
+        if w.robot > 0.0 && w.robot_margin <= 0.0 {
+            return bad("rewards.robot_margin", "must be > 0 while rewards.robot is on".into());
         }
         if w.obstacle > 0.0 && w.obstacle_distance <= 0.0 {
             return bad("rewards.obstacle_distance", "must be > 0 while rewards.obstacle is on".into());

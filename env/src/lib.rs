@@ -29,7 +29,7 @@ pub mod scan;
 pub mod schedule;
 pub mod vec_env;
 
-pub use config::{ActionMode, DRIVE_LIMIT, MAX_ROBOTS, OnCollision, Role, Scenario};
+pub use config::{ActionMode, DRIVE_LIMIT, MAX_ROBOTS, OnCollision, Role, Scenario, StopFor};
 pub use error::{EnvError, ScenarioError};
 pub use layout::{Dims, ObsLayout};
 pub use metrics::{EndReason, EpisodeMetrics};

@@ -22,8 +22,8 @@
 //! of work in front of a robot, every step). The two differ by (γ − 1)·Φ(s′) a step, only in r^h.
 //!
 //! Names used here for the paper's symbols: r_logic → `logic` (a, b, c), r_idle → `idle` (d, e),
-//! r^h → `heading`, r^o → `same_goal`, r^ob → `obstacle` (the scan's clearance, [`obstacle`], and a
-//! collision course with a moving obstacle, [`mover`]), f/g → `goal`, h → `collision`,
+//! r^h → `heading`, r^o → `same_goal`, r^ob → `obstacle` (the scan's clearance, [`obstacle`], a
+//! collision course with a moving obstacle, [`mover`], and with another robot, [`robot`]), f/g → `goal`, h → `collision`,
 //! r_dis → `distance` (i, j); sitecrew's own: `time`, `travel`.
 
 use crate::config::RewardWeights;
@@ -145,6 +145,16 @@ pub fn mover(t_frac: f32, gap: f32, w: &RewardWeights) -> f32 {
         return 0.0;
     }
     -w.mover * (1.0 - t_frac).clamp(0.0, 1.0) * (1.0 - gap.max(0.0) / w.mover_margin).max(0.0)
+}
+
+/// r^ob of another robot: −weight × (1 − `t_frac`) × (1 − gap⁺ / `robot_margin`)⁺ while the two
+/// close in (`t_frac` > 0: their closest approach still lies ahead), 0 once they stand or draw
+/// apart; `gap` metres between outlines at the closest approach (negative: a contact).
+pub fn robot(t_frac: f32, gap: f32, w: &RewardWeights) -> f32 {
+    if w.robot == 0.0 || w.robot_margin <= 0.0 || t_frac <= 0.0 {
+        return 0.0;
+    }
+    -w.robot * (1.0 - t_frac).clamp(0.0, 1.0) * (1.0 - gap.max(0.0) / w.robot_margin).max(0.0)
 }
 
 /// How a robot reached its goal.

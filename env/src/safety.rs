@@ -10,8 +10,9 @@
 //! policy's job.
 //!
 //! Receives the scan shapes the simulator already keeps (statics, robots and moving obstacles
-//! where they are at the start of the step) and one robot's pose and command; produces whether
-//! the command is stopped.
+//! where they are at the start of the step; no dynamic shapes for a stop that sees only the
+//! site's map, `collision.protective_stop_for = "site"`) and one robot's pose and command;
+//! produces whether the command is stopped.
 
 use parry2d::query::PointQuery;
 use rapier2d::math::Vector;

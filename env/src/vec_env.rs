@@ -19,7 +19,7 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use rapier2d::math::Vector;
 
-use crate::config::{ActionMode, DRIVE_LIMIT, OnCollision, Role, Scenario};
+use crate::config::{ActionMode, DRIVE_LIMIT, OnCollision, Role, Scenario, StopFor};
 use crate::error::EnvError;
 use crate::grid::{DistanceField, FieldScratch, OccupancyGrid};
 use crate::layout::{
@@ -218,8 +218,9 @@ pub struct Robot {
     contacts: u32,
     /// Smallest scan distance minus the radius after the last step, metres.
     pub clearance: f32,
-    /// r^ob of the moving obstacle it is most on a collision course with, after the last step.
-    pub mover_penalty: f32,
+    /// r^ob of the moving obstacle and of the robot it is most on a collision course with, after
+    /// the last step.
+    pub course_penalty: f32,
 }
 
 /// State of one environment.
@@ -435,7 +436,7 @@ impl VecEnv {
                         travel: 0.0,
                         contacts: 0,
                         clearance: f32::INFINITY,
-                        mover_penalty: 0.0,
+                        course_penalty: 0.0,
                     })
                     .collect(),
                 schedule: Schedule::empty(&site.topology),
@@ -697,7 +698,7 @@ fn reset_env(
             travel: 0.0,
             contacts: 0,
             clearance: f32::INFINITY,
-            mover_penalty: 0.0,
+            course_penalty: 0.0,
         };
         physics.place_robot(e, i, pos, heading);
     }
@@ -801,7 +802,10 @@ fn pre_step(
                 if v != 0.0
                     && crate::safety::stops(
                         &site.scanner.statics,
-                        &env.dyn_shapes,
+                        match sc.collision.protective_stop_for {
+                            StopFor::Everything => &env.dyn_shapes,
+                            StopFor::Site => &[],
+                        },
                         i,
                         r.pos,
                         dir,
@@ -1005,7 +1009,7 @@ fn post_step(
         // γΦ(s′) − Φ(s) less the reported Φ(s′) − Φ(s).
         let discount_shaping = (w.shaping_gamma - 1.0) * phi;
         r.phi = phi;
-        env.terms[i].obstacle += reward::obstacle(r.clearance, w) + r.mover_penalty;
+        env.terms[i].obstacle += reward::obstacle(r.clearance, w) + r.course_penalty;
         env.terms[i].idle += reward::idle(r.idle_s, env.t, w);
         env.terms[i].time += reward::time(dt + time_left, w);
         let a = e * n + i;
@@ -1280,8 +1284,9 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
         } else {
             0.0
         };
+        let course_penalty = mover_penalty + robot_penalty(site, env, i);
         env.robots[i].clearance = clearance;
-        env.robots[i].mover_penalty = mover_penalty;
+        env.robots[i].course_penalty = course_penalty;
     }
 }
 
@@ -1352,6 +1357,27 @@ fn write_neighbours(site: &Site, env: &EnvState, i: usize, out: &mut [f32]) -> f
             t_closest / CLOSEST_APPROACH_HORIZON_S,
             (gap / range).clamp(-1.0, 1.0),
         ]);
+    }
+    penalty
+}
+
+/// r^ob of the other robot robot `i` is most on a collision course with (every robot, seen in
+/// its neighbours block or not, that it does not touch already).
+fn robot_penalty(site: &Site, env: &EnvState, i: usize) -> f32 {
+    let w = &site.scenario.rewards;
+    if w.robot == 0.0 {
+        return 0.0;
+    }
+    let me = &env.robots[i];
+    let my_vel = me.facing * me.v;
+    let radii = 2.0 * site.scenario.robot.radius;
+    let mut penalty = 0.0f32;
+    for (j, r) in env.robots.iter().enumerate() {
+        // Two robots already touching have paid h for it; pressing on is not a course.
+        if j != i && (r.pos - me.pos).length() > radii {
+            let (t, gap) = closest_approach(r.pos - me.pos, r.facing * r.v - my_vel, radii);
+            penalty = penalty.min(reward::robot(t / CLOSEST_APPROACH_HORIZON_S, gap, w));
+        }
     }
     penalty
 }

@@ -95,6 +95,11 @@ fn default_scenario_truncates_after_600_steps() {
 /// away. The gap between the discs is 1.0 − 2 · 0.2 = 0.6 m; driving both at full speed closes
 /// it by 2 · 0.052 = 0.104 m per step.
 fn head_on(on_collision: &str, max_s: f32) -> Scenario {
+    head_on_with(on_collision, max_s, "")
+}
+
+/// [`head_on`] with `collision` lines added to its `[collision]` table.
+fn head_on_with(on_collision: &str, max_s: f32, collision: &str) -> Scenario {
     let text = format!(
         r#"
 name = "head-on"
@@ -123,11 +128,51 @@ heading_deg = 0.0
 bricks = 1
 [collision]
 on_collision = "{on_collision}"
+{collision}
 {}
 "#,
         rewards(&[])
     );
     parse(&text)
+}
+
+#[test]
+fn the_protective_stop_stops_for_everything_or_for_the_site_only() {
+    // Head on, 0.6 m apart, both at full speed for 4 s, with a 10 cm field: for everything, both
+    // are stopped before they touch; for the site's walls and obstacles only, they drive into
+    // each other.
+    for (stop_for, touch) in [("everything", false), ("site", true)] {
+        let stop = format!("protective_stop = 0.1\nprotective_stop_for = \"{stop_for}\"");
+        let mut sim = Sim::new(head_on_with("penalize", 60.0, &stop), 1);
+        let w = sim.wait();
+        let mut contacts = 0.0;
+        for _ in 0..20 {
+            sim.step(&[(w, FULL), (w, FULL), (w, STOP)]);
+            contacts += sim.term(0, "collision");
+        }
+        let gap = (sim.env.robot(0, 1).pos - sim.env.robot(0, 0).pos).length() - 0.4;
+        assert_eq!(contacts < 0.0, touch, "{stop_for}: r_collision {contacts}, gap {gap}");
+        if !touch {
+            assert!(gap > 0.0 && gap < 0.1, "{stop_for}: stopped {gap} m apart");
+        }
+    }
+    // The site's walls stop a robot in both.
+    for stop_for in ["everything", "site"] {
+        let text = format!(
+            "{}\n[collision]\non_collision = \"penalize\"\nprotective_stop = 0.1\nprotective_stop_for = \"{stop_for}\"\n",
+            far(60.0, "", &rewards(&[]), "")
+        );
+        let mut sim = Sim::new(parse(&text), 1);
+        let w = sim.wait();
+        // The far site's bricklayer starts 0.3 m of outline above the bottom wall; backing down
+        // 0.052 m a step, it is stopped once a step would end within the field: at 0.144 m.
+        for _ in 0..20 {
+            sim.step(&[(w, [-1.0, 0.0]), (w, STOP), (w, STOP)]);
+            assert_eq!(sim.term(0, "collision"), 0.0, "{stop_for}: into the wall");
+        }
+        let y = sim.env.robot(0, 0).pos.y;
+        close(y, 0.2 + 0.3 - 3.0 * STEP_M, 1e-3, "stopped above the wall");
+    }
 }
 
 #[test]

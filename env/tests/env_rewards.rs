@@ -234,6 +234,52 @@ fn metres_driven_without_a_task_are_idle_distance() {
     close(m.leg_distance_m, 0.0, 1e-6, "no leg");
 }
 
+/// The far site with the bricklayer at (2.0, 3.0) facing +x and the deliveryman `gap_m` metres
+/// of outline ahead of it, facing it.
+fn face_to_face(gap_m: f32, robot_weight: f32) -> Sim {
+    let text = far(60.0, "", &rewards(&[("robot", robot_weight), ("robot_margin", 0.1)]), "")
+        .replace("start = [4.45, 0.5]\nheading_deg = 90.0", "start = [2.0, 3.0]\nheading_deg = 0.0")
+        .replace(
+            "start = [0.7, 1.7]\nheading_deg = -90.0",
+            &format!("start = [{:?}, 3.0]\nheading_deg = 180.0", 2.0 + 0.4 + gap_m),
+        );
+    Sim::new(parse(&text), 7)
+}
+
+#[test]
+fn robots_closing_in_pay_rob_and_standing_neighbours_do_not() {
+    // 0.6 m of gap, both at full speed toward each other: after one step the centres are
+    // 1.0 − 2·0.052 = 0.896 m apart, closing at 0.52 m/s head on: the closest approach (centres
+    // together, gap −0.4) in t = 0.896 / 0.52 s, charged 0.2·(1 − t/5) each.
+    let mut sim = face_to_face(0.6, 0.2);
+    let w = sim.wait();
+    sim.step(&[(w, FULL), (w, FULL), (w, STOP)]);
+    let t = (1.0 - 2.0 * STEP_M) / (2.0 * 0.26);
+    for a in [B, D] {
+        close(sim.term(a, "obstacle"), -0.2 * (1.0 - t / 5.0), 1e-4, "closing in head on");
+    }
+    close(sim.term(I, "obstacle"), 0.0, 1e-6, "nobody near the inspector");
+    // The deliveryman stops, the bricklayer drives on: both are still charged (it is a pair's).
+    sim.step(&[(w, FULL), (w, STOP), (w, STOP)]);
+    assert!(sim.term(B, "obstacle") < 0.0 && sim.term(D, "obstacle") < 0.0);
+    // Both stopped, 0.39 m apart: not closing, nothing.
+    sim.step(&[(w, STOP), (w, STOP), (w, STOP)]);
+    close(sim.term(B, "obstacle"), 0.0, 1e-6, "standing");
+    // Driving apart: nothing.
+    sim.step(&[(w, BACK), (w, BACK), (w, STOP)]);
+    close(sim.term(B, "obstacle"), 0.0, 1e-6, "drawing apart");
+    // Neighbours 5 cm apart (within the margin) standing still: nothing.
+    let mut sim = face_to_face(0.05, 0.2);
+    sim.step(&[(w, STOP), (w, STOP), (w, STOP)]);
+    for a in [B, D] {
+        close(sim.term(a, "obstacle"), 0.0, 1e-6, "standing side by side");
+    }
+    // Off (the default): closing in head on costs nothing.
+    let mut sim = face_to_face(0.6, 0.0);
+    sim.step(&[(w, FULL), (w, FULL), (w, STOP)]);
+    close(sim.term(B, "obstacle"), 0.0, 1e-6, "off");
+}
+
 #[test]
 fn finishing_tasks_pays_f_and_a() {
     // Service times 0: a leg finishes the step its goal is reached. f = 0.75, a = 1.0.

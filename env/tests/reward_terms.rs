@@ -148,6 +148,25 @@ fn mover_linear_in_time_and_gap_of_the_closest_approach() {
 }
 
 #[test]
+fn robot_charges_only_robots_closing_in() {
+    let w = RewardWeights { robot: 0.2, robot_margin: 0.1, ..weights() };
+    // Closing in on a contact half the horizon away: half of −0.2.
+    eq(reward::robot(0.5, -0.1, &w), -0.1);
+    // Half the margin of gap a quarter of the horizon away: −0.2 · 0.75 · 0.5.
+    eq(reward::robot(0.25, 0.05, &w), -0.075);
+    // Standing side by side or drawing apart (closest approach now), at the margin, at the
+    // horizon's end: 0.
+    assert_eq!(reward::robot(0.0, 0.05, &w), 0.0);
+    assert_eq!(reward::robot(0.0, -0.1, &w), 0.0);
+    eq(reward::robot(0.5, 0.1, &w), 0.0);
+    eq(reward::robot(1.0, -0.1, &w), 0.0);
+    // Off by default, and with weight 0 also at a zero margin.
+    assert_eq!(RewardWeights::default().robot, 0.0);
+    let off = RewardWeights { robot: 0.0, robot_margin: 0.0, ..weights() };
+    assert_eq!(reward::robot(0.5, -0.1, &off), 0.0);
+}
+
+#[test]
 fn goal_plus_f_minus_g() {
     let w = weights();
     eq(reward::goal(Arrival::Unique, &w), 1.25); // +f

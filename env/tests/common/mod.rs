@@ -94,7 +94,7 @@ impl Sim {
 
 /// The reward weights every env-level test starts from, as `(key, value)`: all terms that are
 /// not under test are switched off, so a term read from `buf.terms` has exactly one cause.
-pub const BASE_WEIGHTS: [(&str, f32); 20] = [
+pub const BASE_WEIGHTS: [(&str, f32); 22] = [
     ("logic_followed", 1.0),      // a
     ("logic_wrong_order", 0.5),   // b
     ("logic_no_task", 0.2),       // c
@@ -106,6 +106,8 @@ pub const BASE_WEIGHTS: [(&str, f32); 20] = [
     ("obstacle_distance", 0.2),   // r^ob range
     ("mover", 0.0),               // r^ob of moving obstacles
     ("mover_margin", 0.3),        // its gap
+    ("robot", 0.0),               // r^ob of other robots
+    ("robot_margin", 0.1),        // its gap
     ("unique_goal", 0.75),        // f
     ("occupied_goal", 0.5),       // g
     ("collision", 5.0),           // h
