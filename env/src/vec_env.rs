@@ -196,6 +196,8 @@ pub struct Robot {
     /// Whether the last drive command moved it (not while serving, parked, or without a goal in
     /// the paper mode).
     pub steered: bool,
+    /// Whether the protective stop replaced its last drive command by a stop.
+    pub stopped: bool,
     /// Held task, if any.
     pub task: Option<usize>,
     /// Current leg of the held task.
@@ -425,6 +427,7 @@ impl VecEnv {
                         v: 0.0,
                         w: 0.0,
                         steered: false,
+                        stopped: false,
                         task: None,
                         leg: 0,
                         phase: Phase::Idle,
@@ -687,6 +690,7 @@ fn reset_env(
             v: 0.0,
             w: 0.0,
             steered: false,
+            stopped: false,
             task: None,
             leg: 0,
             phase: Phase::Idle,
@@ -799,7 +803,7 @@ fn pre_step(
                     if serving { (0.0, 0.0) } else { (a0 * sc.robot.max_speed, a1 * sc.robot.max_turn_rate) };
                 let dir = if v < 0.0 { -r.facing } else { r.facing };
                 let field = sc.collision.protective_stop;
-                if v != 0.0
+                r.stopped = v != 0.0
                     && crate::safety::stops(
                         &site.scanner.statics,
                         match sc.collision.protective_stop_for {
@@ -812,8 +816,8 @@ fn pre_step(
                         v.abs() * sc.dt,
                         sc.robot.radius,
                         field,
-                    )
-                {
+                    );
+                if r.stopped {
                     v = 0.0;
                     env.metrics.protective_stops += 1;
                 }

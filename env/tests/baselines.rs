@@ -109,3 +109,21 @@ fn a_timed_path_avoids_only_what_is_in_the_way_when_it_gets_there() {
     let len = grid.shortest_path_timed(from, to, &|c, s| near(c) && s > 10.0, &mut path).expect("a path");
     assert!((len - straight).abs() < 1e-4, "timed path {len} m, straight {straight} m");
 }
+
+#[test]
+fn greedy_robots_held_by_the_protective_stop_get_free() {
+    // `site-large` with a 3 cm stop for everything. Without its reflexes the greedy rule's robots
+    // that meet stand stopped nose to nose for the rest of the episode (15% of the tasks done on
+    // 100 seeds from 300000); planning around and backing off, they do most of the work.
+    let mut scenario = Scenario::embedded("site-large").expect("site-large loads");
+    scenario.collision.protective_stop = 0.03;
+    let make = |seed: u64| policy::baseline("greedy", seed).expect("greedy");
+    let results = policy::run_episodes(&scenario, 300_000..300_010, &make).expect("runs");
+    let done: u32 = results.iter().map(|m| m.tasks_done).sum();
+    let total: u32 = results.iter().map(|m| m.tasks_total).sum();
+    let stops: u32 = results.iter().map(|m| m.protective_stops).sum();
+    let fraction = done as f32 / total as f32;
+    eprintln!("greedy under the stop: {done}/{total} tasks, {stops} stops");
+    assert!(stops > 0, "the stop held nobody");
+    assert!(fraction >= 0.6, "{done} of {total} tasks done");
+}
