@@ -23,8 +23,8 @@
 //!
 //! Names used here for the paper's symbols: r_logic → `logic` (a, b, c), r_idle → `idle` (d, e),
 //! r^h → `heading`, r^o → `same_goal`, r^ob → `obstacle` (the scan's clearance, [`obstacle`], a
-//! collision course with a moving obstacle, [`mover`], and with another robot, [`robot`]), f/g → `goal`, h → `collision`,
-//! r_dis → `distance` (i, j); sitecrew's own: `time`, `travel`.
+//! collision course with a moving obstacle, [`mover`], and with another robot, [`robot`]),
+//! f/g → `goal`, h → `collision`, r_dis → `distance` (i, j); sitecrew's own: `time`, `travel`.
 
 use crate::config::RewardWeights;
 
@@ -141,20 +141,26 @@ pub fn obstacle(clearance: f32, w: &RewardWeights) -> f32 {
 /// closest approach `t_frac` of the way through its horizon with `gap` metres between outlines
 /// (negative: a contact).
 pub fn mover(t_frac: f32, gap: f32, w: &RewardWeights) -> f32 {
-    if w.mover == 0.0 || w.mover_margin <= 0.0 {
-        return 0.0;
-    }
-    -w.mover * (1.0 - t_frac).clamp(0.0, 1.0) * (1.0 - gap.max(0.0) / w.mover_margin).max(0.0)
+    course(w.mover, w.mover_margin, t_frac, gap)
 }
 
 /// r^ob of another robot: −weight × (1 − `t_frac`) × (1 − gap⁺ / `robot_margin`)⁺ while the two
 /// close in (`t_frac` > 0: their closest approach still lies ahead), 0 once they stand or draw
 /// apart; `gap` metres between outlines at the closest approach (negative: a contact).
 pub fn robot(t_frac: f32, gap: f32, w: &RewardWeights) -> f32 {
-    if w.robot == 0.0 || w.robot_margin <= 0.0 || t_frac <= 0.0 {
+    if t_frac <= 0.0 {
         return 0.0;
     }
-    -w.robot * (1.0 - t_frac).clamp(0.0, 1.0) * (1.0 - gap.max(0.0) / w.robot_margin).max(0.0)
+    course(w.robot, w.robot_margin, t_frac, gap)
+}
+
+/// −`weight` × (1 − `t_frac`) × (1 − gap⁺ / `margin`)⁺: a collision course, charged in full for a
+/// contact now and not at all at `margin` of gap or at the horizon's end; 0 with weight 0.
+fn course(weight: f32, margin: f32, t_frac: f32, gap: f32) -> f32 {
+    if weight == 0.0 || margin <= 0.0 {
+        return 0.0;
+    }
+    -weight * (1.0 - t_frac).clamp(0.0, 1.0) * (1.0 - gap.max(0.0) / margin).max(0.0)
 }
 
 /// How a robot reached its goal.

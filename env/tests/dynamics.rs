@@ -100,40 +100,7 @@ fn head_on(on_collision: &str, max_s: f32) -> Scenario {
 
 /// [`head_on`] with `collision` lines added to its `[collision]` table.
 fn head_on_with(on_collision: &str, max_s: f32, collision: &str) -> Scenario {
-    let text = format!(
-        r#"
-name = "head-on"
-max_duration_s = {max_s:?}
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.0, 1.0, 4.5, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
-[robot]
-start_jitter = 0.0
-[[robots]]
-role = "bricklayer"
-start = [2.0, 3.0]
-heading_deg = 0.0
-[[robots]]
-role = "deliveryman"
-start = [3.0, 3.0]
-heading_deg = 180.0
-[[robots]]
-role = "inspector"
-start = [6.0, 3.5]
-heading_deg = 0.0
-[schedule]
-bricks = 1
-[collision]
-on_collision = "{on_collision}"
-{collision}
-{}
-"#,
-        rewards(&[])
-    );
-    parse(&text)
+    parse(&common::head_on(0.6, max_s, on_collision, collision, &rewards(&[])))
 }
 
 #[test]

@@ -234,16 +234,10 @@ fn metres_driven_without_a_task_are_idle_distance() {
     close(m.leg_distance_m, 0.0, 1e-6, "no leg");
 }
 
-/// The far site with the bricklayer at (2.0, 3.0) facing +x and the deliveryman `gap_m` metres
-/// of outline ahead of it, facing it.
+/// `common::head_on` with `gap` metres between the two robots and r^ob of robots at `robot_weight`.
 fn face_to_face(gap_m: f32, robot_weight: f32) -> Sim {
-    let text = far(60.0, "", &rewards(&[("robot", robot_weight), ("robot_margin", 0.1)]), "")
-        .replace("start = [4.45, 0.5]\nheading_deg = 90.0", "start = [2.0, 3.0]\nheading_deg = 0.0")
-        .replace(
-            "start = [0.7, 1.7]\nheading_deg = -90.0",
-            &format!("start = [{:?}, 3.0]\nheading_deg = 180.0", 2.0 + 0.4 + gap_m),
-        );
-    Sim::new(parse(&text), 7)
+    let weights = rewards(&[("robot", robot_weight), ("robot_margin", 0.1)]);
+    Sim::new(parse(&head_on(gap_m, 60.0, "terminate", "", &weights)), 7)
 }
 
 #[test]

@@ -189,6 +189,45 @@ candidates = 4
     )
 }
 
+/// Two robots head on (8 × 6 m, no obstacles, no start jitter): 0 bricklayer at (2.0, 3.0)
+/// facing +x, 1 deliveryman `gap` metres of outline ahead of it facing it, 2 inspector out of
+/// the way at (6.0, 3.5); `collision` lines go into the `[collision]` table.
+pub fn head_on(gap: f32, max_duration_s: f32, on_collision: &str, collision: &str, rewards: &str) -> String {
+    format!(
+        r#"
+name = "head-on"
+max_duration_s = {max_duration_s:?}
+[site]
+width = 8.0
+height = 6.0
+material_area = [0.5, 0.5, 0.8, 0.8]
+execution_area = [4.0, 1.0, 4.5, 2.0]
+monitor_area = [6.0, 4.5, 6.3, 4.8]
+[robot]
+start_jitter = 0.0
+[[robots]]
+role = "bricklayer"
+start = [2.0, 3.0]
+heading_deg = 0.0
+[[robots]]
+role = "deliveryman"
+start = [{x:?}, 3.0]
+heading_deg = 180.0
+[[robots]]
+role = "inspector"
+start = [6.0, 3.5]
+heading_deg = 0.0
+[schedule]
+bricks = 1
+[collision]
+on_collision = "{on_collision}"
+{collision}
+{rewards}
+"#,
+        x = 2.0 + 0.4 + gap
+    )
+}
+
 /// The "near" site: every robot starts 0.05 m from each goal it will need, so with zero service
 /// times the whole schedule is done in four steps without driving.
 ///
