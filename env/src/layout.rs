@@ -5,8 +5,10 @@
 //! (x/width, y/height, cos θ, sin θ) · `goal[6]` (has goal, Δx, Δy in the robot frame over the site
 //! diagonal, the distance within [`GOAL_NEAR_M`] over it (1 farther), cos and sin of the heading
 //! error) · `phase[2]` (serving,
-//! carrying a brick) · `role[3]` one-hot · `agent_id[n_robots]` one-hot · `candidates[K × 8]`
-//! (exists, Δx, Δy in the robot frame, distance, role match, ready, blocked, taken) ·
+//! carrying a brick) · `role[3]` one-hot · `agent_id[n_robots]` one-hot · `candidates[K × 10]`
+//! (exists, Δx, Δy in the robot frame, distance, role match, ready, blocked, taken, the distance of
+//! the nearest other robot of the task's role that holds no task (1 if none), whether this robot
+//! is nearer to it than that one; distances over the site diagonal) ·
 //! `time[2]` (idle fraction, elapsed / max duration) · `neighbours[M × 9]`, with the scan on:
 //! the moving obstacles within the scan's range, nearest first, then the other robots within it,
 //! nearest first, M of them at most (seen, is a moving obstacle, Δx, Δy in the robot frame over
@@ -31,7 +33,7 @@ use crate::config::Scenario;
 /// site's diagonal, where the last centimetres to a goal's tolerance are too small to see.
 pub const GOAL_NEAR_M: f32 = 0.5;
 /// Features per candidate task.
-pub const CANDIDATE_FEATURES: usize = 8;
+pub const CANDIDATE_FEATURES: usize = 10;
 /// State features per robot.
 pub const STATE_ROBOT_FEATURES: usize = 14;
 /// State features per task.

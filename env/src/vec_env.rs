@@ -1273,11 +1273,24 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
             f[0] = 1.0;
             f[1] = rel.x / diag;
             f[2] = rel.y / diag;
-            f[3] = rel.length() / diag;
+            let dist = rel.length();
+            f[3] = dist / diag;
             f[4] = role_match as u8 as f32;
             f[5] = ready as u8 as f32;
             f[6] = (!ready) as u8 as f32;
             f[7] = taken as u8 as f32;
+            // The nearest other robot of the task's role that is free to take it: without it a
+            // robot far from its role's work cannot tell whether a teammate nearer to it will take
+            // it, and learns to wait where that is so more often than not, also where it is not.
+            let other = env
+                .robots
+                .iter()
+                .enumerate()
+                .filter(|&(j, o)| j != i && o.role == task.kind.role() && o.task.is_none())
+                .map(|(_, o)| (task.legs[0] - o.pos).length())
+                .fold(f32::INFINITY, f32::min);
+            f[8] = (other / diag).min(1.0);
+            f[9] = (dist < other) as u8 as f32;
             mask[slot] = if sc.schedule.masking { (idle && role_match && ready && !taken) as u8 } else { 1 };
         }
         mask[k] = 1;

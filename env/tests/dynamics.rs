@@ -638,3 +638,63 @@ fn the_neighbours_block_lists_the_worker_first_with_its_closest_approach() {
     // Slot 2: nobody else within range.
     assert!(slot(2).iter().all(|&x| x == 0.0));
 }
+
+#[test]
+fn each_candidate_shows_how_far_the_nearest_free_robot_of_its_role_stands_from_it() {
+    use sitecrew_env::ObsLayout;
+    use sitecrew_env::layout::CANDIDATE_FEATURES;
+    use sitecrew_env::vec_env::NO_TASK;
+    // site-large: two robots of each role. For every candidate slot of every robot: feature 8 is
+    // the distance from the task's first goal to the nearest *other* robot of the task's role
+    // holding no task (over the diagonal, 1 if none), feature 9 whether this robot is nearer.
+    let scenario = Scenario::embedded("site-large").expect("embedded");
+    let lay = ObsLayout::new(&scenario);
+    let mut sim = Sim::new(scenario, 300030);
+    let diag = sim.env.site().diag;
+    let n = sim.env.dims().n_robots;
+    let check = |sim: &Sim, seen: &mut [usize; 2]| {
+        for i in 0..n {
+            let obs = sim.obs(i);
+            for (slot, &t) in sim.env.candidates(0, i).iter().enumerate() {
+                if t == NO_TASK {
+                    continue;
+                }
+                let task = &sim.env.schedule(0).tasks[t as usize];
+                let start = task.legs[0];
+                let other = (0..n)
+                    .map(|j| sim.env.robot(0, j))
+                    .enumerate()
+                    .filter(|(j, r)| *j != i && r.role == task.kind.role() && r.task.is_none())
+                    .map(|(_, r)| (start - r.pos).length())
+                    .fold(f32::INFINITY, f32::min);
+                let mine = (start - sim.env.robot(0, i).pos).length();
+                let f = &obs[lay.candidate + slot * CANDIDATE_FEATURES..][..CANDIDATE_FEATURES];
+                close(f[3], mine / diag, 1e-5, &format!("robot {i} slot {slot}: own distance"));
+                close(f[8], (other / diag).min(1.0), 1e-5, &format!("robot {i} slot {slot}: the teammate's distance"));
+                let nearer = (mine < other) as usize;
+                assert_eq!(f[9], nearer as f32, "robot {i} slot {slot}: nearer than the teammate");
+                seen[nearer] += 1;
+            }
+        }
+    };
+    let mut seen = [0; 2];
+    check(&sim, &mut seen);
+    assert!(seen[0] > 0 && seen[1] > 0, "both answers occur at the start: {seen:?}");
+    // A robot that takes a task is no longer anyone's free teammate: its partner is then the only
+    // free robot of the role, 1 for every task of the role.
+    let w = sim.wait();
+    let taker = (0..n).find(|&i| sim.mask(i)[0] != 0).expect("someone can start a task");
+    let acts: Vec<_> = (0..n).map(|i| (if i == taker { 0 } else { w }, STOP)).collect();
+    sim.step(&acts);
+    assert!(sim.env.robot(0, taker).task.is_some());
+    let role = sim.env.robot(0, taker).role;
+    let partner = (0..n).find(|&j| j != taker && sim.env.robot(0, j).role == role).expect("two of each role");
+    check(&sim, &mut seen);
+    let obs = sim.obs(partner);
+    for (slot, &t) in sim.env.candidates(0, partner).iter().enumerate() {
+        if t != NO_TASK && sim.env.schedule(0).tasks[t as usize].kind.role() == role {
+            let f = &obs[lay.candidate + slot * CANDIDATE_FEATURES..][..CANDIDATE_FEATURES];
+            assert_eq!((f[8], f[9]), (1.0, 1.0), "partner {partner} slot {slot}");
+        }
+    }
+}
