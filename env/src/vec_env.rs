@@ -90,13 +90,18 @@ impl Site {
             return (pts[0], 0.0);
         }
         let s = s.rem_euclid(total);
+        let (k, a, dir) = self.loop_piece(m, s);
+        (a + dir * (s - cum[k]), dir.y.atan2(dir.x))
+    }
+
+    /// The straight piece of moving obstacle `m`'s loop that arc length `s` (within one lap) lies
+    /// on: its index, its first point and its unit direction (zero for a piece of no length).
+    fn loop_piece(&self, m: usize, s: f32) -> (usize, Vector, Vector) {
+        let (pts, cum) = &self.loops[m];
         let k = cum.partition_point(|&c| c <= s).saturating_sub(1).min(pts.len() - 1);
-        let a = pts[k];
-        let b = pts[(k + 1) % pts.len()];
+        let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
         let seg = cum[k + 1] - cum[k];
-        let f = if seg > 0.0 { (s - cum[k]) / seg } else { 0.0 };
-        let d = b - a;
-        (a + d * f, d.y.atan2(d.x))
+        (k, a, if seg > 0.0 { (b - a) / seg } else { Vector::ZERO })
     }
 
     /// [`closest_approach`] of a robot at `pos` holding velocity `vel` to moving obstacle `m`,
@@ -116,10 +121,7 @@ impl Site {
         // One straight piece of the mover's course per pass; a loop has as many pieces as
         // points, and the horizon covers it at most a few times over.
         for _ in 0..4 * pts.len() + 2 {
-            let k = cum.partition_point(|&c| c <= s).saturating_sub(1).min(pts.len() - 1);
-            let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
-            let seg = cum[k + 1] - cum[k];
-            let dir = if seg > 0.0 { (b - a) / seg } else { Vector::ZERO };
+            let (k, a, dir) = self.loop_piece(m, s);
             let start = a + dir * (s - cum[k]);
             let dur = ((cum[k + 1] - s) / speed).min(CLOSEST_APPROACH_HORIZON_S - t0);
             let rel = start - (pos + vel * t0);

@@ -229,12 +229,7 @@ fn near_wall(gap: f32, on_collision: &str, max_s: f32) -> Scenario {
         r#"
 name = "wall"
 max_duration_s = {max_s:?}
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.0, 1.0, 4.5, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
+{SITE_8X6}
 [robot]
 start_jitter = 0.0
 [[robots]]
@@ -304,12 +299,7 @@ fn driving_into_a_box_counts_an_obstacle_collision() {
         r#"
 name = "box"
 max_duration_s = 60.0
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.0, 1.0, 4.5, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
+{SITE_8X6}
 [[site.obstacles]]
 center = [3.0, 3.0]
 size = [1.0, 1.0]
@@ -355,12 +345,7 @@ fn worker_site(radius: f32, deliveryman: [f32; 2], inspector: [f32; 2], extra: &
         r#"
 name = "worker"
 max_duration_s = 60.0
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.0, 1.0, 4.5, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
+{SITE_8X6}
 [[site.moving_obstacles]]
 radius = {radius:?}
 speed = 0.5

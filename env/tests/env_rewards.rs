@@ -408,12 +408,7 @@ fn shared_goal_and_occupied_arrival() {
         r#"
 name = "shared"
 max_duration_s = 60.0
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.0, 1.0, 4.5, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
+{SITE_8X6}
 [robot]
 start_jitter = 0.0
 [[robots]]

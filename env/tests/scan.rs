@@ -19,12 +19,7 @@ fn scan_site(extra_rewards: &[(&str, f32)], robot0: [f32; 2]) -> String {
         r#"
 name = "scan"
 max_duration_s = 60.0
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.0, 1.0, 4.5, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
+{SITE_8X6}
 [[site.obstacles]]
 center = [3.0, 3.0]
 size = [1.0, 1.0]
@@ -114,12 +109,7 @@ fn scanner(rays: u32, fov_deg: f32, max_range: f32) -> Scanner {
         r#"
 name = "scanner"
 max_duration_s = 60.0
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.0, 1.0, 4.5, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
+{SITE_8X6}
 [[robots]]
 role = "bricklayer"
 start = [2.0, 1.0]

@@ -7,6 +7,16 @@ use sitecrew_env::{Actions, Buffers, N_TERMS, Scenario, TERM_NAMES, VecEnv};
 /// `v·dt` at full forward speed with the default robot model: 0.26 m/s × 0.2 s.
 pub const STEP_M: f32 = 0.26 * 0.2;
 
+/// The `[site]` table of the 8 × 6 m test site: material area at (0.5, 0.5) (pick point
+/// P = (0.7, 0.7)), execution area [4.0, 4.5] × [1.0, 2.0], monitor area at (6.0, 4.5). Its
+/// obstacles, if any, follow it as `[[site.obstacles]]`.
+pub const SITE_8X6: &str = "[site]
+width = 8.0
+height = 6.0
+material_area = [0.5, 0.5, 0.8, 0.8]
+execution_area = [4.0, 1.0, 4.5, 2.0]
+monitor_area = [6.0, 4.5, 6.3, 4.8]";
+
 /// Parses and validates scenario TOML, panicking with the scenario error's message.
 pub fn parse(text: &str) -> Scenario {
     Scenario::from_toml(text, "test").unwrap_or_else(|e| panic!("test scenario refused: {e}\n{text}"))
@@ -152,12 +162,7 @@ name = "far"
 dt = 0.2
 max_duration_s = {max_duration_s:?}
 
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.0, 1.0, 4.5, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
+{SITE_8X6}
 
 [robot]
 start_jitter = 0.0
@@ -197,12 +202,7 @@ pub fn head_on(gap: f32, max_duration_s: f32, on_collision: &str, collision: &st
         r#"
 name = "head-on"
 max_duration_s = {max_duration_s:?}
-[site]
-width = 8.0
-height = 6.0
-material_area = [0.5, 0.5, 0.8, 0.8]
-execution_area = [4.0, 1.0, 4.5, 2.0]
-monitor_area = [6.0, 4.5, 6.3, 4.8]
+{SITE_8X6}
 [robot]
 start_jitter = 0.0
 [[robots]]
