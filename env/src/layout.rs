@@ -8,7 +8,7 @@
 //! carrying a brick) · `role[3]` one-hot · `agent_id[n_robots]` one-hot · `candidates[K × 10]`
 //! (exists, Δx, Δy in the robot frame, distance, role match, ready, blocked, taken, the distance of
 //! the nearest other robot of the task's role that holds no task (1 if none), whether this robot
-//! is nearer to it than that one; distances over the site diagonal) ·
+//! is nearer to it than that one (1 if none, 0 on a tie); distances over the site diagonal) ·
 //! `time[2]` (idle fraction, elapsed / max duration) · `neighbours[M × 9]`, with the scan on:
 //! the moving obstacles within the scan's range, nearest first, then the other robots within it,
 //! nearest first, M of them at most (seen, is a moving obstacle, Δx, Δy in the robot frame over

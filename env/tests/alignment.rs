@@ -189,8 +189,8 @@ fn check(scenario_name: &str) {
     // Doing nothing is below every policy that gets the work done in the order of the schedule,
     // and below every policy at all where a collision ends the episode and masking keeps choices
     // in order. (On paper-simplified random choices earn the paper's −b/−c some 800 times an
-    // episode; on site-large the failing greedy rule and random drive into each other, the
-    // worker and the forklift again and again; either is worse than standing still.)
+    // episode, worse than standing still; on site-large random drives into everything, the greedy
+    // rule gets free of its jams by its reflexes under the protective stop.)
     let failures_end = scenario.collision.on_collision == OnCollision::Terminate && scenario.schedule.masking;
     for o in all.iter().filter(|o| o.name != wait.name) {
         if (o.success >= 0.5 && o.violations == 0.0) || failures_end {
