@@ -1270,7 +1270,8 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
             let task = &env.schedule.tasks[t as usize];
             let rel = to_local(task.legs[0] - r.pos);
             let ready = env.schedule.is_ready(&site.topology, t as usize);
-            let role_match = task.kind.role() == r.role;
+            let role = task.kind.role();
+            let role_match = role == r.role;
             let taken = task.holders > 0;
             f[0] = 1.0;
             f[1] = rel.x / diag;
@@ -1288,8 +1289,8 @@ fn write_obs(site: &Site, env: &mut EnvState, e: usize, out: &mut StepOut<'_>) {
                 .robots
                 .iter()
                 .enumerate()
-                .filter(|&(j, o)| j != i && o.role == task.kind.role() && o.task.is_none())
-                .map(|(_, o)| (task.legs[0] - o.pos).length())
+                .filter(|&(j, mate)| j != i && mate.role == role && mate.task.is_none())
+                .map(|(_, mate)| (task.legs[0] - mate.pos).length())
                 .fold(f32::INFINITY, f32::min);
             f[8] = (other / diag).min(1.0);
             f[9] = (dist < other) as u8 as f32;

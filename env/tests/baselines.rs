@@ -112,9 +112,10 @@ fn a_timed_path_avoids_only_what_is_in_the_way_when_it_gets_there() {
 
 #[test]
 fn greedy_robots_held_by_the_protective_stop_get_free() {
-    // `site-large` with its 3 cm stop for everything (the embedded default, pinned here). Without its reflexes the greedy rule's robots
-    // that meet stand stopped nose to nose for the rest of the episode (15% of the tasks done on
-    // 100 seeds from 300000); planning around and backing off, they do most of the work.
+    // `site-large` with its 3 cm stop for everything (the embedded default, pinned here). Without
+    // its reflexes the greedy rule's robots that meet stand stopped nose to nose for the rest of
+    // the episode (15% of the tasks done on 100 seeds from 300000); planning around and backing
+    // off, they do most of the work.
     let mut scenario = Scenario::embedded("site-large").expect("site-large loads");
     scenario.collision.protective_stop = 0.03;
     let make = |seed: u64| policy::baseline("greedy", seed).expect("greedy");
