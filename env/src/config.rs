@@ -380,6 +380,12 @@ pub struct RewardWeights {
     /// drive), per metre.
     #[serde(default = "defaults::progress")]
     pub progress: f32,
+    /// r^h: each metre of Φ's path inside a moving obstacle's lane (where a robot can touch it)
+    /// counts `1 + lane_cost` metres, so that Φ falls fastest along a way around a lane where
+    /// one is not much longer, and straight across where one must cross. Φ stays a potential,
+    /// so this guides learning without changing which schedule is best. 0 switches it off.
+    #[serde(default = "defaults::lane_cost")]
+    pub lane_cost: f32,
     /// r^o: penalty per step of moving toward a goal that another robot also heads for.
     #[serde(default = "defaults::same_goal")]
     pub same_goal: f32,
@@ -513,6 +519,9 @@ mod defaults {
     }
     pub fn logic_no_task() -> f32 {
         0.2
+    }
+    pub fn lane_cost() -> f32 {
+        1.0
     }
     pub fn idle_weight() -> f32 {
         0.02
@@ -817,6 +826,7 @@ impl Scenario {
             ("rewards.idle_weight", w.idle_weight),
             ("rewards.idle_threshold", w.idle_threshold),
             ("rewards.progress", w.progress),
+            ("rewards.lane_cost", w.lane_cost),
             ("rewards.same_goal", w.same_goal),
             ("rewards.obstacle", w.obstacle),
             ("rewards.obstacle_distance", w.obstacle_distance),

@@ -26,8 +26,8 @@ pub type Cell = (i32, i32);
 #[derive(Debug, Clone, Default)]
 pub struct DistanceField {
     goal: Vector,
-    /// Metres from each cell's centre to the goal along free cells; `f32::INFINITY` where blocked
-    /// or cut off.
+    /// Metres from each cell's centre to the goal along free cells, each metre counted at its
+    /// cells' weight; `f32::INFINITY` where blocked or cut off.
     dist: Vec<f32>,
 }
 
@@ -51,6 +51,11 @@ pub struct OccupancyGrid {
     blocked: Vec<bool>,
     /// Whether the scenario has static obstacles.
     obstacles: bool,
+    /// What a metre through each cell counts in a [`DistanceField`]: 1 everywhere unless
+    /// [`OccupancyGrid::weigh_cells`] made some cells dearer.
+    weight: Vec<f32>,
+    /// Whether some cell weighs more than 1.
+    weighted: bool,
 }
 
 impl OccupancyGrid {
@@ -84,7 +89,27 @@ impl OccupancyGrid {
                 blocked[(iy * nx + ix) as usize] = near;
             }
         }
-        Self { nx, ny, res, blocked, obstacles: !s.obstacles.is_empty() }
+        let weight = vec![1.0; blocked.len()];
+        Self { nx, ny, res, blocked, obstacles: !s.obstacles.is_empty(), weight, weighted: false }
+    }
+
+    /// Makes a metre through every cell whose centre satisfies `dear` count `1 + extra` metres
+    /// in the distance fields ([`OccupancyGrid::fill_field`]), so that their paths go around
+    /// those cells where the way around is shorter than the extra, and across them by the
+    /// shortest way where it is not. Shortest paths ([`OccupancyGrid::shortest_path`]) are
+    /// unchanged. `extra` ≤ 0 leaves every cell at 1.
+    pub fn weigh_cells(&mut self, dear: impl Fn(Vector) -> bool, extra: f32) {
+        if extra <= 0.0 {
+            return;
+        }
+        for iy in 0..self.ny {
+            for ix in 0..self.nx {
+                if dear(self.center((ix, iy))) {
+                    self.weight[(iy * self.nx + ix) as usize] = 1.0 + extra;
+                    self.weighted = true;
+                }
+            }
+        }
     }
 
     /// The cell holding `p`, if inside the grid.
@@ -299,13 +324,20 @@ impl OccupancyGrid {
         FieldScratch { heap: BinaryHeap::with_capacity(8 * cells + 1), cost: vec![u32::MAX; cells] }
     }
 
+    /// Whether distance fields differ from straight lines: there are static obstacles or
+    /// weighted cells.
+    fn fields_bend(&self) -> bool {
+        self.obstacles || self.weighted
+    }
+
     /// Fills `field` with path distances to `goal`: Dijkstra over 8-connected free cells (no
-    /// corner cutting, as [`OccupancyGrid::shortest_path`]) from the free cell nearest the goal.
-    /// Allocates nothing with a field and scratch from [`OccupancyGrid::new_field`] and
-    /// [`OccupancyGrid::new_field_scratch`].
+    /// corner cutting, as [`OccupancyGrid::shortest_path`]) from the free cell nearest the goal,
+    /// a step between two cells counting its length times the mean of their weights
+    /// ([`OccupancyGrid::weigh_cells`]). Allocates nothing with a field and scratch from
+    /// [`OccupancyGrid::new_field`] and [`OccupancyGrid::new_field_scratch`].
     pub fn fill_field(&self, goal: Vector, field: &mut DistanceField, scratch: &mut FieldScratch) {
         field.goal = goal;
-        if !self.obstacles {
+        if !self.fields_bend() {
             return;
         }
         let nx = self.nx;
@@ -334,7 +366,13 @@ impl OccupancyGrid {
                     continue;
                 }
                 let j = (n.1 * nx + n.0) as usize;
-                let nc = c + if diag { diagonal } else { straight };
+                let step = if diag { diagonal } else { straight };
+                let step = if self.weighted {
+                    (step as f32 * 0.5 * (self.weight[i as usize] + self.weight[j])).round() as u32
+                } else {
+                    step
+                };
+                let nc = c + step;
                 if nc < cost[j] {
                     cost[j] = nc;
                     heap.push(Reverse((nc, j as u32)));
@@ -347,12 +385,13 @@ impl OccupancyGrid {
     }
 
     /// Path distance from `p` to the goal of `field`: straight-line on a site without obstacles
+    /// or weighted cells
     /// and within two cells of the goal; elsewhere the field interpolated bilinearly between the
     /// four cell centres around `p`, or, beside blocked cells, the best free neighbour's distance
     /// plus the straight way to its centre.
     pub fn field_distance(&self, field: &DistanceField, p: Vector) -> f32 {
         let straight = (field.goal - p).length();
-        if !self.obstacles || straight <= 2.0 * self.res {
+        if !self.fields_bend() || straight <= 2.0 * self.res {
             return straight;
         }
         let fx = p.x / self.res - 0.5;

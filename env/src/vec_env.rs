@@ -42,7 +42,8 @@ pub struct Site {
     pub scenario: Scenario,
     /// Its schedule network.
     pub topology: Topology,
-    /// Its occupancy grid (static obstacles, inflated by the robot radius).
+    /// Its occupancy grid (static obstacles, inflated by the robot radius; the moving obstacles'
+    /// lanes weighted by `rewards.lane_cost` in Φ's distance fields).
     pub grid: OccupancyGrid,
     /// Its scanner model and static scan shapes.
     pub scanner: Scanner,
@@ -79,7 +80,11 @@ impl Site {
                 (pts, cum)
             })
             .collect();
-        Ok(Self { scenario, topology, grid, scanner, obs, diag, loops })
+        let mut site = Self { scenario, topology, grid, scanner, obs, diag, loops };
+        let mut grid = site.grid.clone();
+        grid.weigh_cells(|p| site.in_lane(p), site.scenario.rewards.lane_cost);
+        site.grid = grid;
+        Ok(site)
     }
 
     /// Pose of moving obstacle `m` at arc length `s` along its loop: position and heading.

@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use sitecrew_env::schedule::TaskStatus;
 use sitecrew_env::vec_env::NO_TASK;
-use sitecrew_env::{ActionMode, Phase};
+use sitecrew_env::{ActionMode, Phase, Scenario, Site, Vector};
 
 const TOL: f32 = 1e-5;
 const STOP: [f32; 2] = [0.0, 0.0];
@@ -479,4 +479,51 @@ fn paper_mode_turns_to_the_goal_and_scales_speed() {
     close(sim.term(D, "heading"), 0.0, TOL, "r^h at a = −1");
     sim.step(&[(w, STOP), (w, [1.0, 0.0]), (w, STOP)]);
     close(sim.term(D, "heading"), STEP_M, TOL, "r^h at a = 1");
+}
+
+/// Metres inside a moving obstacle's lane along the steepest descent of Φ's distance field to
+/// `goal` from `from` on `site-large` with `rewards.lane_cost` at `lane_cost`, and the descent's
+/// length.
+fn lane_metres_down_the_field(lane_cost: f32, from: Vector, goal: Vector) -> (f32, f32) {
+    let mut scenario = Scenario::embedded("site-large").expect("embedded");
+    scenario.rewards.lane_cost = lane_cost;
+    let site = Site::new(scenario).expect("site");
+    let grid = &site.grid;
+    let mut field = grid.new_field();
+    grid.fill_field(goal, &mut field, &mut grid.new_field_scratch());
+    let (step, mut p, mut in_lane, mut length) = (0.02, from, 0.0, 0.0);
+    for _ in 0..5_000 {
+        if (goal - p).length() < 0.15 {
+            return (in_lane, length);
+        }
+        let next = (0..32)
+            .map(|k| {
+                let a = k as f32 * std::f32::consts::TAU / 32.0;
+                p + Vector::new(a.cos(), a.sin()) * step
+            })
+            .min_by(|a, b| grid.field_distance(&field, *a).total_cmp(&grid.field_distance(&field, *b)))
+            .expect("32 directions");
+        if site.in_lane(0.5 * (p + next)) {
+            in_lane += step;
+        }
+        length += step;
+        p = next;
+    }
+    panic!("the descent from {from:?} did not reach {goal:?} (lane cost {lane_cost}); it stands at {p:?}");
+}
+
+#[test]
+fn a_lane_cost_bends_the_potentials_path_around_a_moving_obstacles_lane() {
+    // A deliveryman in the north of site-large's material area on its way to the execution
+    // area: the shortest way runs along the worker's loop past its south-west corner; the way
+    // south of the loop is little longer.
+    let (from, goal) = (Vector::new(1.2, 4.6), Vector::new(6.0, 2.0));
+    let (plain_lane, plain_len) = lane_metres_down_the_field(0.0, from, goal);
+    let (dear_lane, dear_len) = lane_metres_down_the_field(1.0, from, goal);
+    assert!(plain_lane > 1.0, "without a lane cost the path runs {plain_lane} m in the lane");
+    assert!(
+        dear_lane < 0.5 * plain_lane,
+        "with a lane cost of 1 the path runs {dear_lane} m in the lane, against {plain_lane} m without"
+    );
+    assert!(dear_len < plain_len + 1.0, "the way around is {dear_len} m against {plain_len} m");
 }
