@@ -385,10 +385,9 @@ impl OccupancyGrid {
     }
 
     /// Path distance from `p` to the goal of `field`: straight-line on a site without obstacles
-    /// or weighted cells
-    /// and within two cells of the goal; elsewhere the field interpolated bilinearly between the
-    /// four cell centres around `p`, or, beside blocked cells, the best free neighbour's distance
-    /// plus the straight way to its centre.
+    /// or weighted cells, and within two cells of the goal; elsewhere the field interpolated
+    /// bilinearly between the four cell centres around `p`, or, beside blocked cells, the best
+    /// free neighbour's distance plus the straight way to its centre.
     pub fn field_distance(&self, field: &DistanceField, p: Vector) -> f32 {
         let straight = (field.goal - p).length();
         if !self.fields_bend() || straight <= 2.0 * self.res {

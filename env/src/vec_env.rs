@@ -1085,10 +1085,13 @@ fn finish_leg(site: &Site, env: &mut EnvState, scratch: &mut FieldScratch, i: us
 /// the open tasks of the role that nobody holds, driven one after the other in the schedule's
 /// order — the first straight from the nearest place a robot of the role is free to start from
 /// (where it stands, or the last goal of the task it holds), each next one straight from where
-/// the one before it ended — and on through their legs. Finishing a task leaves it unchanged,
-/// taking the next one in order changes it only by how much the path bends around obstacles
-/// (and lowers it where another robot of the role is then nearer to the task after); it falls
-/// as the role's robots drive toward their work, and it is 0 when the role's work is done.
+/// the one before it ended — and on through their legs. The held legs' paths come from the
+/// distance fields, so a metre of them inside a moving obstacle's lane counts
+/// `1 + rewards.lane_cost`; the open tasks' straight lines are not weighted. Finishing a task
+/// leaves it unchanged, taking the next one in order changes it only by how much the path
+/// bends around obstacles and runs through lanes (and lowers it where another robot of the
+/// role is then nearer to the task after); it falls as the role's robots drive toward their
+/// work, and it is 0 when the role's work is done.
 fn work_left(site: &Site, env: &EnvState, role: Role) -> f32 {
     let tasks = &env.schedule.tasks;
     let mut held = 0.0;
