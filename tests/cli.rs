@@ -68,6 +68,7 @@ fn oracle_and_greedy_meet_the_bar_on_the_default_site() {
             "mean_distance_m",
             "logic_violations",
             "protective_stops",
+            "lane_gate_stops",
         ] {
             assert!(v[key].is_number(), "{policy}: key `{key}` missing in {v}");
         }

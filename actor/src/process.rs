@@ -281,7 +281,7 @@ pub fn episode_stat(
         wrong_order: m.wrong_order,
         no_task: m.no_task,
         collisions: m.collisions,
-        protective_stops: m.protective_stops,
+        protective_stops: m.protective_stops + m.lane_gate_stops,
         policy_version: version,
         episode,
         makespan_s: m.makespan_s,

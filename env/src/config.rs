@@ -342,6 +342,12 @@ pub struct CollisionConfig {
     /// static obstacles of the site's map only.
     #[serde(default)]
     pub protective_stop_for: StopFor,
+    /// The lane gate (see `safety.rs`): a robot outside a moving obstacle's lane steps into it
+    /// only if the obstacle will not pass the robot's crossing point within `lane_gate` times
+    /// the time a robot at full speed needs to cross that lane; otherwise the step is replaced
+    /// by a stop. A robot inside a lane is never held. 0 (the default) switches it off.
+    #[serde(default)]
+    pub lane_gate: f32,
 }
 
 /// What the protective stop stops for.
@@ -657,6 +663,10 @@ impl Scenario {
         let field = self.collision.protective_stop;
         if !(field.is_finite() && (0.0..=1.0).contains(&field)) {
             return bad("collision.protective_stop", format!("must be 0 (off) to 1 m, got {field}"));
+        }
+        let gate = self.collision.lane_gate;
+        if !(gate.is_finite() && (0.0..=10.0).contains(&gate)) {
+            return bad("collision.lane_gate", format!("must be 0 (off) to 10, got {gate}"));
         }
         if s.grid_resolution > self.robot.radius {
             return bad("site.grid_resolution", format!("must not exceed robot.radius ({})", self.robot.radius));

@@ -50,6 +50,8 @@ pub struct EpisodeMetrics {
     pub collisions: [u32; 4],
     /// Robot-steps whose drive the protective stop replaced by a stop.
     pub protective_stops: u32,
+    /// Robot-steps whose drive the lane gate replaced by a stop.
+    pub lane_gate_stops: u32,
     /// Task choices penalized with −b (wrong order).
     pub wrong_order: u32,
     /// Task choices penalized with −c (no corresponding task).

@@ -13,11 +13,22 @@
 //! where they are at the start of the step; no dynamic shapes for a stop that sees only the
 //! site's map, `collision.protective_stop_for = "site"`) and one robot's pose and command;
 //! produces whether the command is stopped.
+//!
+//! The lane gate (`collision.lane_gate`) is the other half: where sites keep forklift aisles,
+//! people and vehicles cross them at a gap in the traffic, not into it. A robot outside a moving
+//! obstacle's lane ([`Site::in_lane`]) steps into it only if the obstacle, keeping to its loop,
+//! will not come within the lane's half width of the robot's crossing point (the point of the
+//! loop nearest to where the step ends) within `lane_gate` times the time a robot at full speed
+//! needs to cross the lane; otherwise the step is replaced by a stop. A robot inside a lane is
+//! never held, so the gate cannot stop one in an obstacle's way; when to cross stays the gate's
+//! and what to do meanwhile the policy's. Receives the site, the movers' arc lengths and one
+//! robot's step; produces whether the step is held.
 
 use parry2d::query::PointQuery;
 use rapier2d::math::Vector;
 
 use crate::scan::{ScanGeom, ScanShape};
+use crate::vec_env::Site;
 
 /// Clearance of a disc of `radius` at `p`: its distance to the nearest shape of `statics` and of
 /// `dynamic` except `dynamic[skip]` (the robot itself), 0 when it overlaps one. Shapes farther
@@ -76,6 +87,28 @@ pub fn stops(
         return false;
     }
     next < clearance(statics, dynamic, skip, pos, radius, horizon)
+}
+
+/// Whether the lane gate holds a robot whose step would take it from `from` to `to`, the moving
+/// obstacles at arc lengths `movers` of their loops: `to` lies in an obstacle's lane and `from`
+/// in none, and that obstacle comes within the lane's half width of the crossing point within
+/// `collision.lane_gate` times `2 × half width / robot.max_speed`. Off at a gate of 0.
+pub fn gate_holds(site: &Site, movers: &[f32], from: Vector, to: Vector) -> bool {
+    let sc = &site.scenario;
+    let factor = sc.collision.lane_gate;
+    // A robot in any lane is never held: standing there is the danger the gate keeps it from.
+    if factor <= 0.0 || sc.robot.max_speed <= 0.0 || site.in_lane(from) {
+        return false;
+    }
+    movers.iter().enumerate().any(|(m, &s)| {
+        let reach = site.lane_reach(m);
+        if site.lane_distance(m, to) >= reach {
+            return false;
+        }
+        let horizon = factor * 2.0 * reach / sc.robot.max_speed;
+        let cross = site.lane_point(m, to);
+        site.mover_approach_within(m, s, cross, Vector::ZERO, reach, horizon).1 < 0.0
+    })
 }
 
 #[cfg(test)]

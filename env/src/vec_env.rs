@@ -114,12 +114,25 @@ impl Site {
     /// next [`CLOSEST_APPROACH_HORIZON_S`]: `(t, centre distance at t − radii)`. The loop is
     /// known to the site, so unlike a robot's the mover's course is not assumed straight.
     pub fn mover_closest_approach(&self, m: usize, s: f32, pos: Vector, vel: Vector, radii: f32) -> (f32, f32) {
+        self.mover_approach_within(m, s, pos, vel, radii, CLOSEST_APPROACH_HORIZON_S)
+    }
+
+    /// [`Site::mover_closest_approach`] within the next `horizon` seconds.
+    pub fn mover_approach_within(
+        &self,
+        m: usize,
+        s: f32,
+        pos: Vector,
+        vel: Vector,
+        radii: f32,
+        horizon: f32,
+    ) -> (f32, f32) {
         let (pts, cum) = &self.loops[m];
         let total = *cum.last().unwrap_or(&0.0);
         let speed = self.scenario.site.moving_obstacles[m].speed;
         let (p, h) = self.mover_pose(m, s);
         if total <= 0.0 || speed <= 0.0 {
-            return closest_approach(p - pos, Vector::new(h.cos(), h.sin()) * speed - vel, radii);
+            return approach_within(p - pos, Vector::new(h.cos(), h.sin()) * speed - vel, radii, horizon);
         }
         let mut s = s.rem_euclid(total);
         let (mut t0, mut best) = (0.0, (0.0, f32::INFINITY));
@@ -128,14 +141,14 @@ impl Site {
         for _ in 0..4 * pts.len() + 2 {
             let (k, a, dir) = self.loop_piece(m, s);
             let start = a + dir * (s - cum[k]);
-            let dur = ((cum[k + 1] - s) / speed).min(CLOSEST_APPROACH_HORIZON_S - t0);
+            let dur = ((cum[k + 1] - s) / speed).min(horizon - t0);
             let rel = start - (pos + vel * t0);
             let (t, gap) = approach_within(rel, dir * speed - vel, radii, dur.max(0.0));
             if gap < best.1 {
                 best = (t0 + t, gap);
             }
             t0 += dur.max(0.0);
-            if t0 >= CLOSEST_APPROACH_HORIZON_S {
+            if t0 >= horizon {
                 break;
             }
             s = if k + 1 == pts.len() { 0.0 } else { cum[k + 1] };
@@ -145,28 +158,38 @@ impl Site {
 
     /// Distance from `p` to moving obstacle `m`'s loop (the course of its centre), metres.
     pub fn lane_distance(&self, m: usize, p: Vector) -> f32 {
+        (self.lane_point(m, p) - p).length()
+    }
+
+    /// The point of moving obstacle `m`'s loop (the course of its centre) nearest to `p`.
+    pub fn lane_point(&self, m: usize, p: Vector) -> Vector {
         let pts = &self.loops[m].0;
-        (0..pts.len())
-            .map(|k| {
-                let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
-                let ab = b - a;
-                let len2 = ab.length_squared();
-                let f = if len2 > 0.0 { ((p - a).dot(ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
-                (a + ab * f - p).length()
-            })
-            .fold(f32::INFINITY, f32::min)
+        let mut best = (f32::INFINITY, pts[0]);
+        for k in 0..pts.len() {
+            let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
+            let ab = b - a;
+            let len2 = ab.length_squared();
+            let f = if len2 > 0.0 { ((p - a).dot(ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
+            let q = a + ab * f;
+            let d = (q - p).length_squared();
+            if d < best.0 {
+                best = (d, q);
+            }
+        }
+        best.1
+    }
+
+    /// Half the width of moving obstacle `m`'s lane: how near its loop a robot's centre is in
+    /// it ([`Site::in_lane`]), metres.
+    pub fn lane_reach(&self, m: usize) -> f32 {
+        self.scenario.site.moving_obstacles[m].bounding_radius() + self.scenario.robot.radius + LANE_MARGIN
     }
 
     /// Whether a robot at `p` stands in a moving obstacle's lane: nearer to its loop than the
     /// obstacle's bounding radius, the robot's radius and [`LANE_MARGIN`], where the obstacle
     /// can walk into it.
     pub fn in_lane(&self, p: Vector) -> bool {
-        let sc = &self.scenario;
-        sc.site
-            .moving_obstacles
-            .iter()
-            .enumerate()
-            .any(|(m, mo)| self.lane_distance(m, p) < mo.bounding_radius() + sc.robot.radius + LANE_MARGIN)
+        (0..self.loops.len()).any(|m| self.lane_distance(m, p) < self.lane_reach(m))
     }
 }
 
@@ -205,6 +228,8 @@ pub struct Robot {
     pub steered: bool,
     /// Whether the protective stop replaced its last drive command by a stop.
     pub stopped: bool,
+    /// Whether the lane gate replaced its last drive command by a stop.
+    pub gated: bool,
     /// Held task, if any.
     pub task: Option<usize>,
     /// Current leg of the held task.
@@ -435,6 +460,7 @@ impl VecEnv {
                         w: 0.0,
                         steered: false,
                         stopped: false,
+                        gated: false,
                         task: None,
                         leg: 0,
                         phase: Phase::Idle,
@@ -698,6 +724,7 @@ fn reset_env(
             w: 0.0,
             steered: false,
             stopped: false,
+            gated: false,
             task: None,
             leg: 0,
             phase: Phase::Idle,
@@ -824,9 +851,17 @@ fn pre_step(
                         sc.robot.radius,
                         field,
                     );
+                r.gated = v != 0.0
+                    && !r.stopped
+                    && crate::safety::gate_holds(site, &env.movers, r.pos, r.pos + dir * (v.abs() * sc.dt));
                 if r.stopped {
-                    v = 0.0;
                     env.metrics.protective_stops += 1;
+                }
+                if r.gated {
+                    env.metrics.lane_gate_stops += 1;
+                }
+                if r.stopped || r.gated {
+                    v = 0.0;
                 }
                 r.steered = !serving;
                 r.v = v;

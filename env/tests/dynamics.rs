@@ -683,3 +683,102 @@ fn each_candidate_shows_how_far_the_nearest_free_robot_of_its_role_stands_from_i
         }
     }
 }
+
+/// A disc worker of radius 0.25 looping (1, 3) ↔ (7, 3) at 0.5 m/s (24 s a loop), the
+/// deliveryman at (4, 2) facing north across its lane (y in 2.52–3.48), the two others out of
+/// the way; contacts are penalized, `lane_gate` as given.
+fn crossing_site(lane_gate: f32) -> Scenario {
+    parse(&format!(
+        r#"
+name = "crossing"
+max_duration_s = 60.0
+{SITE_8X6}
+[[site.moving_obstacles]]
+radius = 0.25
+speed = 0.5
+waypoints = [[1.0, 3.0], [7.0, 3.0]]
+[robot]
+start_jitter = 0.0
+[[robots]]
+role = "bricklayer"
+start = [1.0, 1.5]
+heading_deg = 0.0
+[[robots]]
+role = "deliveryman"
+start = [4.0, 2.0]
+heading_deg = 90.0
+[[robots]]
+role = "inspector"
+start = [6.5, 5.0]
+heading_deg = 0.0
+[schedule]
+bricks = 1
+[collision]
+on_collision = "penalize"
+lane_gate = {lane_gate:?}
+{}
+"#,
+        rewards(&[])
+    ))
+}
+
+#[test]
+fn the_lane_gate_holds_a_robot_at_a_lane_until_the_mover_has_gone_by() {
+    // The deliveryman drives north at full speed until it is across the worker's lane, on 24
+    // seeds (the worker starts anywhere on its loop). Without the gate some crossings end in
+    // the worker; with it none do, every robot gets across, and some waited at the lane's edge.
+    let cross = |gate: f32, seed: u64| {
+        let mut sim = Sim::new(crossing_site(gate), seed);
+        let w = sim.wait();
+        let mut contacts = 0.0;
+        for _ in 0..150 {
+            if sim.env.robot(0, 1).pos.y > 3.6 {
+                break;
+            }
+            sim.step(&[(w, STOP), (w, FULL), (w, STOP)]);
+            contacts += sim.term(1, "collision");
+        }
+        let m = &sim.env;
+        (contacts < 0.0, m.robot(0, 1).pos.y > 3.6, sim.steps)
+    };
+    let free: Vec<_> = (0..24).map(|seed| cross(0.0, seed)).collect();
+    let gated: Vec<_> = (0..24).map(|seed| cross(1.2, seed)).collect();
+    assert!(free.iter().any(|c| c.0), "without the gate some crossing meets the worker: {free:?}");
+    assert!(gated.iter().all(|c| !c.0 && c.1), "with the gate every robot crosses untouched: {gated:?}");
+    let straight = free.iter().map(|c| c.2).min().expect("24 seeds");
+    assert!(gated.iter().any(|c| c.2 > straight + 5), "some waited at the edge: {gated:?}");
+}
+
+#[test]
+fn the_lane_gate_holds_only_steps_into_a_lane() {
+    use sitecrew_env::Vector;
+    use sitecrew_env::safety::gate_holds;
+    let site = sitecrew_env::Site::new(crossing_site(1.0)).expect("site");
+    // The worker at (4, 3) on its way east (arc length 3 of its loop), right at the crossing point.
+    let here = [3.0];
+    let (outside, edge, inside, deeper) =
+        (Vector::new(4.0, 2.5), Vector::new(4.0, 2.55), Vector::new(4.0, 2.7), Vector::new(4.0, 2.75));
+    assert!(gate_holds(&site, &here, outside, edge), "a step into the lane with the worker at the crossing");
+    assert!(!gate_holds(&site, &here, inside, deeper), "a robot inside a lane is never held");
+    assert!(!gate_holds(&site, &here, edge, outside), "nor one stepping out");
+    assert!(!gate_holds(&site, &here, Vector::new(4.0, 2.0), outside), "nor a step that stays outside");
+    // The worker at (7, 3) turning back west (arc length 6): 3 m from the crossing point, it
+    // comes within the lane's half width (0.48 m) in 5.04 s; the gate looks 1.0 × 0.96 / 0.26 =
+    // 3.7 s ahead.
+    assert!(!gate_holds(&site, &[6.0], outside, edge), "the worker 3 m away");
+    let off = sitecrew_env::Site::new(crossing_site(0.0)).expect("site");
+    assert!(!gate_holds(&off, &here, outside, edge), "a gate of 0 is off");
+    // On site-large the worker's lane (x up to 4.88 along its loop's east side) and the
+    // forklift's (from x = 4.69 along y = 5.4) overlap: a robot stepping east into the
+    // forklift's lane from inside the worker's is not held, with the forklift at its west end
+    // (arc length 0), lest it stand in the worker's way; from outside both it is.
+    let mut large = Scenario::embedded("site-large").expect("embedded");
+    large.collision.lane_gate = 1.5;
+    let large = sitecrew_env::Site::new(large).expect("site");
+    let movers = [0.0, 0.0];
+    let (from, to) = (Vector::new(4.62, 5.4), Vector::new(4.72, 5.4));
+    assert!(large.in_lane(from) && large.lane_distance(1, from) >= large.lane_reach(1), "in the worker's lane only");
+    assert!(large.lane_distance(1, to) < large.lane_reach(1), "a step into the forklift's");
+    assert!(!gate_holds(&large, &movers, from, to), "from inside the worker's lane");
+    assert!(gate_holds(&large, &movers, Vector::new(6.0, 4.5), Vector::new(6.0, 4.6)), "from outside both");
+}

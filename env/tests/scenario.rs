@@ -94,6 +94,8 @@ fn other_bad_values_name_their_keys() {
     invalid_key(&valid().replace("start = [0.7, 1.7]", "start = [0.1, 1.7]"), "robots[1].start");
     invalid_key(&valid().replace("idle_threshold = 0.5", "idle_threshold = 1.5"), "rewards.idle_threshold");
     invalid_key(&valid().replace("collision = 5.0", "collision = -5.0"), "rewards.collision");
+    invalid_key(&(valid() + "\n[collision]\nlane_gate = -1.0\n"), "collision.lane_gate");
+    invalid_key(&(valid() + "\n[collision]\nprotective_stop = 2.0\n"), "collision.protective_stop");
     // An obstacle with both a size and a radius.
     let text = valid()
         .replace("[robot]", "[[site.obstacles]]\ncenter = [3.0, 3.0]\nsize = [1.0, 1.0]\nradius = 0.5\n\n[robot]");

@@ -63,8 +63,8 @@ pub struct EpisodeStat {
     pub no_task: u32,
     /// Contacts by kind: robot, wall, obstacle, moving (the env's `COLLISION_KINDS`).
     pub collisions: [u32; 4],
-    /// Robot-steps whose drive the safety layer's protective stop replaced by a stop (the env's
-    /// `EpisodeMetrics::protective_stops`).
+    /// Robot-steps whose drive the safety layer replaced by a stop: the env's
+    /// `EpisodeMetrics::protective_stops` and `lane_gate_stops` together.
     pub protective_stops: u32,
     /// Policy version that was acting when the episode ended.
     pub policy_version: u64,

@@ -209,6 +209,7 @@ pub fn summarize(policy: &str, scenario: &Scenario, eps: &[EpisodeMetrics]) -> V
         "collisions": collisions,
         "logic_violations": eps.iter().map(|m| m.logic_violations() as u64).sum::<u64>(),
         "protective_stops": eps.iter().map(|m| m.protective_stops as u64).sum::<u64>(),
+        "lane_gate_stops": eps.iter().map(|m| m.lane_gate_stops as u64).sum::<u64>(),
         "mean_return": mean(eps.iter().map(|m| m.team_return() as f64)),
         "mean_return_ci": mean_ci(&of(&|m| m.team_return() as f64)),
         "mean_return_terms": terms,
