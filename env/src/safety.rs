@@ -101,12 +101,11 @@ pub fn gate_holds(site: &Site, movers: &[f32], from: Vector, to: Vector) -> bool
         return false;
     }
     movers.iter().enumerate().any(|(m, &s)| {
-        let reach = site.lane_reach(m);
-        if site.lane_distance(m, to) >= reach {
+        let (reach, cross) = (site.lane_reach(m), site.lane_point(m, to));
+        if (cross - to).length() >= reach {
             return false;
         }
         let horizon = factor * 2.0 * reach / sc.robot.max_speed;
-        let cross = site.lane_point(m, to);
         site.mover_approach_within(m, s, cross, Vector::ZERO, reach, horizon).1 < 0.0
     })
 }
