@@ -96,6 +96,10 @@ fn bench_bridge_reports_a_ratio_of_two_throughputs() {
     // The chunk's bytes over its env frames (8 steps × 8 envs).
     assert!((num(&v, "bytes_per_frame") - num(&v, "chunk_bytes") / 64.0).abs() < 1e-9, "{v}");
     assert_eq!(v["windows_frames_per_s_bridge"].as_array().map(Vec::len), Some(2), "{v}");
+    // Both sides of the bridge were found and did work for the chunks that crossed (a small
+    // chunk here: well under a second of CPU each).
+    let cpu = num(&v, "bridge_cpu_ms_per_chunk");
+    assert!(cpu > 0.0 && cpu < 1000.0, "bridge_cpu_ms_per_chunk {cpu}: {v}");
     no_chunk_lost_on(&v, "local_run", "chunks_local");
     no_chunk_lost_on(&v, "run", "chunks_bridge");
     // The joined host ended as on Ctrl-C and left nothing on its bus.

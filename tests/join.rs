@@ -77,6 +77,15 @@ fn free_port() -> u16 {
 }
 
 #[test]
+fn a_flow_window_out_of_range_is_refused_before_joining() {
+    for n in ["0", "17"] {
+        let args = ["join", "--connect", "tcp/127.0.0.1:9", "--key-file", "no-such.key", "--chunks-in-flight", n];
+        let (ok, _, err) = common::sitecrew(&args);
+        assert!(!ok && err.contains(&format!("--chunks-in-flight must be 1 to 16, not {n}")), "{err}");
+    }
+}
+
+#[test]
 fn a_joined_hosts_actors_feed_the_learner_and_a_wrong_key_is_refused() {
     let _cores = common::beside();
     let dir = common::run_dir("join");

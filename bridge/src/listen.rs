@@ -242,7 +242,7 @@ pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
         let poll = if credits.pending.is_empty() { Duration::from_millis(2) } else { Duration::from_micros(500) };
         match rx.recv_timeout(poll) {
             Ok(Up::Rollout(host, bytes)) => {
-                if pass_chunk(&mut rollouts, &bytes.to_bytes(), &mut counts, stop)? {
+                if pass_chunk(&mut rollouts, &bytes, &mut counts, stop)? {
                     credits.forwarded(host);
                 } else {
                     credits.settle_now(host);
@@ -313,20 +313,30 @@ fn reject(counts: &mut BridgeCounts, what: &str, len: usize) {
 /// Passes one chunk onto the learner's bus, waiting for a learner while none is connected (it
 /// is never sent to nobody); false when it was refused — `forward` checks it as the learner's
 /// bus checks a local chunk — or the bridge stopped first.
-fn pass_chunk(out: &mut RolloutPublisher, bytes: &[u8], counts: &mut BridgeCounts, stop: &AtomicBool) -> Result<bool> {
-    let Some((header, payload)) = wire::split::<ChunkHeader>(bytes) else {
-        reject(counts, "a rollout frame shorter than its header", bytes.len());
+///
+/// The frame's slices (Zenoh's fragments of it) are copied straight into the loaned chunk, never
+/// gathered into one buffer first.
+fn pass_chunk(
+    out: &mut RolloutPublisher,
+    frame: &ZBytes,
+    counts: &mut BridgeCounts,
+    stop: &AtomicBool,
+) -> Result<bool> {
+    let slices: Vec<&[u8]> = frame.slices().collect();
+    let bytes = frame.len();
+    let Some((header, payload)) = wire::split_parts::<ChunkHeader>(&slices) else {
+        reject(counts, "a rollout frame shorter than its header", bytes);
         return Ok(false);
     };
     while !stop.load(Ordering::Relaxed) {
-        match out.forward(&header, payload) {
+        match out.forward(&header, &payload) {
             Ok(0) => {}
             Ok(_) => {
                 counts.chunks += 1;
                 return Ok(true);
             }
             Err(e @ (IpcError::Schema { .. } | IpcError::InvalidMessage { .. })) => {
-                reject(counts, &format!("a rollout chunk of actor {} ({e})", header.actor_id), bytes.len());
+                reject(counts, &format!("a rollout chunk of actor {} ({e})", header.actor_id), bytes);
                 return Ok(false);
             }
             Err(e) => return Err(e.into()),

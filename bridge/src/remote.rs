@@ -183,7 +183,6 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
     let wait_set = WaitSet::new()?;
     let waiter = wait_set.attach(&[rollouts.wake()])?;
     let mut counts = BridgeCounts::default();
-    let mut frame = Vec::new();
     let mut stat_buf = Vec::new();
     let mut beats = Vec::new();
     let mut stopped_at: Option<Instant> = None;
@@ -217,14 +216,18 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         let room = (spool.len() as u64) < 2 * window;
         match if room { rollouts.receive() } else { Ok(None) } {
             Ok(Some(chunk)) => {
-                frame.clear();
-                frame.extend_from_slice(wire::as_bytes(chunk.header()));
-                frame.extend_from_slice(chunk.payload_bytes());
-                // Kept until the learner has taken it, in a file that outlives this process.
-                spool.push(&frame, Some((chunk.publisher(), chunk.header().seq)))?;
+                let (header, payload) = (wire::as_bytes(chunk.header()), chunk.payload_bytes());
+                // One copy off the bus, handed to Zenoh by value (it fragments it into its
+                // batches without another). Blocks while the link or the learner is behind.
+                let mut frame = Vec::with_capacity(header.len() + payload.len());
+                frame.extend_from_slice(header);
+                frame.extend_from_slice(payload);
+                rollouts_out.put(frame).wait().map_err(|e| BridgeError::zenoh("send a chunk", e))?;
+                // Kept until the learner has taken it, in a file that outlives this process,
+                // written while the link carries it. The actor keeps its own copy until then
+                // too (`--keep-in-flight`), so a bridge that dies between the two loses nothing.
+                spool.push_parts(&[header, payload], Some((chunk.publisher(), chunk.header().seq)))?;
                 drop(chunk);
-                // Blocks while the link or the learner is behind.
-                rollouts_out.put(&frame[..]).wait().map_err(|e| BridgeError::zenoh("send a chunk", e))?;
                 counts.chunks += 1;
                 busy = true;
             }

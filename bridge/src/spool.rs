@@ -125,19 +125,30 @@ impl Spool {
 
     /// Keeps a copy of `frame` until [`Spool::settle`] frees it and hands back its `owner`.
     pub fn push(&mut self, frame: &[u8], owner: Owner) -> Result<()> {
+        self.push_parts(&[frame], owner)
+    }
+
+    /// [`Spool::push`] of the frame made of `parts`, in order (a header and its payload, written
+    /// from where they are).
+    pub fn push_parts(&mut self, parts: &[&[u8]], owner: Owner) -> Result<()> {
+        let len: usize = parts.iter().map(|p| p.len()).sum();
         let Some(slot) = self.free.pop() else {
             return Err(BridgeError::Io(format!("the spool {} is full", self.path.display())));
         };
-        if frame.len() as u64 > self.slot_len {
+        if len as u64 > self.slot_len {
             self.free.push(slot);
-            return Err(BridgeError::Io(format!("a frame of {} bytes does not fit the spool's slots", frame.len())));
+            return Err(BridgeError::Io(format!("a frame of {len} bytes does not fit the spool's slots")));
         }
         let at = self.offset(slot);
         let io = |e: std::io::Error| BridgeError::Io(format!("write {}: {e}", self.path.display()));
-        self.file.write_all_at(frame, at + SLOT_HEADER).map_err(io)?;
+        let mut to = at + SLOT_HEADER;
+        for part in parts {
+            self.file.write_all_at(part, to).map_err(io)?;
+            to += part.len() as u64;
+        }
         let mut h = [0u8; SLOT_HEADER as usize];
         h[..8].copy_from_slice(&self.next_order.to_le_bytes());
-        h[8..].copy_from_slice(&(frame.len() as u64).to_le_bytes());
+        h[8..].copy_from_slice(&(len as u64).to_le_bytes());
         self.file.write_all_at(&h, at).map_err(io)?;
         self.next_order += 1;
         self.held.push_back((slot, owner));
@@ -263,7 +274,7 @@ mod tests {
     fn a_slot_whose_header_was_never_written_is_empty_and_a_spoiled_file_starts_anew() {
         let path = temp("torn");
         let (mut s, _) = Spool::open(&path, 4, 2).unwrap();
-        s.push(b"ab", None).unwrap();
+        s.push_parts(&[b"a", b"", b"b"], None).unwrap();
         // A frame written without its slot header (killed between the two writes).
         s.file.write_all_at(b"zz", s.offset(1) + SLOT_HEADER).unwrap();
         drop(s);

@@ -849,10 +849,14 @@ impl RolloutPublisher {
     /// differs). Returns how many subscribers got it: 0 when none was connected, and the caller
     /// keeps the bytes to pass on again once one is ([`Self::wait_for_subscribers`]).
     ///
+    /// The payload may come in pieces (`payload`, in order: the slices of a network buffer), and
+    /// is copied straight into the loaned chunk.
+    ///
     /// This publisher's own sequence does not move: a forwarding publisher carries many actors'
     /// sequences, and the learner checks each of them.
-    pub fn forward(&mut self, header: &ChunkHeader, payload: &[u8]) -> Result<usize> {
-        self.layout.validate(self.template.schema_version, header, payload.len() / size_of::<f32>())?;
+    pub fn forward(&mut self, header: &ChunkHeader, payload: &[&[u8]]) -> Result<usize> {
+        let bytes: usize = payload.iter().map(|p| p.len()).sum();
+        self.layout.validate(self.template.schema_version, header, bytes / size_of::<f32>())?;
         let sample = self
             .publisher
             .loan_slice_uninit(self.layout.len())
@@ -860,12 +864,12 @@ impl RolloutPublisher {
         // SAFETY: as in `loan_for_overwrite`: mapped, zero-filled shared memory only ever
         // written with f32 values.
         let mut sample = unsafe { sample.assume_init() };
-        if !crate::wire::f32s_from_bytes(payload, sample.payload_mut()) {
+        if !crate::wire::f32s_from_parts(payload, sample.payload_mut()) {
             return Err(IpcError::InvalidMessage {
                 message: "forwarded rollout chunk",
                 field: "payload bytes",
                 expected: self.layout.bytes() as u64,
-                got: payload.len() as u64,
+                got: bytes as u64,
             });
         }
         *sample.user_header_mut() = *header;

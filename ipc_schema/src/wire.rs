@@ -53,6 +53,22 @@ pub fn split<T: Plain>(frame: &[u8]) -> Option<(T, &[u8])> {
     Some((from_bytes::<T>(&frame[..n])?, &frame[n..]))
 }
 
+/// [`split`] for a frame that arrived in pieces (a network buffer's slices, in order): the `T`,
+/// read across pieces where it must be, and the payload's pieces, borrowed.
+pub fn split_parts<'a, T: Plain>(parts: &[&'a [u8]]) -> Option<(T, Vec<&'a [u8]>)> {
+    let n = size_of::<T>();
+    let mut head = Vec::with_capacity(n);
+    let mut rest = Vec::with_capacity(parts.len());
+    for part in parts {
+        let take = (n - head.len()).min(part.len());
+        head.extend_from_slice(&part[..take]);
+        if take < part.len() {
+            rest.push(&part[take..]);
+        }
+    }
+    Some((from_bytes::<T>(&head)?, rest))
+}
+
 /// The bytes of a float payload.
 pub fn f32_bytes(values: &[f32]) -> &[u8] {
     // SAFETY: f32 has no padding; u8 has alignment 1.
@@ -62,11 +78,24 @@ pub fn f32_bytes(values: &[f32]) -> &[u8] {
 /// Copies a float payload's bytes into `out`; false (and `out` untouched) unless `bytes` holds
 /// exactly `out.len()` floats.
 pub fn f32s_from_bytes(bytes: &[u8], out: &mut [f32]) -> bool {
-    if bytes.len() != std::mem::size_of_val(out) {
+    f32s_from_parts(&[bytes], out)
+}
+
+/// [`f32s_from_bytes`] for a payload that arrived in pieces (a network buffer's slices), copied
+/// in order; false (and `out` untouched) unless the pieces hold exactly `out.len()` floats.
+pub fn f32s_from_parts(parts: &[&[u8]], out: &mut [f32]) -> bool {
+    if parts.iter().map(|p| p.len()).sum::<usize>() != std::mem::size_of_val(out) {
         return false;
     }
-    // SAFETY: same length in bytes; every bit pattern is an f32; the regions do not overlap.
-    unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), out.as_mut_ptr().cast::<u8>(), bytes.len()) };
+    let mut at = out.as_mut_ptr().cast::<u8>();
+    for part in parts {
+        // SAFETY: the parts' lengths sum to `out`'s size in bytes, so every write stays in `out`;
+        // every bit pattern is an f32; the regions do not overlap.
+        unsafe {
+            std::ptr::copy_nonoverlapping(part.as_ptr(), at, part.len());
+            at = at.add(part.len());
+        }
+    }
     true
 }
 
@@ -184,6 +213,11 @@ mod tests {
         assert!(split::<Control>(&b[..23]).is_none());
         let framed = [b.as_slice(), &[1, 2, 3, 4]].concat();
         assert_eq!(split::<Control>(&framed), Some((c, &[1u8, 2, 3, 4][..])));
+        // In pieces, the header cut in two and the payload split.
+        let pieces: [&[u8]; 4] = [&framed[..7], &framed[7..24], &framed[24..26], &framed[26..]];
+        assert_eq!(split_parts::<Control>(&pieces), Some((c, vec![&[1u8, 2][..], &[3, 4][..]])));
+        assert_eq!(split_parts::<Control>(&[&framed[..24]]), Some((c, vec![])));
+        assert_eq!(split_parts::<Control>(&[&framed[..10], &framed[10..23]]), None);
 
         let xs = [1.5f32, -0.0, f32::NAN, 3.0];
         let mut out = [0.0f32; 4];
@@ -192,6 +226,14 @@ mod tests {
         assert!(out[2].is_nan());
         let mut short = [9.0f32; 3];
         assert!(!f32s_from_bytes(f32_bytes(&xs), &mut short));
+        assert_eq!(short, [9.0; 3]);
+        // In pieces, split inside a float: the same floats; pieces of the wrong total leave `out`.
+        let bytes = f32_bytes(&xs);
+        let mut pieces = [0.0f32; 4];
+        assert!(f32s_from_parts(&[&bytes[..5], &[], &bytes[5..11], &bytes[11..]], &mut pieces));
+        assert_eq!(pieces.map(f32::to_bits), xs.map(f32::to_bits));
+        assert!(!f32s_from_parts(&[&bytes[..5], &bytes[6..]], &mut short));
+        assert!(!f32s_from_parts(&[bytes, &[0]], &mut out));
         assert_eq!(short, [9.0; 3]);
     }
 }

@@ -635,6 +635,27 @@ fn schedstat_ns(path: &std::path::Path) -> u64 {
     std::fs::read_to_string(path).ok().and_then(|s| s.split_whitespace().next()?.parse().ok()).unwrap_or(0)
 }
 
+/// CPU time (ns) so far of the bridge's two sides on `link`: the learner's side (the listen
+/// process) and the joined host's bridge (the child of `join` that runs `bridge`); 0 for a side
+/// not found.
+fn bridge_cpu_ns(link: &Bus) -> [u64; 2] {
+    let pid = |name: &str| link.others.iter().find(|o| o.0 == name).map(|o| o.1.id());
+    let listen = pid("bridge").map_or(0, proc_cpu_ns);
+    let remote = pid("joined host").map_or(0, |join| {
+        let children = std::fs::read_to_string(format!("/proc/{join}/task/{join}/children")).unwrap_or_default();
+        children
+            .split_whitespace()
+            .filter_map(|c| c.parse::<u32>().ok())
+            .filter(|c| {
+                let cmdline = std::fs::read(format!("/proc/{c}/cmdline")).unwrap_or_default();
+                cmdline.split(|&b| b == 0).nth(1) == Some(b"bridge")
+            })
+            .map(proc_cpu_ns)
+            .sum()
+    });
+    [listen, remote]
+}
+
 /// The 1-minute load average (NaN when unreadable): how busy the machine was.
 fn loadavg() -> f64 {
     std::fs::read_to_string("/proc/loadavg")
@@ -989,6 +1010,7 @@ fn bench_bridge(args: CollectBenchArgs) -> Result<()> {
     link.actors_do(Ctl::Pause)?;
     sleep_all(&mut [&mut local, &mut link], settle)?;
     let load_before = loadavg();
+    let (bridge_cpu_before, timed_from) = (bridge_cpu_ns(&link), unix_ns());
     // Per side, the (resume, pause) times of its windows; the sides take turns, and which goes
     // first alternates.
     let mut spans: [Vec<(u64, u64)>; 2] = [Vec::new(), Vec::new()];
@@ -1005,6 +1027,7 @@ fn bench_bridge(args: CollectBenchArgs) -> Result<()> {
         }
     }
     let load_after = loadavg();
+    let bridge_cpu_after = bridge_cpu_ns(&link);
     let run = link.run_id.clone();
     let sinks = [local.stop()?, link.stop()?];
     // What `join` said when it ended (its bus, files it left): the last JSON line of its log.
@@ -1033,6 +1056,14 @@ fn bench_bridge(args: CollectBenchArgs) -> Result<()> {
     let (local_fps, bridge_fps) = (median(&rates[0]), median(&rates[1]));
     let paired: Vec<f64> = rates[1].iter().zip(&rates[0]).map(|(b, l)| b / l).collect();
     let bytes_per_frame = layout.bytes() as f64 / (rdims.steps * rdims.envs) as f64;
+    // Both sides' CPU over the timed part, per chunk that crossed meanwhile (the paused side's
+    // idle loop included).
+    let crossed = sinks[1].arrivals.iter().filter(|a| a.2 >= timed_from).count();
+    let [learner_side, joined_side] = [0, 1].map(|i| {
+        let ns = bridge_cpu_after[i].saturating_sub(bridge_cpu_before[i]);
+        (crossed > 0 && ns > 0).then(|| ns as f64 / 1e6 / crossed as f64)
+    });
+    let bridge_cpu_ms_per_chunk = learner_side.zip(joined_side).map(|(a, b)| a + b);
     let out = json!({
         "bench": "bridge",
         "run": run,
@@ -1049,6 +1080,9 @@ fn bench_bridge(args: CollectBenchArgs) -> Result<()> {
         "frames_per_s_bridge": bridge_fps,
         "frames_per_s_local": local_fps,
         "link_mbit_per_s": bridge_fps * bytes_per_frame * 8e-6,
+        "bridge_cpu_ms_per_chunk": bridge_cpu_ms_per_chunk,
+        "bridge_cpu_ms_per_chunk_learner_side": learner_side,
+        "bridge_cpu_ms_per_chunk_joined_side": joined_side,
         "windows_frames_per_s_bridge": rates[1],
         "windows_frames_per_s_local": rates[0],
         "windows_ratio": paired,

@@ -50,6 +50,12 @@ pub struct JoinArgs {
     /// The name this host gives itself in the run's logs (default: its hostname).
     #[arg(long)]
     pub host_name: Option<String>,
+    /// Chunks each actor of this host may have on their way that the learner has not taken yet
+    /// (1–16; the run's `chunks_in_flight` when left out). Over a link whose round trip is a
+    /// sizeable part of filling a chunk, 2 lets an actor fill the next chunk while the last one
+    /// crosses, at the price of one chunk more of policy lag.
+    #[arg(long)]
+    pub chunks_in_flight: Option<u64>,
     /// For `sitecrew bench swap --remote`: each actor logs its first step on every weights
     /// version to `swap-<actor id>.json` in this directory.
     #[arg(long, hide = true)]
@@ -178,13 +184,20 @@ impl Proc {
 
 /// Runs `sitecrew join`.
 pub fn join(args: JoinArgs) -> Result<()> {
+    if let Some(n) = args.chunks_in_flight
+        && !(1..=16).contains(&n)
+    {
+        bail!("--chunks-in-flight must be 1 to 16, not {n}");
+    }
     let key = RunKey::read(&args.key_file)?;
     let request = JoinRequest {
         host: args.host_name.clone().unwrap_or_else(host_name),
         actors: args.actors,
         envs_per_actor: args.envs_per_actor,
     };
-    let info = remote::ask_to_join(&args.connect, &key, &request)?;
+    let mut info = remote::ask_to_join(&args.connect, &key, &request)?;
+    // This host's flow-control window: its actors and its bridge read it from `info`.
+    info.chunks_in_flight = args.chunks_in_flight.unwrap_or(info.chunks_in_flight);
     let scenario = Scenario::from_toml(&info.scenario_toml, &info.scenario_origin)
         .with_context(|| format!("the run's scenario `{}` does not load here", info.scenario_origin))?;
     let (model, rdims) =
