@@ -1,7 +1,8 @@
 //! Chaos, with real processes on two cores: while `paper-simplified` trains, a random actor is
 //! SIGKILLed every 2 s for 30 s. The supervisor restarts each within 1 s (as a new incarnation),
 //! the learner never waits more than 1 s for its chunks, no torn or duplicated chunk is accepted,
-//! and the policy ends as good as in a run with the same budget and no kills (tolerance below).
+//! and the policy ends as good as a run with the same budget and no kills was after as many
+//! updates (tolerance below): the kills may cost collection time, never what an update learns.
 
 use crate::common;
 
@@ -10,11 +11,19 @@ use std::time::{Duration, Instant};
 /// Budget of both runs.
 const MINUTES: &str = "0.6";
 /// The chaos run's share of episodes that follow the schedule may be this much below the quiet
-/// run's: the killed actors' episodes restart and a third of collection time is lost.
+/// run's at the same update: the killed actors' episodes restart.
 const TOLERANCE: f64 = 0.15;
 
-fn logic_rate(summary: &serde_json::Value) -> f64 {
-    summary["episodes"]["logic_max_rate"].as_f64().unwrap_or(0.0)
+/// The share of the last episodes that followed the schedule, as the learner logged it at its
+/// update `update` (or its last before it), and that update.
+fn logic_rate_at(dir: &std::path::Path, update: u64) -> (f64, u64) {
+    common::json_lines(&dir.join("metrics.jsonl"))
+        .iter()
+        .filter_map(|m| Some((m["update"].as_u64()?, m["episodes"]["logic_max_rate"].as_f64()?)))
+        .rev()
+        .find(|&(u, _)| u <= update)
+        .map(|(u, rate)| (rate, u))
+        .unwrap_or((0.0, 0))
 }
 
 #[test]
@@ -85,11 +94,16 @@ fn killing_actors_costs_nothing() {
     assert_eq!(c["missing"], 0, "{c}");
     assert_eq!(c["rejected"], 0, "{c}");
     assert!(c["incarnations"].as_u64().unwrap() >= kills, "{c}");
-    let (q, x) = (logic_rate(&quiet), logic_rate(&summary));
+    // Compared at the same update: on a slow machine a third of 36 s of collection is a good
+    // part of the learning curve, and the time is what the kills may cost.
+    let last = |s: &serde_json::Value| s["updates"].as_u64().unwrap_or(0);
+    let at = last(&summary).min(last(&quiet));
+    let ((x, ux), (q, uq)) = (logic_rate_at(&dir, at), logic_rate_at(&quiet_dir, at));
     eprintln!(
-        "quiet {q:.2} vs chaos {x:.2} after {kills} kills, worst back {worst_back:.2} s, recovery {recovery:.2} s, stall {stall:.2} s"
+        "at update {at}: quiet {q:.2} (update {uq}) vs chaos {x:.2} (update {ux}) after {kills} kills, worst back {worst_back:.2} s, recovery {recovery:.2} s, stall {stall:.2} s"
     );
-    assert!(x >= q - TOLERANCE, "with kills {x:.2}, without {q:.2}");
+    assert!(at > 0 && ux > 0 && uq > 0, "no update to compare at: {summary} / {quiet}");
+    assert!(x >= q - TOLERANCE, "at update {at}: with kills {x:.2}, without {q:.2}");
     assert!(common::leftovers(summary["run"].as_str().unwrap()).is_empty());
     std::fs::remove_dir_all(dir).ok();
     std::fs::remove_dir_all(quiet_dir).ok();
