@@ -642,10 +642,8 @@ fn bridge_cpu_ns(link: &Bus) -> [u64; 2] {
     let pid = |name: &str| link.others.iter().find(|o| o.0 == name).map(|o| o.1.id());
     let listen = pid("bridge").map_or(0, proc_cpu_ns);
     let remote = pid("joined host").map_or(0, |join| {
-        let children = std::fs::read_to_string(format!("/proc/{join}/task/{join}/children")).unwrap_or_default();
-        children
-            .split_whitespace()
-            .filter_map(|c| c.parse::<u32>().ok())
+        child_pids(join)
+            .into_iter()
             .filter(|c| {
                 let cmdline = std::fs::read(format!("/proc/{c}/cmdline")).unwrap_or_default();
                 cmdline.split(|&b| b == 0).nth(1) == Some(b"bridge")
@@ -654,6 +652,36 @@ fn bridge_cpu_ns(link: &Bus) -> [u64; 2] {
             .sum()
     });
     [listen, remote]
+}
+
+/// The processes whose parent is `pid`: from its threads' `/proc/<pid>/task/<tid>/children`
+/// (each lists the children that thread started) where the kernel has them, else from every
+/// process's `/proc/<n>/stat`.
+fn child_pids(pid: u32) -> Vec<u32> {
+    if !std::path::Path::new(&format!("/proc/{pid}/task/{pid}/children")).exists() {
+        return child_pids_by_stat(pid);
+    }
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return Vec::new() };
+    tasks
+        .flatten()
+        .filter_map(|t| std::fs::read_to_string(t.path().join("children")).ok())
+        .flat_map(|c| c.split_whitespace().filter_map(|c| c.parse().ok()).collect::<Vec<u32>>())
+        .collect()
+}
+
+/// [`child_pids`] from every process's `/proc/<n>/stat`.
+fn child_pids_by_stat(pid: u32) -> Vec<u32> {
+    let Ok(procs) = std::fs::read_dir("/proc") else { return Vec::new() };
+    procs
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|n| {
+            // `pid (comm) state ppid …`: the comm may hold spaces, so read after its `)`.
+            let stat = std::fs::read_to_string(format!("/proc/{n}/stat")).unwrap_or_default();
+            let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
+            ppid == Some(pid)
+        })
+        .collect()
 }
 
 /// The 1-minute load average (NaN when unreadable): how busy the machine was.
@@ -1224,4 +1252,20 @@ fn bench_swap(args: SwapBenchArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_childs_pid_is_found_both_ways() {
+        let mut child = std::process::Command::new("sleep").arg("5").spawn().expect("sleep runs");
+        let me = std::process::id();
+        assert!(child_pids(me).contains(&child.id()));
+        assert!(child_pids_by_stat(me).contains(&child.id()));
+        assert!(!child_pids_by_stat(child.id()).contains(&me));
+        let _ = child.kill();
+        let _ = child.wait();
+    }
 }
