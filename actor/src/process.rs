@@ -72,7 +72,7 @@ pub struct ActorArgs {
     pub connect_timeout_s: f64,
     /// Chunks sent but not yet taken by the learner at which the actor waits before filling the
     /// next (flow control; with 1 the learner reads steps at most one update old).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=16))]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=sitecrew_ipc_schema::MAX_CHUNKS_IN_FLIGHT))]
     pub chunks_in_flight: u64,
     /// Test only: write a NaN reward into every K-th chunk before sending it (the learner must
     /// reject and count it, and training go on).

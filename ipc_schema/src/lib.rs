@@ -48,8 +48,8 @@ pub use error::{IpcError, Result, SchemaError, check_schema};
 pub use model::{ModelDims, TENSOR_NAMES, Tensor, TensorSpec};
 pub use request::{Reply, Request, RequestClient, RequestKind, RequestServer};
 pub use rollout::{
-    AckKind, ChunkHeader, Field, RolloutArrays, RolloutArraysMut, RolloutChunk, RolloutChunkMut, RolloutDims,
-    RolloutLayout, RolloutOptions, RolloutPublisher, RolloutSubscriber, SeqCheck, SeqTracker,
+    AckKind, ChunkHeader, Field, MAX_CHUNKS_IN_FLIGHT, RolloutArrays, RolloutArraysMut, RolloutChunk, RolloutChunkMut,
+    RolloutDims, RolloutLayout, RolloutOptions, RolloutPublisher, RolloutSubscriber, SeqCheck, SeqTracker,
 };
 pub use run::{
     Channel, CleanupReport, IpcContext, SPOOL_SUFFIX, cleanup, leftover_files, run_config, run_prefix, validate_run_id,

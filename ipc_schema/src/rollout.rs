@@ -185,6 +185,10 @@ impl Field {
 /// Floats a chunk may hold (4 GiB); larger dims are refused.
 pub const MAX_CHUNK_FLOATS: usize = 1 << 30;
 
+/// The largest flow-control window an actor may be given: chunks sent and not yet taken
+/// ([`RolloutPublisher::wait_in_flight`]).
+pub const MAX_CHUNKS_IN_FLIGHT: u64 = 16;
+
 /// Offsets and lengths of every array in a chunk's payload; both ends compute it from the dims.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RolloutLayout {

@@ -223,7 +223,7 @@ impl TrainConfig {
             ("envs_per_actor", self.envs_per_actor, 4096),
             ("steps_per_chunk", self.steps_per_chunk, 4096),
             ("samples_per_update", self.samples_per_update, MAX_SAMPLES_PER_UPDATE),
-            ("chunks_in_flight", self.chunks_in_flight as usize, 16),
+            ("chunks_in_flight", self.chunks_in_flight as usize, sitecrew_ipc_schema::MAX_CHUNKS_IN_FLIGHT as usize),
             ("hidden", self.hidden as usize, 4096),
         ];
         for (key, v, max) in at_most {

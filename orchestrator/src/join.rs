@@ -185,9 +185,9 @@ impl Proc {
 /// Runs `sitecrew join`.
 pub fn join(args: JoinArgs) -> Result<()> {
     if let Some(n) = args.chunks_in_flight
-        && !(1..=16).contains(&n)
+        && !(1..=sitecrew_ipc_schema::MAX_CHUNKS_IN_FLIGHT).contains(&n)
     {
-        bail!("--chunks-in-flight must be 1 to 16, not {n}");
+        bail!("--chunks-in-flight must be 1 to {}, not {n}", sitecrew_ipc_schema::MAX_CHUNKS_IN_FLIGHT);
     }
     let key = RunKey::read(&args.key_file)?;
     let request = JoinRequest {
