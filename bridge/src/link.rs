@@ -91,6 +91,32 @@ pub const LEASE_MS: u64 = 15_000;
 /// default is 5 s, shorter than a learner restarting from its checkpoint may take).
 pub const BLOCK_BEFORE_CLOSE_US: u64 = 60_000_000;
 
+/// Keeps the large buffers a bridge frees for its next frames, instead of handing them back to
+/// the kernel. A chunk crosses as a ~2-MB buffer on each side (the frame copied off the joined
+/// host's bus; Zenoh's reassembled message on the learner's); glibc returns a buffer that size
+/// to the kernel when it is freed (its own mapping, or the trimmed top of a thread's heap), so
+/// every chunk faulted in and cleared 2 MB of fresh pages again. With these thresholds the
+/// buffers are reused from the heap, whose size stays what the bridge holds at its peak (a few
+/// chunks). Process-wide: call it at the start of a bridge process. False where the allocator
+/// refused (or is not glibc's); the bridge works the same, only slower.
+pub fn keep_freed_buffers() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // The largest mmap threshold glibc takes on 64-bit hosts (half its 64-MB heap size).
+        const MMAP_THRESHOLD: libc::c_int = 32 << 20;
+        const TRIM_THRESHOLD: libc::c_int = 256 << 20;
+        // SAFETY: mallopt only sets allocator parameters, under the allocator's own lock.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
 fn set(config: &mut Config, key: &str, value: &str) -> Result<()> {
     config.insert_json5(key, value).map_err(|e| BridgeError::zenoh(format!("set {key} = {value}"), e))
 }
@@ -178,6 +204,12 @@ fn tcp_reachable(endpoint: &str) -> Option<bool> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    fn glibc_takes_the_thresholds() {
+        assert!(keep_freed_buffers(), "glibc refused the mmap or trim threshold");
+    }
 
     #[test]
     fn configs_take_the_endpoint_and_the_key() {

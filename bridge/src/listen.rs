@@ -149,6 +149,9 @@ impl Credits {
 
 /// Runs the learner's side until `stop` is set; returns what it passed on.
 pub fn run(args: &ListenArgs, stop: &AtomicBool) -> Result<BridgeCounts> {
+    if !link::keep_freed_buffers() {
+        tracing::debug!("the allocator keeps its defaults: freed chunk buffers go back to the kernel");
+    }
     let key = RunKey::read(&args.key_file)?;
     let ctx = IpcContext::new(&args.run)?;
     let (model, rdims) = (args.info.model_dims(), args.info.rollout_dims());

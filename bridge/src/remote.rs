@@ -69,6 +69,9 @@ const AFTER_STOP: Duration = Duration::from_secs(2);
 
 /// Runs until the run ends, the learner's side goes away or `stop` is set.
 pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> {
+    if !link::keep_freed_buffers() {
+        tracing::debug!("the allocator keeps its defaults: freed chunk buffers go back to the kernel");
+    }
     let key = RunKey::read(&args.key_file)?;
     let ctx = IpcContext::new(&args.local_run)?;
     let (model, rdims) = (args.info.model_dims(), args.info.rollout_dims());
@@ -217,17 +220,14 @@ pub fn run(args: &RemoteArgs, stop: &AtomicBool) -> Result<(End, BridgeCounts)> 
         match if room { rollouts.receive() } else { Ok(None) } {
             Ok(Some(chunk)) => {
                 let (header, payload) = (wire::as_bytes(chunk.header()), chunk.payload_bytes());
-                // One copy off the bus, handed to Zenoh by value (it fragments it into its
-                // batches without another). Blocks while the link or the learner is behind.
-                let mut frame = Vec::with_capacity(header.len() + payload.len());
-                frame.extend_from_slice(header);
-                frame.extend_from_slice(payload);
-                rollouts_out.put(frame).wait().map_err(|e| BridgeError::zenoh("send a chunk", e))?;
-                // Kept until the learner has taken it, in a file that outlives this process,
-                // written while the link carries it. The actor keeps its own copy until then
-                // too (`--keep-in-flight`), so a bridge that dies between the two loses nothing.
-                spool.push_parts(&[header, payload], Some((chunk.publisher(), chunk.header().seq)))?;
+                // One copy, off the bus into the spool, where it stays until the learner has
+                // taken it (in a file that outlives this process); the link sends it from there.
+                // The actor keeps its own copy until then too (`--keep-in-flight`), so a bridge
+                // that dies before the copy is done loses nothing.
+                let frame = spool.push_parts(&[header, payload], Some((chunk.publisher(), chunk.header().seq)))?;
                 drop(chunk);
+                // Blocks while the link or the learner is behind.
+                rollouts_out.put(frame).wait().map_err(|e| BridgeError::zenoh("send a chunk", e))?;
                 counts.chunks += 1;
                 busy = true;
             }

@@ -8,11 +8,19 @@
 //! 16-byte slot header (order, length) and `slot length` bytes. A frame is written before its
 //! slot header, so a process killed between the two leaves the slot empty, never half a frame;
 //! order 0 is an empty slot, higher orders are newer.
+//!
+//! The file is mapped: a frame is copied into its slot once, and the link sends it from there
+//! ([`Spool::push_parts`] hands back the slot's bytes), so the spool costs no copy of its own.
 
 use std::collections::VecDeque;
 use std::fs::{File, OpenOptions};
 use std::os::unix::fs::{FileExt, OpenOptionsExt};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{Ordering, fence};
+
+use bytes::Bytes;
+use memmap2::MmapRaw;
 
 use crate::error::{BridgeError, Result};
 
@@ -37,6 +45,8 @@ pub type Owner = Option<(u128, u64)>;
 #[derive(Debug)]
 pub struct Spool {
     file: File,
+    /// The whole file, mapped (mapped anew when it grows; a frame's bytes keep their mapping).
+    map: Arc<MmapRaw>,
     path: PathBuf,
     slot_len: u64,
     /// Slots holding a frame, with the frame's owner, oldest first.
@@ -79,8 +89,10 @@ impl Spool {
         header[16..24].copy_from_slice(&slots.to_le_bytes());
         file.write_all_at(&header, 0).map_err(|e| io("write", e))?;
         file.set_len(FILE_HEADER + slots * (SLOT_HEADER + slot_len)).map_err(|e| io("size", e))?;
+        let map = Arc::new(MmapRaw::map_raw(&file).map_err(|e| io("map", e))?);
         let mut spool = Spool {
             file,
+            map,
             path: path.to_path_buf(),
             slot_len,
             held: VecDeque::new(),
@@ -118,19 +130,23 @@ impl Spool {
         }
         let io = |e: std::io::Error| BridgeError::Io(format!("grow {}: {e}", self.path.display()));
         self.file.set_len(FILE_HEADER + new * (SLOT_HEADER + self.slot_len)).map_err(io)?;
+        self.map = Arc::new(MmapRaw::map_raw(&self.file).map_err(io)?);
         self.file.write_all_at(&new.to_le_bytes(), 16).map_err(io)?;
         self.free.extend((old..new).rev());
         Ok(())
     }
 
-    /// Keeps a copy of `frame` until [`Spool::settle`] frees it and hands back its `owner`.
-    pub fn push(&mut self, frame: &[u8], owner: Owner) -> Result<()> {
+    /// Keeps a copy of `frame` until [`Spool::settle`] frees it and hands back its `owner`;
+    /// returns the copy (see [`Spool::push_parts`]).
+    pub fn push(&mut self, frame: &[u8], owner: Owner) -> Result<Bytes> {
         self.push_parts(&[frame], owner)
     }
 
-    /// [`Spool::push`] of the frame made of `parts`, in order (a header and its payload, written
-    /// from where they are).
-    pub fn push_parts(&mut self, parts: &[&[u8]], owner: Owner) -> Result<()> {
+    /// [`Spool::push`] of the frame made of `parts`, in order (a header and its payload, copied
+    /// from where they are). Returns the frame as it lies in its slot, to be sent from there: the
+    /// slot is not written again before [`Spool::settle`] frees it, which the bridge does only
+    /// once the learner has the frame.
+    pub fn push_parts(&mut self, parts: &[&[u8]], owner: Owner) -> Result<Bytes> {
         let len: usize = parts.iter().map(|p| p.len()).sum();
         let Some(slot) = self.free.pop() else {
             return Err(BridgeError::Io(format!("the spool {} is full", self.path.display())));
@@ -139,20 +155,21 @@ impl Spool {
             self.free.push(slot);
             return Err(BridgeError::Io(format!("a frame of {len} bytes does not fit the spool's slots")));
         }
-        let at = self.offset(slot);
-        let io = |e: std::io::Error| BridgeError::Io(format!("write {}: {e}", self.path.display()));
-        let mut to = at + SLOT_HEADER;
+        let at = self.offset(slot) as usize;
+        let mut to = at + SLOT_HEADER as usize;
         for part in parts {
-            self.file.write_all_at(part, to).map_err(io)?;
-            to += part.len() as u64;
+            self.write(to, part);
+            to += part.len();
         }
+        // The frame before its slot header: a process killed in between leaves an empty slot.
+        fence(Ordering::Release);
         let mut h = [0u8; SLOT_HEADER as usize];
         h[..8].copy_from_slice(&self.next_order.to_le_bytes());
         h[8..].copy_from_slice(&(len as u64).to_le_bytes());
-        self.file.write_all_at(&h, at).map_err(io)?;
+        self.write(at, &h);
         self.next_order += 1;
         self.held.push_back((slot, owner));
-        Ok(())
+        Ok(Bytes::from_owner(SlotBytes { map: Arc::clone(&self.map), at: at + SLOT_HEADER as usize, len }))
     }
 
     /// Frees the `n` oldest frames (the learner took them, or they will never reach it) and
@@ -161,9 +178,7 @@ impl Spool {
         let mut owners = Vec::new();
         for _ in 0..n {
             let Some((slot, owner)) = self.held.pop_front() else { break };
-            self.file
-                .write_all_at(&[0u8; SLOT_HEADER as usize], self.offset(slot))
-                .map_err(|e| BridgeError::Io(format!("write {}: {e}", self.path.display())))?;
+            self.write(self.offset(slot) as usize, &[0u8; SLOT_HEADER as usize]);
             self.free.push(slot);
             owners.extend(owner);
         }
@@ -181,6 +196,33 @@ impl Spool {
 
     fn offset(&self, slot: u64) -> u64 {
         FILE_HEADER + slot * (SLOT_HEADER + self.slot_len)
+    }
+
+    /// Copies `bytes` into the file at `at`, which lies inside the mapping (every slot does).
+    fn write(&self, at: usize, bytes: &[u8]) {
+        assert!(at + bytes.len() <= self.map.len(), "a write past the spool's mapping");
+        // SAFETY: the range is inside the mapping (checked above), which is writable and lives as
+        // long as `self.map`; `bytes` is no part of the mapping (it comes from the bus or from the
+        // caller). What is written is a free slot, whose earlier frame the link has sent (it was
+        // settled: the learner had it), or a slot header, which no `SlotBytes` covers.
+        unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), self.map.as_mut_ptr().add(at), bytes.len()) }
+    }
+}
+
+/// A held frame's bytes, where they lie in the mapped spool.
+#[derive(Debug)]
+struct SlotBytes {
+    map: Arc<MmapRaw>,
+    at: usize,
+    len: usize,
+}
+
+impl AsRef<[u8]> for SlotBytes {
+    fn as_ref(&self) -> &[u8] {
+        // SAFETY: `at..at + len` is a slot's frame inside the mapping, which `self.map` keeps
+        // alive; the spool writes that slot again only after `settle` freed it, which the bridge
+        // calls once the learner has the frame, that is, after the link has read it.
+        unsafe { std::slice::from_raw_parts(self.map.as_ptr().add(self.at), self.len) }
     }
 }
 
@@ -234,7 +276,7 @@ mod tests {
         let (mut s, left) = Spool::open(&path, 8, 3).unwrap();
         assert!(left.is_empty());
         for (seq, f) in [b"one".as_slice(), b"two", b"three"].into_iter().enumerate() {
-            s.push(f, Some((7, seq as u64))).unwrap();
+            assert_eq!(s.push(f, Some((7, seq as u64))).unwrap(), f, "the frame as it lies in its slot");
         }
         assert!(s.push(b"four", None).is_err(), "three slots");
         assert_eq!(s.settle(1).unwrap(), vec![(7, 0)], "the owner of the oldest");
@@ -274,7 +316,7 @@ mod tests {
     fn a_slot_whose_header_was_never_written_is_empty_and_a_spoiled_file_starts_anew() {
         let path = temp("torn");
         let (mut s, _) = Spool::open(&path, 4, 2).unwrap();
-        s.push_parts(&[b"a", b"", b"b"], None).unwrap();
+        assert_eq!(s.push_parts(&[b"a", b"", b"b"], None).unwrap(), b"ab".as_slice());
         // A frame written without its slot header (killed between the two writes).
         s.file.write_all_at(b"zz", s.offset(1) + SLOT_HEADER).unwrap();
         drop(s);
