@@ -4,7 +4,8 @@
 //! host's actors through the Zenoh bridge ÷ the same actors on the sink's bus). They check that the figures exist and
 //! are sane and that nothing was lost — not the targets, which a shared CI machine cannot hold.
 
-use std::process::Command;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
@@ -165,4 +166,67 @@ fn a_killed_bench_takes_its_processes_with_it() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(left().is_empty(), "{:?}\n{err}", left());
+}
+
+/// The processes whose command line holds `part`.
+fn pids_with(part: &str) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        if String::from_utf8_lossy(&cmd).replace('\0', " ").contains(part) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+#[test]
+fn a_bench_stopped_by_a_signal_stops_its_processes_and_removes_its_runs() {
+    let _cores = common::beside();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_sitecrew"))
+        .args(["bench", "bridge", "--envs-per-actor", "8", "--steps", "8", "--seconds", "120", "--windows", "2"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("sitecrew runs");
+    let pid = child.id();
+    // Its runs are named `<bus><time>-<pid>`, the joined host's `…-<pid>-h1`: wait until that
+    // one's actors are on their bus, then a moment more.
+    let (ours, joined) = (format!("-{pid}_"), format!("-{pid}-h1_"));
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while common::shm_files_matching(&joined).is_empty() || pids_with(&format!("-{pid}-h1 --actor-id")).is_empty() {
+        assert!(child.try_wait().unwrap().is_none(), "the bench ended before the joined host ran");
+        assert!(Instant::now() < deadline, "no joined host within 90 s");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    // SAFETY: signalling our own child by its pid.
+    unsafe { libc::kill(pid as i32, libc::SIGTERM) };
+    let deadline = Instant::now() + Duration::from_secs(40);
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(Instant::now() < deadline, "the bench did not end within 40 s of SIGTERM");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(!status.success(), "an interrupted bench reports no figures: {stderr}");
+    assert!(stderr.contains("interrupted by a signal"), "{stderr}");
+    let run_part = format!("-{pid}");
+    // Its runs' ids and directories are in every command line it started (`--run …-<pid>`,
+    // `--key-file /tmp/sitecrew-bench-…-<pid>/run.key`).
+    let left: Vec<i32> = [" ", "/", "-h1"].iter().flat_map(|end| pids_with(&format!("{run_part}{end}"))).collect();
+    assert!(left.is_empty(), "processes of its runs outlived it: {left:?}");
+    assert!(common::shm_files_matching(&ours).is_empty(), "{:?}", common::shm_files_matching(&ours));
+    assert!(common::shm_files_matching(&joined).is_empty(), "{:?}", common::shm_files_matching(&joined));
+    let dirs: Vec<_> = std::fs::read_dir(std::env::temp_dir())
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("sitecrew-bench-") && n.ends_with(&run_part))
+        .collect();
+    assert!(dirs.is_empty(), "{dirs:?}");
 }

@@ -16,7 +16,11 @@
 //! - `bench bridge`: rollout collection through the Zenoh bridge (a joined host's actors on a bus
 //!   of their own, `sitecrew join` over loopback into a sink behind `sitecrew bridge listen`) ÷
 //!   the same actors on the sink's own bus, in alternating windows.
+//!
+//! A bench of processes (`collect`, `swap`, `bridge`) that gets SIGINT, SIGTERM or SIGHUP ends
+//! with an error instead of figures, after stopping its processes and removing its runs' files.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -220,11 +224,39 @@ pub fn run(what: BenchWhat) -> Result<()> {
     match what {
         BenchWhat::Env(args) => bench_env(args),
         BenchWhat::Learner(args) => bench_learner(args),
+        // `train` stops on a signal by itself.
         BenchWhat::Train(args) => bench_train(args),
-        BenchWhat::Collect(args) => bench_collect(args),
-        BenchWhat::Swap(args) => bench_swap(args),
-        BenchWhat::Bridge(args) => bench_bridge(args),
+        BenchWhat::Collect(args) => {
+            watch_signals();
+            bench_collect(args)
+        }
+        BenchWhat::Swap(args) => {
+            watch_signals();
+            bench_swap(args)
+        }
+        BenchWhat::Bridge(args) => {
+            watch_signals();
+            bench_bridge(args)
+        }
     }
+}
+
+/// Set by SIGINT, SIGTERM or SIGHUP during a bench of processes: its waits end in an error, and
+/// its buses, dropped on the way out, stop their processes and remove their runs' files.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+fn watch_signals() {
+    if let Err(e) = ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::SeqCst)) {
+        eprintln!("sitecrew bench: no signal handler ({e}); a bench killed leaves its runs' files to the next one");
+    }
+}
+
+/// An error once a signal came.
+fn check_interrupted() -> Result<()> {
+    if INTERRUPTED.load(Ordering::SeqCst) {
+        bail!("interrupted by a signal: the bench's processes are stopped and its runs' shared memory removed");
+    }
+    Ok(())
 }
 
 fn bench_env(args: EnvBenchArgs) -> Result<()> {
@@ -509,6 +541,7 @@ impl Bus {
 
     /// Fails if a process has exited (naming it and its log).
     fn check_alive(&mut self) -> Result<()> {
+        check_interrupted()?;
         let dir = self.dir.display().to_string();
         if let Some(Ok(Some(st))) = self.sink.as_mut().map(|c| c.try_wait()) {
             bail!("the sink exited ({st}): {}", log_tail(&self.dir.join("learner.log")).unwrap_or(dir));
@@ -593,6 +626,7 @@ fn wait_exit(
 ) -> Result<()> {
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
+        check_interrupted()?;
         match c.try_wait()? {
             Some(st) if st.success() => return Ok(()),
             Some(st) => {
@@ -611,7 +645,12 @@ fn wait_exit(
 
 impl Drop for Bus {
     fn drop(&mut self) {
-        for c in self.others.iter_mut().map(|o| &mut o.1).chain(self.actors.iter_mut()).chain(self.sink.as_mut()) {
+        // A joined host's `join` stops its actors and bridge and removes its own bus when told to
+        // stop (killed, it would leave that bus's files); what is left here is killed.
+        for (name, c, _) in self.others.iter_mut().rev() {
+            spawn::terminate(c, Duration::from_secs(10), name);
+        }
+        for c in self.actors.iter_mut().chain(self.sink.as_mut()) {
             let _ = c.kill();
             let _ = c.wait();
         }
