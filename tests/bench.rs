@@ -130,7 +130,6 @@ fn children_of(pid: u32) -> Vec<u32> {
 fn a_killed_bench_takes_its_processes_with_it() {
     // Alone: any other run starting meanwhile would remove the killed run's files first.
     let _cores = common::alone();
-    use std::time::{Duration, Instant};
     let mut bench = Command::new(env!("CARGO_BIN_EXE_sitecrew"))
         .args(["bench", "collect", "--envs-per-actor", "8", "--steps", "8", "--seconds", "30", "--json"])
         .stdout(std::process::Stdio::null())
@@ -183,7 +182,8 @@ fn pids_with(part: &str) -> Vec<i32> {
 
 #[test]
 fn a_bench_stopped_by_a_signal_stops_its_processes_and_removes_its_runs() {
-    let _cores = common::beside();
+    // Alone: another run starting meanwhile would remove files a dead run left, hiding them.
+    let _cores = common::alone();
     let mut child = Command::new(env!("CARGO_BIN_EXE_sitecrew"))
         .args(["bench", "bridge", "--envs-per-actor", "8", "--steps", "8", "--seconds", "120", "--windows", "2"])
         .stdout(Stdio::null())

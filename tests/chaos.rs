@@ -8,8 +8,10 @@ use crate::common;
 
 use std::time::{Duration, Instant};
 
-/// Budget of both runs.
-const MINUTES: &str = "0.6";
+/// Budget of both runs: the 30 s of kills and as long again, so that both runs reach the flat
+/// end of paper-simplified's curve. At 36 s a slow machine compared them in its steep middle
+/// (about 100 updates), where one run each differs by more than the tolerance, kills or not.
+const MINUTES: &str = "1.0";
 /// The chaos run's share of episodes that follow the schedule may be this much below the quiet
 /// run's at the same update: the killed actors' episodes restart.
 const TOLERANCE: f64 = 0.15;
@@ -94,7 +96,7 @@ fn killing_actors_costs_nothing() {
     assert_eq!(c["missing"], 0, "{c}");
     assert_eq!(c["rejected"], 0, "{c}");
     assert!(c["incarnations"].as_u64().unwrap() >= kills, "{c}");
-    // Compared at the same update: on a slow machine a third of 36 s of collection is a good
+    // Compared at the same update: on a slow machine a third of the collection is a good
     // part of the learning curve, and the time is what the kills may cost.
     let last = |s: &serde_json::Value| s["updates"].as_u64().unwrap_or(0);
     let at = last(&summary).min(last(&quiet));
