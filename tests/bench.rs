@@ -167,19 +167,6 @@ fn a_killed_bench_takes_its_processes_with_it() {
     assert!(left().is_empty(), "{:?}\n{err}", left());
 }
 
-/// The processes whose command line holds `part`.
-fn pids_with(part: &str) -> Vec<i32> {
-    let mut pids = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
-        if String::from_utf8_lossy(&cmd).replace('\0', " ").contains(part) {
-            pids.push(pid);
-        }
-    }
-    pids
-}
-
 #[test]
 fn a_bench_stopped_by_a_signal_stops_its_processes_and_removes_its_runs() {
     // Alone: another run starting meanwhile would remove files a dead run left, hiding them.
@@ -195,7 +182,9 @@ fn a_bench_stopped_by_a_signal_stops_its_processes_and_removes_its_runs() {
     // one's actors are on their bus, then a moment more.
     let (ours, joined) = (format!("-{pid}_"), format!("-{pid}-h1_"));
     let deadline = Instant::now() + Duration::from_secs(90);
-    while common::shm_files_matching(&joined).is_empty() || pids_with(&format!("-{pid}-h1 --actor-id")).is_empty() {
+    while common::shm_files_matching(&joined).is_empty()
+        || common::pids_with(&[&format!("-{pid}-h1 --actor-id")]).is_empty()
+    {
         assert!(child.try_wait().unwrap().is_none(), "the bench ended before the joined host ran");
         assert!(Instant::now() < deadline, "no joined host within 90 s");
         std::thread::sleep(Duration::from_millis(100));
@@ -218,7 +207,8 @@ fn a_bench_stopped_by_a_signal_stops_its_processes_and_removes_its_runs() {
     let run_part = format!("-{pid}");
     // Its runs' ids and directories are in every command line it started (`--run …-<pid>`,
     // `--key-file /tmp/sitecrew-bench-…-<pid>/run.key`).
-    let left: Vec<i32> = [" ", "/", "-h1"].iter().flat_map(|end| pids_with(&format!("{run_part}{end}"))).collect();
+    let left: Vec<i32> =
+        [" ", "/", "-h1"].iter().flat_map(|end| common::pids_with(&[&format!("{run_part}{end}")])).collect();
     assert!(left.is_empty(), "processes of its runs outlived it: {left:?}");
     assert!(common::shm_files_matching(&ours).is_empty(), "{:?}", common::shm_files_matching(&ours));
     assert!(common::shm_files_matching(&joined).is_empty(), "{:?}", common::shm_files_matching(&joined));

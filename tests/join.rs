@@ -169,20 +169,6 @@ fn a_joined_host_killed_outright_leaves_the_run_and_the_learner_goes_on() {
     let _ = sitecrew_ipc_schema::cleanup(&format!("{run}-h1"));
 }
 
-/// Pids of processes whose command line holds every one of `parts`.
-fn pids_with(parts: &[&str]) -> Vec<i32> {
-    let mut pids = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
-        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
-        if parts.iter().all(|p| cmd.contains(p)) {
-            pids.push(pid);
-        }
-    }
-    pids
-}
-
 #[test]
 fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
     let _cores = common::beside();
@@ -192,7 +178,7 @@ fn a_link_frozen_for_ten_seconds_on_either_side_loses_nothing() {
     });
     let run = s["run"].as_str().unwrap().to_string();
     let listen = s["bridge"]["pid"].as_i64().expect("the bridge's pid") as i32;
-    let remote = pids_with(&["bridge", "remote", &format!("{run}-h1")]);
+    let remote = common::pids_with(&["bridge", "remote", &format!("{run}-h1")]);
     assert_eq!(remote.len(), 1, "{remote:?}");
     for pid in [remote[0], listen] {
         // SAFETY: signalling processes of this test's run.
@@ -245,7 +231,7 @@ fn a_joined_host_scales_and_a_bridge_killed_on_either_side_starts_again_and_lose
     };
     // The joined host's side first, then the learner's: each is started again by its supervisor
     // (`join`, `train`), and the joined host's actor goes on sending through the new one.
-    let remote = pids_with(&["bridge", "remote", &format!("{run}-h1")]);
+    let remote = common::pids_with(&["bridge", "remote", &format!("{run}-h1")]);
     assert_eq!(remote.len(), 1, "{remote:?}");
     // SAFETY: signalling a process of this test's run.
     unsafe { libc::kill(remote[0], libc::SIGKILL) };

@@ -82,6 +82,20 @@ fn files_where(keep: impl Fn(&str) -> bool) -> Vec<PathBuf> {
     found
 }
 
+/// The processes whose command line (arguments joined by spaces) holds every one of `parts`.
+pub fn pids_with(parts: &[&str]) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if parts.iter().all(|p| cmd.contains(p)) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
 /// Starts `sitecrew train` with `args` in the background (stdout piped, for its summary line).
 pub fn spawn_train(args: &[&str]) -> std::process::Child {
     Command::new(env!("CARGO_BIN_EXE_sitecrew"))
