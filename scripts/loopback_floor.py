@@ -17,8 +17,8 @@ import time
 
 p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 p.add_argument("--frames", type=int, default=400)
-# The default scenario's chunk (2,118,400 bytes of payload) and its header.
-p.add_argument("--bytes", type=int, default=2_118_400 + 256)
+# The default scenario's chunk (1,641,088 bytes of payload) and its header.
+p.add_argument("--bytes", type=int, default=1_641_088 + 256)
 a = p.parse_args()
 
 listener = socket.socket()

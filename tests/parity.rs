@@ -6,9 +6,9 @@ use burn::tensor::Device;
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use sitecrew_actor::kernel::{self, Scratch};
-use sitecrew_actor::process::{critic_inputs, dims_for};
+use sitecrew_actor::process::dims_for;
 use sitecrew_env::{Actions, Buffers, Scenario, VecEnv};
-use sitecrew_ipc_schema::{Tensor, drive};
+use sitecrew_ipc_schema::{Tensor, critic_inputs, drive};
 use sitecrew_learner::model::Policy;
 use sitecrew_learner::ppo::masked_categorical;
 

@@ -211,12 +211,11 @@ pub fn dims_for(
 ) -> Result<(ModelDims, RolloutDims), ActorError> {
     let site = sitecrew_env::Site::new(scenario.clone())?;
     let d = sitecrew_env::Dims::new(scenario, site.topology.len(), envs);
-    let state = d.state + d.n_robots;
     let to_u32 =
         |v: usize, what: &str| u32::try_from(v).map_err(|_| ActorError::Args(format!("{what} {v} is too large")));
     let model = ModelDims {
         obs: to_u32(d.obs, "obs")?,
-        state: to_u32(state, "state")?,
+        state: to_u32(d.state + d.n_robots, "state")?,
         hidden,
         choices: to_u32(d.choices, "choices")?,
         drive: to_u32(d.drive, "drive")?,
@@ -226,26 +225,12 @@ pub fn dims_for(
         envs: to_u32(envs, "envs")?,
         robots: to_u32(d.n_robots, "robots")?,
         obs: model.obs,
-        state: model.state,
+        state: to_u32(d.state, "state")?,
         choices: model.choices,
         drive: model.drive,
         terms: N_TERMS as u32,
     };
     Ok((model, rollout))
-}
-
-/// Writes each robot's critic input: its environment's global state, then its one-hot index.
-pub fn critic_inputs(env_state: &[f32], envs: usize, robots: usize, out: &mut [f32]) {
-    let s = env_state.len() / envs.max(1);
-    let width = s + robots;
-    for e in 0..envs {
-        for i in 0..robots {
-            let row = &mut out[(e * robots + i) * width..(e * robots + i + 1) * width];
-            row[..s].copy_from_slice(&env_state[e * s..(e + 1) * s]);
-            row[s..].fill(0.0);
-            row[s + i] = 1.0;
-        }
-    }
 }
 
 // Every robot's every return fits an episode stat: a scenario has at most the env's MAX_ROBOTS
@@ -553,8 +538,8 @@ pub struct Stepper {
     rng: Pcg64Mcg,
     scratch: Scratch,
     obs_last: Vec<f32>,
+    /// The environments' centralized states after the last step.
     env_state: Vec<f32>,
-    crit_last: Vec<f32>,
     /// Reward terms of the last step (the episode stats carry their sums).
     terms: Vec<f32>,
     mask: Vec<u8>,
@@ -609,8 +594,6 @@ impl Stepper {
             truncated: &mut truncated,
             steered: &mut steered,
         })?;
-        let mut crit_last = vec![0.0; n * model.state as usize];
-        critic_inputs(&env_state, d.num_envs, d.n_robots, &mut crit_last);
         Ok(Self {
             model,
             rdims,
@@ -621,7 +604,6 @@ impl Stepper {
             scratch: Scratch::new(),
             obs_last,
             env_state,
-            crit_last,
             terms: vec![0.0; n * N_TERMS],
             mask,
             terminated,
@@ -656,7 +638,7 @@ impl Stepper {
     pub fn fill(&mut self, a: &mut RolloutArraysMut<'_>, acting: &mut impl Acting) -> Result<(), ActorError> {
         let d = self.env.dims();
         let (n, e_n, t_n) = (d.agents(), d.num_envs, self.rdims.steps as usize);
-        let (o, si, c, dr) = (d.obs, self.model.state as usize, d.choices, d.drive);
+        let (o, si, c, dr) = (d.obs, d.state, d.choices, d.drive);
         let log_std_range = self.model.tensor(Tensor::LogStd).range();
         let Self {
             model,
@@ -665,7 +647,6 @@ impl Stepper {
             scratch,
             obs_last,
             env_state,
-            crit_last,
             terms,
             mask,
             terminated,
@@ -675,7 +656,7 @@ impl Stepper {
             ..
         } = self;
         a.obs[..n * o].copy_from_slice(obs_last);
-        a.state[..n * si].copy_from_slice(crit_last);
+        a.state[..e_n * si].copy_from_slice(env_state);
         for (dst, &m) in a.mask[..n * c].iter_mut().zip(mask.iter()) {
             *dst = m as f32;
         }
@@ -743,12 +724,10 @@ impl Stepper {
                 *dst = f as f32;
             }
             if t + 1 < t_n {
-                critic_inputs(env_state, e_n, d.n_robots, &mut a.state[(t + 1) * n * si..(t + 2) * n * si]);
+                a.state[(t + 1) * e_n * si..(t + 2) * e_n * si].copy_from_slice(env_state);
                 for (dst, &m) in a.mask[(t + 1) * n * c..(t + 2) * n * c].iter_mut().zip(mask.iter()) {
                     *dst = m as f32;
                 }
-            } else {
-                critic_inputs(env_state, e_n, d.n_robots, crit_last);
             }
             for &e in env.finished() {
                 let stat = episode_stat(
@@ -764,7 +743,7 @@ impl Stepper {
             }
             self.steps += 1;
         }
-        a.next_state.copy_from_slice(crit_last);
+        a.next_state.copy_from_slice(env_state);
         Ok(())
     }
 }

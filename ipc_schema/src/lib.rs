@@ -50,6 +50,7 @@ pub use request::{Reply, Request, RequestClient, RequestKind, RequestServer};
 pub use rollout::{
     AckKind, ChunkHeader, Field, MAX_CHUNKS_IN_FLIGHT, RolloutArrays, RolloutArraysMut, RolloutChunk, RolloutChunkMut,
     RolloutDims, RolloutLayout, RolloutOptions, RolloutPublisher, RolloutSubscriber, SeqCheck, SeqTracker,
+    critic_inputs,
 };
 pub use run::{
     Channel, CleanupReport, IpcContext, SPOOL_SUFFIX, cleanup, leftover_files, run_config, run_prefix, validate_run_id,
@@ -63,9 +64,15 @@ pub use weights::{WeightsHeader, WeightsPublisher, WeightsSample, WeightsSubscri
 pub use iceoryx2;
 
 /// Version of the shared-memory message layouts and of what the observations in them mean (the
-/// features of `sitecrew_env::layout`). A process refuses a peer whose version differs, and a
-/// checkpoint of another version is refused: its policy was trained on other observations.
-pub const SCHEMA_VERSION: u32 = 8;
+/// features of `sitecrew_env::layout`). A process refuses a peer whose version differs.
+pub const SCHEMA_VERSION: u32 = 10;
+
+/// The schema versions whose observations mean what this build's do: this one and those that
+/// differ from it only in how messages are laid out (8: the chunk carried the centralized state
+/// once per robot). A checkpoint records the schema version it was trained under, and one of any
+/// other is refused: its policy was trained on other observations (9 was given to observations
+/// that this build does not have).
+pub const SAME_OBSERVATIONS: &[u32] = &[8, SCHEMA_VERSION];
 
 /// Actor ids of joined host `h` start at `h × ACTOR_IDS_PER_HOST`; the learner's own host has
 /// ids below it. The learner counts a remote actor's chunk it already had as resent by a bridge

@@ -7,7 +7,7 @@
 //! | field | shape | meaning |
 //! |---|---|---|
 //! | `obs` | T×E×R×obs | actor input per robot |
-//! | `state` | T×E×R×state | critic input per robot (centralized state) |
+//! | `state` | T×E×state | the environment's centralized state, once per environment |
 //! | `mask` | T×E×R×choices | allowed task choices, 0/1 |
 //! | `choice` | T×E×R | task choice index taken |
 //! | `drive` | T×E×R×drive | drive action taken (pre-squash sample) |
@@ -17,10 +17,13 @@
 //! | `truncated` | T×E | truncated after the step, 0/1 |
 //! | `policy_version` | T | weights version that acted at the step |
 //! | `steered` | T×E×R | 1 where the drive command moved the robot, 0 where the simulator ignored it (serving, parked, no goal) |
-//! | `next_state` | E×R×state | critic input after step T (the GAE bootstrap's) |
+//! | `next_state` | E×state | the centralized state after step T (the GAE bootstrap's) |
 //!
 //! No values: the learner computes them with its current critic (from `state` and `next_state`),
-//! so the actor never runs the critic.
+//! so the actor never runs the critic. The critic's input for robot `i` is its environment's
+//! state followed by a one-hot of `i` ([`critic_inputs`]); the chunk carries the state once per
+//! environment and the learner builds the robots' rows, so the robots' shared state crosses the
+//! bus and the network once, not `R` times.
 //!
 //! **Everything is f32.** Choice indices, 0/1 flags and policy versions are small integers, which
 //! f32 holds exactly up to 2²⁴ = 16 777 216 (choices and flags never come near; policy versions
@@ -84,7 +87,8 @@ pub struct RolloutDims {
     pub robots: u32,
     /// Observation length per robot.
     pub obs: u32,
-    /// Critic input length per robot.
+    /// Centralized state length per environment (the critic's input without the robot's
+    /// one-hot: see [`RolloutDims::critic_width`]).
     pub state: u32,
     /// Task choices (K candidates + wait).
     pub choices: u32,
@@ -95,6 +99,11 @@ pub struct RolloutDims {
 }
 
 impl RolloutDims {
+    /// The critic's input length per robot: the environment's state and a one-hot of the robot.
+    pub fn critic_width(&self) -> usize {
+        self.state as usize + self.robots as usize
+    }
+
     /// The fields with their names, in header order.
     pub fn named(&self) -> [(&'static str, u32); 8] {
         [
@@ -110,12 +119,28 @@ impl RolloutDims {
     }
 }
 
+/// Writes each robot's critic input: its environment's centralized state (`envs` states of
+/// equal length, one after the other), then its one-hot index, `envs × robots` rows in all.
+pub fn critic_inputs(states: &[f32], envs: usize, robots: usize, out: &mut [f32]) {
+    let s = states.len() / envs.max(1);
+    let width = s + robots;
+    debug_assert_eq!(out.len(), envs * robots * width);
+    for e in 0..envs {
+        for i in 0..robots {
+            let row = &mut out[(e * robots + i) * width..(e * robots + i + 1) * width];
+            row[..s].copy_from_slice(&states[e * s..(e + 1) * s]);
+            row[s..].fill(0.0);
+            row[s + i] = 1.0;
+        }
+    }
+}
+
 /// One array of a rollout chunk.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Field {
     /// Observations, T×E×R×obs.
     Obs,
-    /// Critic inputs, T×E×R×state.
+    /// Centralized states, T×E×state.
     State,
     /// Action masks, T×E×R×choices.
     Mask,
@@ -138,7 +163,7 @@ pub enum Field {
     /// `logp` holds the task choice's log-probability alone and the learner leaves the drive
     /// out of the ratio and the gradient.
     Steered,
-    /// Critic inputs after the last step, E×R×state.
+    /// Centralized states after the last step, E×state.
     NextState,
 }
 
@@ -216,13 +241,13 @@ impl RolloutLayout {
         let rows_per = |f: Field| -> (u64, u64) {
             match f {
                 Field::Obs => (t, er * d(dims.obs)),
-                Field::State => (t, er * d(dims.state)),
+                Field::State => (t, e * d(dims.state)),
                 Field::Mask => (t, er * d(dims.choices)),
                 Field::Choice | Field::LogProb | Field::Reward | Field::Steered => (t, er),
                 Field::Drive => (t, er * d(dims.drive)),
                 Field::Done | Field::Truncated => (t, e),
                 Field::PolicyVersion => (t, 1),
-                Field::NextState => (1, er * d(dims.state)),
+                Field::NextState => (1, e * d(dims.state)),
             }
         };
         let mut total: u64 = 0;
@@ -1306,28 +1331,30 @@ mod tests {
         // T=2, E=3, R=2: E·R = 6, T·E·R = 12.
         let expect: [(Field, usize, usize); 12] = [
             (Field::Obs, 0, 60),            // 12·5
-            (Field::State, 60, 84),         // 12·7
-            (Field::Mask, 144, 48),         // 12·4
-            (Field::Choice, 192, 12),       // 12
-            (Field::Drive, 204, 24),        // 12·2
-            (Field::LogProb, 228, 12),      // 12
-            (Field::Reward, 240, 12),       // 12
-            (Field::Done, 252, 6),          // T·E
-            (Field::Truncated, 258, 6),     // T·E
-            (Field::PolicyVersion, 264, 2), // T
-            (Field::Steered, 266, 12),      // 12
-            (Field::NextState, 278, 42),    // E·R·7
+            (Field::State, 60, 42),         // T·E·7: once per environment
+            (Field::Mask, 102, 48),         // 12·4
+            (Field::Choice, 150, 12),       // 12
+            (Field::Drive, 162, 24),        // 12·2
+            (Field::LogProb, 186, 12),      // 12
+            (Field::Reward, 198, 12),       // 12
+            (Field::Done, 210, 6),          // T·E
+            (Field::Truncated, 216, 6),     // T·E
+            (Field::PolicyVersion, 222, 2), // T
+            (Field::Steered, 224, 12),      // 12
+            (Field::NextState, 236, 21),    // E·7
         ];
         for (f, off, len) in expect {
             assert_eq!(l.range(f), off..off + len, "{}", f.name());
         }
-        assert_eq!(l.len(), 320);
-        assert_eq!(l.bytes(), 320 * 4);
+        assert_eq!(l.len(), 257);
+        assert_eq!(l.bytes(), 257 * 4);
         assert_eq!(l.per_step(Field::Obs), 30);
+        assert_eq!(l.per_step(Field::State), 21);
         assert_eq!(l.step_range(Field::Obs, 1), 30..60);
-        assert_eq!(l.step_range(Field::Done, 1), 255..258);
+        assert_eq!(l.step_range(Field::Done, 1), 213..216);
         assert_eq!(l.rows(Field::NextState), 1);
-        assert_eq!(l.step_range(Field::PolicyVersion, 1), 265..266);
+        assert_eq!(l.step_range(Field::PolicyVersion, 1), 223..224);
+        assert_eq!(small().critic_width(), 9);
     }
 
     #[test]
@@ -1337,14 +1364,14 @@ mod tests {
         {
             let mut a = l.arrays_mut(&mut buf);
             assert_eq!(a.obs.len(), 60);
-            assert_eq!(a.next_state.len(), 42);
+            assert_eq!(a.next_state.len(), 21);
             let s = a.step(1);
             assert_eq!(s.done.len(), 3);
-            assert_eq!(s.done[0], 255.0);
+            assert_eq!(s.done[0], 213.0);
             *s.policy_version = -1.0;
             s.reward[0] = -2.0;
         }
-        assert_eq!(buf[265], -1.0);
+        assert_eq!(buf[223], -1.0);
         assert_eq!(buf[l.step_range(Field::Reward, 1).start], -2.0);
         let a = l.arrays(&buf);
         for f in Field::ALL {
@@ -1364,6 +1391,19 @@ mod tests {
             };
             assert_eq!(got, &buf[l.range(f)], "{}", f.name());
         }
+    }
+
+    #[test]
+    fn critic_inputs_are_each_robots_state_and_one_hot() {
+        let states = [1.0, 2.0, 3.0, 4.0]; // two environments of state length 2
+        let mut out = [9.0; 2 * 3 * 5];
+        critic_inputs(&states, 2, 3, &mut out);
+        #[rustfmt::skip]
+        let want = [
+            1.0, 2.0, 1.0, 0.0, 0.0,  1.0, 2.0, 0.0, 1.0, 0.0,  1.0, 2.0, 0.0, 0.0, 1.0,
+            3.0, 4.0, 1.0, 0.0, 0.0,  3.0, 4.0, 0.0, 1.0, 0.0,  3.0, 4.0, 0.0, 0.0, 1.0,
+        ];
+        assert_eq!(out, want);
     }
 
     #[test]

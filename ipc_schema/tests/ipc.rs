@@ -266,14 +266,15 @@ fn schema_mismatch_is_refused_naming_both_versions() {
     let subscriber = RolloutSubscriber::new(&ctx, dims(), 4).unwrap();
     let mut publisher = RolloutPublisher::new(&ctx, dims(), 0, 0).unwrap();
     let mut chunk = publisher.loan().unwrap();
-    chunk.header_mut().schema_version = 9;
+    chunk.header_mut().schema_version = SCHEMA_VERSION + 7;
     chunk.send().unwrap();
     let mut chunk = publisher.loan().unwrap();
     chunk.header_mut().layout_hash ^= 1;
     chunk.send().unwrap();
     publisher.loan().unwrap().send().unwrap();
     let msg = subscriber.receive().unwrap_err().to_string();
-    assert!(msg.contains("schema version 9") && msg.contains(&format!("schema version {SCHEMA_VERSION}")), "{msg}");
+    let theirs = format!("schema version {}", SCHEMA_VERSION + 7);
+    assert!(msg.contains(&theirs) && msg.contains(&format!("schema version {SCHEMA_VERSION}")), "{msg}");
     match subscriber.receive() {
         Err(IpcError::InvalidMessage { field: "layout_hash", .. }) => {}
         other => panic!("{other:?}"),

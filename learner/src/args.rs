@@ -2,6 +2,7 @@
 //! `sitecrew bench`): the run's id and directory, the network and rollout-chunk dims, the update's
 //! size and budget, and where to resume from.
 
+use crate::LearnerError;
 use crate::device::DeviceChoice;
 use std::path::PathBuf;
 
@@ -36,7 +37,8 @@ pub struct LearnerArgs {
     /// Observation length per robot.
     #[arg(long)]
     pub obs: u32,
-    /// Critic input length per robot.
+    /// Critic input length per robot: the environment's centralized state and a one-hot of the
+    /// robot (the chunks carry the state alone, once per environment).
     #[arg(long)]
     pub state: u32,
     /// Hidden units.
@@ -100,7 +102,16 @@ pub struct LearnerArgs {
 
 impl LearnerArgs {
     /// The model and rollout-chunk dims the arguments describe.
-    pub fn dims(&self) -> (ModelDims, RolloutDims) {
+    pub fn dims(&self) -> Result<(ModelDims, RolloutDims), LearnerError> {
+        if self.state <= self.robots {
+            return Err(LearnerError::Config {
+                key: "state",
+                reason: format!(
+                    "{} is not more than --robots {}: a critic input is a state and a one-hot of the robot",
+                    self.state, self.robots
+                ),
+            });
+        }
         let model = ModelDims {
             obs: self.obs,
             state: self.state,
@@ -113,11 +124,11 @@ impl LearnerArgs {
             envs: self.envs,
             robots: self.robots,
             obs: self.obs,
-            state: self.state,
+            state: self.state - self.robots,
             choices: self.choices,
             drive: self.drive,
             terms: self.terms,
         };
-        (model, rdims)
+        Ok((model, rdims))
     }
 }

@@ -332,11 +332,11 @@ fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
         return Err(format!("unknown metadata key `{key}`"));
     }
     let schema_version: u32 = parse(map, "schema_version")?;
-    if schema_version != sitecrew_ipc_schema::SCHEMA_VERSION {
+    let same = sitecrew_ipc_schema::SAME_OBSERVATIONS;
+    if !same.contains(&schema_version) {
         return Err(format!(
-            "metadata key `schema_version` = {schema_version}; this build's messages and observations are version {}: \
-             a policy trained on other observations would read this build's wrongly",
-            sitecrew_ipc_schema::SCHEMA_VERSION
+            "metadata key `schema_version` = {schema_version}; this build reads the observations of schema \
+             versions {same:?}: a policy trained on other observations would read this build's wrongly"
         ));
     }
 

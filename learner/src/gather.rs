@@ -4,14 +4,15 @@
 //! lost with a killed learner, so "sent = received = used" can be checked from outside;
 //! [`Seqs`] keeps every actor's place in its sequence (saved in checkpoints); [`check_chunk`]
 //! checks everything in a payload that a batch and an update rely on; [`fill_batch`] copies an
-//! accepted chunk into the time-major [`Batch`] of the next update.
+//! accepted chunk into the time-major [`Batch`] of the next update, building each robot's critic
+//! input from the state its chunk carries once per environment.
 //!
 //! It receives chunk headers and payloads ([`RolloutArrays`]); it produces counts and batches.
 
 use std::collections::{BTreeMap, HashMap};
 
 use serde::{Deserialize, Serialize};
-use sitecrew_ipc_schema::{ChunkHeader, RolloutArrays, RolloutDims, SeqCheck, SeqTracker};
+use sitecrew_ipc_schema::{ChunkHeader, RolloutArrays, RolloutDims, SeqCheck, SeqTracker, critic_inputs};
 
 use crate::ppo::Batch;
 
@@ -295,7 +296,7 @@ pub fn empty_batch(d: &RolloutDims, chunks: usize) -> Batch {
     let (t_n, per) = (d.steps as usize, (d.envs * d.robots) as usize);
     let cols = per * chunks;
     let n = t_n * cols;
-    let (o, s, c, dr) = (d.obs as usize, d.state as usize, d.choices as usize, d.drive as usize);
+    let (o, s, c, dr) = (d.obs as usize, d.critic_width(), d.choices as usize, d.drive as usize);
     Batch {
         steps: t_n,
         envs: cols,
@@ -314,20 +315,25 @@ pub fn empty_batch(d: &RolloutDims, chunks: usize) -> Batch {
     }
 }
 
-/// Copies chunk `chunk` into column block `k` of a batch made by [`empty_batch`] for `chunks`.
+/// Copies chunk `chunk` into column block `k` of a batch made by [`empty_batch`] for `chunks`;
+/// each robot's `state` and `next_state` rows are its environment's state and its one-hot
+/// ([`critic_inputs`]).
 pub fn fill_batch(b: &mut Batch, k: usize, chunks: usize, a: &RolloutArrays<'_>, d: &RolloutDims) {
     let (t_n, e_n, r_n) = (d.steps as usize, d.envs as usize, d.robots as usize);
     let per = e_n * r_n;
     let cols = per * chunks;
-    let (o, s, c, dr) = (d.obs as usize, d.state as usize, d.choices as usize, d.drive as usize);
+    let (o, c, dr) = (d.obs as usize, d.choices as usize, d.drive as usize);
+    // The chunk holds each environment's state once; the batch holds each robot's critic input.
+    let (s, w) = (d.state as usize, d.critic_width());
     for t in 0..t_n {
         let row0 = t * cols + k * per;
         let src = t * per;
         b.obs[row0 * o..(row0 + per) * o].copy_from_slice(&a.obs[src * o..(src + per) * o]);
-        b.state[row0 * s..(row0 + per) * s].copy_from_slice(&a.state[src * s..(src + per) * s]);
+        let state = &a.state[t * e_n * s..(t + 1) * e_n * s];
+        critic_inputs(state, e_n, r_n, &mut b.state[row0 * w..(row0 + per) * w]);
         // The state after step t: the next step's, or the chunk's `next_state` after the last.
-        let next = if t + 1 < t_n { &a.state[(src + per) * s..(src + 2 * per) * s] } else { a.next_state };
-        b.next_state[row0 * s..(row0 + per) * s].copy_from_slice(next);
+        let next = if t + 1 < t_n { &a.state[(t + 1) * e_n * s..(t + 2) * e_n * s] } else { a.next_state };
+        critic_inputs(next, e_n, r_n, &mut b.next_state[row0 * w..(row0 + per) * w]);
         for (dst, &m) in b.mask[row0 * c..(row0 + per) * c].iter_mut().zip(&a.mask[src * c..(src + per) * c]) {
             *dst = (m != 0.0) as u8;
         }
@@ -474,8 +480,10 @@ mod tests {
         assert_eq!(b.done, [false, false, true, false, false, true]);
         assert_eq!(b.truncated, [false, false, true, false, false, false]);
         assert_eq!(b.steered, [false, false, false, true, false, false]);
-        // next_state is the following step's state, not rewritten at the timeout.
-        assert_eq!(&b.next_state[2 * 2..3 * 2], &b.state[4 * 2..5 * 2]);
+        // next_state is the following step's state, not rewritten at the timeout (rows of the
+        // state's 2 and the robot's one-hot).
+        assert_eq!(&b.next_state[2 * 3..3 * 3], &b.state[4 * 3..5 * 3]);
+        assert_eq!(&b.state[4 * 3..5 * 3], [8.0, 9.0, 1.0]);
         // GAE: the timed-out row's return is its reward alone, whatever the critic says next.
         let values = [0.0; 6];
         let next_values = [7.0; 6];
@@ -483,6 +491,33 @@ mod tests {
         let (_, ret) = crate::ppo::compute_gae(&rewards, &values, &next_values, &b.done, &b.truncated, 0.9, 0.8, 3, 2);
         assert_eq!(ret[2], 2.0);
         assert_eq!(ret[5], 3.0);
+    }
+
+    #[test]
+    fn each_robot_gets_its_environments_state_and_its_one_hot() {
+        // 2 steps, 2 envs of 2 robots, state length 2; the second of two chunks in the batch.
+        let d = RolloutDims { steps: 2, envs: 2, robots: 2, obs: 1, state: 2, choices: 1, drive: 1, terms: 1 };
+        let layout = RolloutLayout::new(d).unwrap();
+        let mut buf = vec![0.0; layout.len()];
+        {
+            let a = layout.arrays_mut(&mut buf);
+            a.state.copy_from_slice(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]);
+            a.next_state.copy_from_slice(&[9.0, 10.0, 11.0, 12.0]);
+        }
+        let mut b = empty_batch(&d, 2);
+        fill_batch(&mut b, 1, 2, &layout.arrays(&buf), &d);
+        let (w, cols) = (d.critic_width(), 8);
+        let row = |v: &[f32], t: usize, col: usize| v[(t * cols + col) * w..(t * cols + col + 1) * w].to_vec();
+        // Column block 1 starts at column 4: env 0's robots 0 and 1, then env 1's.
+        assert_eq!(row(&b.state, 0, 4), [1.0, 2.0, 1.0, 0.0]);
+        assert_eq!(row(&b.state, 0, 5), [1.0, 2.0, 0.0, 1.0]);
+        assert_eq!(row(&b.state, 0, 7), [3.0, 4.0, 0.0, 1.0]);
+        assert_eq!(row(&b.state, 1, 6), [7.0, 8.0, 1.0, 0.0]);
+        assert_eq!(row(&b.next_state, 0, 7), [7.0, 8.0, 0.0, 1.0]);
+        assert_eq!(row(&b.next_state, 1, 4), [9.0, 10.0, 1.0, 0.0]);
+        assert_eq!(row(&b.next_state, 1, 7), [11.0, 12.0, 0.0, 1.0]);
+        // Column block 0 is untouched.
+        assert!(b.state[..4 * w].iter().all(|&x| x == 0.0));
     }
 
     #[test]

@@ -123,7 +123,7 @@ pub fn run(args: &LearnerArgs) -> Result<(), LearnerError> {
     if args.sink {
         return sink(args);
     }
-    let (model, rdims) = args.dims();
+    let (model, rdims) = args.dims()?;
     let file_config = match &args.ppo_config {
         Some(path) => {
             let text = std::fs::read_to_string(path)

@@ -23,7 +23,7 @@ use crate::{LearnerError, ipc};
 /// When told to stop it writes `sink.json` to the run directory: the accounting, the arrival time
 /// (Unix ns) of every chunk by actor and seq, and the publish time of every weights version.
 pub fn sink(args: &LearnerArgs) -> Result<(), LearnerError> {
-    let (model, rdims) = args.dims();
+    let (model, rdims) = args.dims()?;
     let period = match args.publish_every_ms {
         Some(ms) if !(ms.is_finite() && ms > 0.0) => {
             return Err(LearnerError::Config { key: "publish-every-ms", reason: format!("{ms} is not positive") });

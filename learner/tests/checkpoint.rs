@@ -214,6 +214,26 @@ fn bad_metadata_is_named_by_key() {
 }
 
 #[test]
+fn a_checkpoint_of_an_older_message_layout_with_the_same_observations_reads() {
+    let d = dir("since");
+    let path = trained(&d);
+    let out = d.join("older.safetensors");
+    // 8 laid the chunks out otherwise but had this build's observations; 9 and 7 did not.
+    for (older, reads) in [(8, true), (9, false), (7, false)] {
+        rewrite(&path, &out, |_, meta| {
+            meta.insert("schema_version".into(), older.to_string());
+        });
+        if reads {
+            assert_eq!(checkpoint::read(&out).unwrap().meta.policy_version, 2);
+        } else {
+            let msg = refused(&out);
+            assert!(msg.contains(&format!("`schema_version` = {older}")), "{msg}");
+        }
+    }
+    std::fs::remove_dir_all(d).ok();
+}
+
+#[test]
 fn wrong_dims_are_named_field_by_field() {
     let d = dir("dims");
     let path = trained(&d);

@@ -18,7 +18,7 @@ use sitecrew_learner::process;
 
 const DIMS: ModelDims = ModelDims { obs: 5, state: 6, hidden: 8, choices: 3, drive: 2 };
 const ROLLOUT: RolloutDims =
-    RolloutDims { steps: 4, envs: 2, robots: 2, obs: 5, state: 6, choices: 3, drive: 2, terms: 8 };
+    RolloutDims { steps: 4, envs: 2, robots: 2, obs: 5, state: 4, choices: 3, drive: 2, terms: 8 };
 
 fn args(run: &str, dir: &Path, resume: Option<PathBuf>) -> LearnerArgs {
     LearnerArgs {

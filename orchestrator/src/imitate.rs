@@ -18,10 +18,9 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
-use sitecrew_actor::process::critic_inputs;
 use sitecrew_env::policy::{Policy, baseline, per_seed};
 use sitecrew_env::{Actions, Buffers, EndReason, Scenario, Site, VecEnv};
-use sitecrew_ipc_schema::ModelDims;
+use sitecrew_ipc_schema::{ModelDims, critic_inputs};
 use sitecrew_learner::checkpoint::{self, Counters};
 use sitecrew_learner::device::DeviceChoice;
 use sitecrew_learner::imitate::{Demonstrations, ImitationReport};
