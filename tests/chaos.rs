@@ -2,7 +2,11 @@
 //! SIGKILLed every 2 s for 30 s. The supervisor restarts each within 1 s (as a new incarnation),
 //! the learner never waits more than 1 s for its chunks, no torn or duplicated chunk is accepted,
 //! and the policy ends as good as a run with the same budget and no kills was after as many
-//! updates (tolerance below): the kills may cost collection time, never what an update learns.
+//! updates (tolerance below). A killed actor's episodes in progress are lost and its successor
+//! begins all of its environments afresh; and under a budget in minutes the learning rate
+//! anneals over wall time, so the run slowed by kills is later in its schedule at any update.
+//! What is asserted is that the run has caught up by the end of the budget; what the kills cost
+//! an update while they last is measured on unseen seeds by `scripts/kill_study.py`.
 
 use crate::common;
 
