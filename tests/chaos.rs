@@ -101,7 +101,7 @@ fn killing_actors_costs_nothing() {
     assert_eq!(c["rejected"], 0, "{c}");
     assert!(c["incarnations"].as_u64().unwrap() >= kills, "{c}");
     // Compared at the same update: on a slow machine a third of the collection is a good
-    // part of the learning curve, and the time is what the kills may cost.
+    // part of the learning curve.
     let last = |s: &serde_json::Value| s["updates"].as_u64().unwrap_or(0);
     let at = last(&summary).min(last(&quiet));
     let ((x, ux), (q, uq)) = (logic_rate_at(&dir, at), logic_rate_at(&quiet_dir, at));

@@ -213,22 +213,23 @@ pub fn dims_for(
     let d = sitecrew_env::Dims::new(scenario, site.topology.len(), envs);
     let to_u32 =
         |v: usize, what: &str| u32::try_from(v).map_err(|_| ActorError::Args(format!("{what} {v} is too large")));
-    let model = ModelDims {
-        obs: to_u32(d.obs, "obs")?,
-        state: to_u32(d.state + d.n_robots, "state")?,
-        hidden,
-        choices: to_u32(d.choices, "choices")?,
-        drive: to_u32(d.drive, "drive")?,
-    };
     let rollout = RolloutDims {
         steps: to_u32(steps, "steps")?,
         envs: to_u32(envs, "envs")?,
         robots: to_u32(d.n_robots, "robots")?,
-        obs: model.obs,
+        obs: to_u32(d.obs, "obs")?,
         state: to_u32(d.state, "state")?,
-        choices: model.choices,
-        drive: model.drive,
+        choices: to_u32(d.choices, "choices")?,
+        drive: to_u32(d.drive, "drive")?,
         terms: N_TERMS as u32,
+    };
+    // The critic reads each robot's row: the environment's state and the robot's one-hot.
+    let model = ModelDims {
+        obs: rollout.obs,
+        state: to_u32(rollout.critic_width(), "state")?,
+        hidden,
+        choices: rollout.choices,
+        drive: rollout.drive,
     };
     Ok((model, rollout))
 }
